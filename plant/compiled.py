@@ -1,0 +1,83 @@
+"""Native compilation of CasADi functions, cached on disk.
+
+CasADi's virtual machine evaluates the simulator's tick at about 5 ns per instruction; the
+same function generated as C and compiled runs some 15 times faster. :func:`compile_function`
+generates the C code of a function, compiles it once with the system C compiler into a cache
+directory keyed by the hash of the code, and loads it with ``casadi.external``. Without a
+compiler (or with ``OMNIWHEEL_JIT=0``) it returns the function unchanged: results are the
+same, only slower.
+
+Cache directory: ``$OMNIWHEEL_CACHE``, else ``$XDG_CACHE_HOME/omniwheel``, else
+``~/.cache/omniwheel``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+
+__all__ = ["cache_dir", "compile_function", "compiler"]
+
+log = logging.getLogger(__name__)
+
+_FLAGS = ("-O2", "-shared", "-fPIC")
+
+
+def cache_dir() -> Path:
+    env = os.environ.get("OMNIWHEEL_CACHE")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "omniwheel"
+
+
+def compiler() -> str | None:
+    """Path of the C compiler to use, or None (``$CC``, else cc, gcc, clang)."""
+    if os.environ.get("OMNIWHEEL_JIT", "1") == "0":
+        return None
+    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        if name and (path := shutil.which(name)):
+            return path
+    return None
+
+
+def compile_function(f: ca.Function) -> ca.Function:
+    """``f`` compiled to native code (cached), or ``f`` itself when that is not possible."""
+    cc = compiler()
+    if cc is None:
+        return f
+    gen = ca.CodeGenerator(f"{f.name()}.c")
+    gen.add(f)
+    code = gen.dump()
+    key = hashlib.sha256((code + cc + " ".join(_FLAGS) + ca.__version__).encode()).hexdigest()
+    directory = cache_dir()
+    library = directory / f"{f.name()}-{key[:24]}.so"
+    if not library.exists():
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+            _build(cc, code, library)
+        except (OSError, subprocess.SubprocessError) as exc:
+            log.warning("native compilation of %s failed (%s); using CasADi's VM", f.name(), exc)
+            return f
+    try:
+        return ca.external(f.name(), str(library))
+    except RuntimeError as exc:  # a corrupt or foreign cache entry
+        log.warning("cannot load %s (%s); using CasADi's VM", library, exc)
+        return f
+
+
+def _build(cc: str, code: str, library: Path) -> None:
+    with tempfile.TemporaryDirectory(dir=library.parent) as tmp:
+        source = Path(tmp) / "f.c"
+        source.write_text(code)
+        target = Path(tmp) / library.name
+        subprocess.run([cc, *_FLAGS, "-o", str(target), str(source), "-lm"], check=True,
+                       capture_output=True, timeout=300)
+        os.replace(target, library)  # atomic: concurrent builders never see a partial file

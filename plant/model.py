@@ -1,0 +1,205 @@
+"""The omniwheel robot model of Kilin et al. (2017), written once as CasADi expressions.
+
+Everything that needs the physics derives from this module: the planner transcribes
+:meth:`Model.dynamics`, the MPC linearises it, the plant integrates it. Numerical evaluation
+goes through the compiled ``casadi.Function`` objects built here from the same expressions.
+
+State and input conventions (body frame ``O e1 e2``)::
+
+    pose = (x [m], y [m], phi [rad])            world frame
+    xi   = (v1 [m/s], v2 [m/s], omega [rad/s])   body-frame quasi-velocities
+    tau  = (M_1 .. M_n) [N m]                    torques on the wheel axles
+    psi_dot = (psi_dot_1 .. psi_dot_n) [rad/s]  wheel speeds
+
+Eq. 3 (no slip along the roller axis): ``psi_dot_i = -(v + omega J r_i, alpha_i) / (s_i h_i)``.
+
+Eq. 5, with ``m`` the total mass, ``r_c`` the centre of mass, ``mu_i = M_i / (s_i h_i)``::
+
+    (Gamma + m E) v' + m omega' (J r_c + R) + m omega J (v + omega J r_c) = -sum mu_i alpha_i
+    I_hat omega' + m (J r_c + R, v') + m omega (v, r_c)             = -sum mu_i (J r_i, alpha_i)
+    Gamma = sum I_i / (s_i^2 h_i^2) alpha_i (x) alpha_i
+    R     = 1/m sum I_i / (s_i^2 h_i^2) (J r_i, alpha_i) alpha_i
+    I_hat = I + sum I_i / (s_i^2 h_i^2) (J r_i, alpha_i)^2
+
+The paper prints ``h_i`` (not ``h_i^2``) in ``I_hat``; only ``h_i^2`` is dimensionally
+consistent and follows from the kinetic energy (``tests/test_model.py`` checks that the mass
+matrix is the Hessian of the kinetic energy and that energy is conserved with zero torque).
+"""
+
+from __future__ import annotations
+
+from functools import cached_property
+
+import casadi as ca
+import numpy as np
+
+from plant.robot import Robot
+
+__all__ = ["J", "Model", "kinematic_matrix"]
+
+#: Rotation by +90 degrees: ``J r`` is ``omega x r`` for unit ``omega`` about the vertical.
+J = np.array([[0.0, -1.0], [1.0, 0.0]])
+
+
+class Model:
+    """Eq. 3 kinematics and eq. 5 dynamics of one robot, as CasADi expressions and functions.
+
+    The expression builders (:meth:`wheel_speeds`, :meth:`dynamics`, :meth:`pose_rate`,
+    :meth:`kinetic_energy`) accept CasADi SX or MX arguments, so a caller can embed them in
+    its own graph (collocation, multiple shooting, the plant's integrator). The ``*_fn``
+    attributes are compiled functions of the same expressions for numerical evaluation.
+    """
+
+    def __init__(self, robot: Robot):
+        self.robot = robot
+        self.n = robot.n_wheels
+        w = robot.wheels
+        self._r = [np.array(wi.position) for wi in w]
+        self._alpha = [np.array(wi.roller) for wi in w]
+        self._sh = np.array([wi.s * wi.radius for wi in w])  # s_i h_i [m]
+        self._inertia = robot.wheel_inertias  # I_i [kg m^2]
+        self.mass = robot.total_mass
+        m_i = np.array([wi.mass for wi in w])
+        self.com = (robot.body.mass * np.array(robot.body.com) + (m_i[:, None] * self._r).sum(0)) / (
+            self.mass
+        )  # r_c [m]
+        # I = I_0 + sum (m_i r_i^2 + I~_i), the total moment of inertia about O (no wheel spin).
+        self.rotational_inertia = robot.body.inertia + sum(
+            wi.mass * float(r @ r) + wi.diametral_inertia for wi, r in zip(w, self._r)
+        )
+
+        xi = ca.SX.sym("xi", 3)
+        tau = ca.SX.sym("tau", self.n)
+        pose = ca.SX.sym("pose", 3)
+        psi_dot = ca.SX.sym("psi_dot", self.n)
+        self.wheel_speeds_fn = ca.Function(
+            "wheel_speeds", [xi], [self.wheel_speeds(xi)], ["xi"], ["psi_dot"]
+        )
+        self.body_velocity_fn = ca.Function(
+            "body_velocity", [psi_dot], [self.body_velocity(psi_dot)], ["psi_dot"], ["xi"]
+        )
+        self.dynamics_fn = ca.Function(
+            "eq5", [xi, tau], [self.dynamics(xi, tau)], ["xi", "tau"], ["xi_dot"]
+        )
+        self.pose_rate_fn = ca.Function(
+            "pose_rate", [pose, xi], [self.pose_rate(pose, xi)], ["pose", "xi"], ["pose_dot"]
+        )
+        self.kinetic_energy_fn = ca.Function(
+            "kinetic_energy", [xi], [self.kinetic_energy(xi)], ["xi"], ["T"]
+        )
+        state = ca.vertcat(pose, xi)
+        self.ode_fn = ca.Function(
+            "ode",
+            [state, tau],
+            [ca.vertcat(self.pose_rate(pose, xi), self.dynamics(xi, tau))],
+            ["x", "tau"],
+            ["x_dot"],
+        )
+
+    # ------------------------------------------------------------------ eq. 3
+
+    def wheel_speeds(self, xi):
+        """Eq. 3: wheel speeds psi_dot [rad/s], shape (n,), from xi = (v1, v2, omega)."""
+        v = xi[0:2]
+        omega = xi[2]
+        rows = []
+        for r, alpha, sh in zip(self._r, self._alpha, self._sh):
+            contact = v + omega * ca.DM(J @ r)  # v + omega J r_i
+            rows.append(-ca.dot(contact, ca.DM(alpha)) / sh)
+        return ca.vertcat(*rows)
+
+    def body_velocity(self, psi_dot):
+        """Least-squares inverse of eq. 3: xi minimising |K xi - psi_dot|, shape (3,)."""
+        K = ca.DM(self.kinematic_matrix)
+        return ca.solve(K.T @ K, K.T @ psi_dot)
+
+    @cached_property
+    def kinematic_matrix(self) -> np.ndarray:
+        """K = d psi_dot / d xi, shape (n, 3): eq. 3 is linear, so psi_dot = K xi exactly."""
+        xi = ca.SX.sym("xi", 3)
+        return np.array(ca.evalf(ca.jacobian(self.wheel_speeds(xi), xi)))
+
+    # ------------------------------------------------------------------ eq. 5
+
+    @cached_property
+    def _eq5_terms(self):
+        """Gamma (2x2), m R (2,), I_hat: the wheel-inertia terms of eq. 5."""
+        gamma = np.zeros((2, 2))
+        m_R = np.zeros(2)
+        i_hat = self.rotational_inertia
+        for r, alpha, sh, inertia in zip(self._r, self._alpha, self._sh, self._inertia):
+            weight = inertia / sh**2  # I_i / (s_i^2 h_i^2), h_i squared (see module doc)
+            jr_alpha = float((J @ r) @ alpha)
+            gamma += weight * np.outer(alpha, alpha)
+            m_R += weight * jr_alpha * alpha
+            i_hat += weight * jr_alpha**2
+        return gamma, m_R, i_hat
+
+    @cached_property
+    def mass_matrix(self) -> np.ndarray:
+        """Constant mass matrix of eq. 5 in xi, shape (3, 3) [kg, kg m, kg m^2]."""
+        gamma, m_R, i_hat = self._eq5_terms
+        coupling = self.mass * (J @ self.com) + m_R  # m (J r_c + R)
+        M = np.zeros((3, 3))
+        M[:2, :2] = gamma + self.mass * np.eye(2)
+        M[:2, 2] = coupling
+        M[2, :2] = coupling
+        M[2, 2] = i_hat
+        return M
+
+    @cached_property
+    def _mass_matrix_inverse(self) -> np.ndarray:
+        return np.linalg.inv(self.mass_matrix)
+
+    def dynamics(self, xi, tau):
+        """Eq. 5: xi_dot, shape (3,), from xi and the wheel axle torques tau [N m], shape (n,)."""
+        v = xi[0:2]
+        omega = xi[2]
+        m = self.mass
+        rc = ca.DM(self.com)
+        Jm = ca.DM(J)
+        # Right-hand sides: -sum mu_i alpha_i and -sum mu_i (J r_i, alpha_i), mu_i = M_i/(s_i h_i)
+        force = ca.DM.zeros(2)
+        moment = 0
+        for i, (r, alpha, sh) in enumerate(zip(self._r, self._alpha, self._sh)):
+            mu = tau[i] / sh
+            force = force - mu * ca.DM(alpha)
+            moment = moment - mu * float((J @ r) @ alpha)
+        # Velocity-dependent terms: m omega J (v + omega J r_c) and m omega (v, r_c).
+        bias_v = m * omega * (Jm @ (v + omega * (Jm @ rc)))
+        bias_omega = m * omega * ca.dot(v, rc)
+        rhs = ca.vertcat(force - bias_v, moment - bias_omega)
+        return ca.DM(self._mass_matrix_inverse) @ rhs
+
+    @staticmethod
+    def pose_rate(pose, xi):
+        """World-frame pose rate (x_dot, y_dot, phi_dot), shape (3,)."""
+        phi = pose[2]
+        c, s = ca.cos(phi), ca.sin(phi)
+        return ca.vertcat(c * xi[0] - s * xi[1], s * xi[0] + c * xi[1], xi[2])
+
+    # ------------------------------------------------------------------ energy
+
+    def kinetic_energy(self, xi):
+        """Kinetic energy [J] from the paper's T_0 + sum T_i with psi_dot from eq. 3.
+
+        Independent of eq. 5's coefficients: the tests use it as the oracle for the mass matrix.
+        """
+        v = xi[0:2]
+        omega = xi[2]
+        body = self.robot.body
+        Jm = ca.DM(J)
+        T = 0.5 * body.mass * ca.dot(v, v) + 0.5 * body.inertia * omega**2
+        T += body.mass * omega * ca.dot(Jm @ ca.DM(body.com), v)
+        psi_dot = self.wheel_speeds(xi)
+        for i, (wheel, r) in enumerate(zip(self.robot.wheels, self._r)):
+            u = v + omega * ca.DM(J @ r)
+            T += 0.5 * wheel.mass * ca.dot(u, u)
+            T += 0.5 * self._inertia[i] * psi_dot[i] ** 2
+            T += 0.5 * wheel.diametral_inertia * omega**2
+        return T
+
+
+def kinematic_matrix(robot: Robot) -> np.ndarray:
+    """K of eq. 3 for ``robot``, shape (n, 3): psi_dot = K @ (v1, v2, omega)."""
+    return Model(robot).kinematic_matrix

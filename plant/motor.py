@@ -1,0 +1,123 @@
+"""DC motor and gearbox (paper, Table 1), written once for CasADi symbols and NumPy arrays.
+
+Per wheel, with duty ``d`` in [-1, 1], armature current ``I`` and wheel speed ``psi_dot``::
+
+    L dI/dt = d U - R I - C_e i psi_dot        (armature; L/R = 3.4 ms)
+    M_motor = eta i C_m I                      (torque on the wheel axle through the gear)
+    M_fric  = c tanh(psi_dot / eps) + b psi_dot   (gearbox friction, realistic preset)
+
+``i`` is the gear ratio (motor turns per wheel turn) and ``eta`` the gear efficiency. The rotor
+inertia rotates ``i`` times faster than the wheel and is added to the wheel's axial inertia as
+``J i^2`` (see :attr:`plant.robot.Robot.wheel_inertias`). The closed forms below (no-load speed,
+stall torque, torque-speed envelope) are solved from these same functions, not retyped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from plant.ops import NUMPY, Ops
+from plant.robot import Motor
+
+__all__ = [
+    "MotorParameters",
+    "current_rate",
+    "friction_torque",
+    "motor_torque",
+    "no_load_wheel_speed",
+    "stall_wheel_torque",
+    "steady_state_current",
+    "torque_envelope",
+]
+
+
+@dataclass(frozen=True)
+class MotorParameters:
+    """The per-wheel motor numbers the equations use; arrays of shape (n,) or scalars.
+
+    Built from :class:`plant.robot.Motor` (identical wheels) or with a per-wheel spread by the
+    realistic preset.
+    """
+
+    resistance: np.ndarray  # R [Ohm]
+    inductance: np.ndarray  # L [H]
+    torque_constant: np.ndarray  # C_m [N m/A]
+    back_emf_constant: np.ndarray  # C_e [V s/rad]
+    gear_ratio: float
+    gear_efficiency: float
+    supply_voltage: float
+
+    @classmethod
+    def from_motor(cls, motor: Motor, n: int | None = None) -> "MotorParameters":
+        shape = () if n is None else (n,)
+        return cls(
+            resistance=np.full(shape, motor.resistance),
+            inductance=np.full(shape, motor.inductance),
+            torque_constant=np.full(shape, motor.torque_constant),
+            back_emf_constant=np.full(shape, motor.back_emf_constant),
+            gear_ratio=motor.gear_ratio,
+            gear_efficiency=motor.gear_efficiency,
+            supply_voltage=motor.supply_voltage,
+        )
+
+
+def current_rate(p: MotorParameters, duty, current, wheel_speed):
+    """dI/dt [A/s] for duty [-], current [A], wheel speed [rad/s] (elementwise)."""
+    voltage = duty * p.supply_voltage
+    return (voltage - p.resistance * current - p.back_emf_constant * p.gear_ratio * wheel_speed) / (
+        p.inductance
+    )
+
+
+def motor_torque(p: MotorParameters, current):
+    """Torque the motor puts on the wheel axle through the gear [N m] (elementwise)."""
+    return p.gear_efficiency * p.gear_ratio * p.torque_constant * current
+
+
+def friction_torque(wheel_speed, coulomb, viscous, smoothing, ops: Ops = NUMPY):
+    """Gearbox friction opposing the wheel's rotation [N m] (elementwise).
+
+    Parameters
+    ----------
+    wheel_speed : rad/s
+    coulomb : N m, magnitude of the Coulomb part, smoothed by ``tanh(psi_dot / smoothing)``
+    viscous : N m s/rad
+    smoothing : rad/s
+    """
+    return coulomb * ops.tanh(wheel_speed / smoothing) + viscous * wheel_speed
+
+
+def steady_state_current(p: MotorParameters, duty, wheel_speed):
+    """Current where dI/dt = 0 [A]. ``current_rate`` is affine in the current: solve it."""
+    at_zero = current_rate(p, duty, 0.0, wheel_speed)
+    slope = current_rate(p, duty, 1.0, wheel_speed) - at_zero
+    return -at_zero / slope
+
+
+def torque_envelope(p: MotorParameters, wheel_speed):
+    """Steady wheel torque range at full duty, (min, max) [N m] at ``wheel_speed`` [rad/s].
+
+    The band is ``|M + k psi_dot| <= M_stall``: linear in speed, as the planner uses it.
+    """
+    return (
+        motor_torque(p, steady_state_current(p, -1.0, wheel_speed)),
+        motor_torque(p, steady_state_current(p, 1.0, wheel_speed)),
+    )
+
+
+def stall_wheel_torque(motor: Motor) -> float:
+    """Wheel torque at full duty and zero speed [N m]."""
+    return float(torque_envelope(MotorParameters.from_motor(motor), 0.0)[1])
+
+
+def no_load_wheel_speed(motor: Motor) -> float:
+    """Wheel speed at full duty where the motor torque vanishes [rad/s] (no load, no friction).
+
+    The steady torque is affine in the speed; its root is found from two evaluations.
+    """
+    p = MotorParameters.from_motor(motor)
+    t0 = torque_envelope(p, 0.0)[1]
+    t1 = torque_envelope(p, 1.0)[1]
+    return float(-t0 / (t1 - t0))

@@ -1,0 +1,359 @@
+"""The plant: eq. 5 rigid body, four DC motors through their gears, a PID per wheel at 200 Hz.
+
+Functional core and clock, after Drake's System / Context split::
+
+    plant = Plant(robot, preset="realistic", seed=1)
+    state = plant.initial_state()
+    state = plant.step(state, wheel_setpoints, dt=0.01)   # pure: same inputs, same output
+    sim = Simulator(plant)                                # owns a state and a clock
+    sim.advance(wheel_setpoints, 0.5)
+
+One PID tick (every ``1 / pid.rate`` s), in the order the firmware runs it:
+
+1. read the encoders (quantised in the realistic preset); the measured speed is the reading's
+   change over the last tick plus measurement noise;
+2. run the PID (:func:`plant.pid.pid_update`) on setpoint and measurement in r/min;
+3. the duty computed on the previous tick takes effect (``pid.delay_ticks = 1``);
+4. integrate the coupled system over the tick with that duty held: pose kinematics, eq. 5
+   (:class:`plant.model.Model`), armature currents (:mod:`plant.motor`), gearbox friction, by
+   ``substeps`` RK4 steps (5 by default: 1 ms against the 3.4 ms armature time constant).
+
+The whole tick is one CasADi function built from the model's expressions, compiled to native
+code where a C compiler exists (:mod:`plant.compiled`) and called through CasADi's buffer
+interface, with no conversion per call. Randomness (measurement noise) is a function of
+``(seed, tick)`` only, so ``step`` is deterministic and free of hidden state.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import threading
+from dataclasses import dataclass
+import casadi as ca
+import numpy as np
+
+from plant.compiled import compile_function
+from plant.model import Model
+from plant.motor import MotorParameters, current_rate, friction_torque, motor_torque
+from plant.ops import CASADI
+from plant.pid import RPM_PER_RAD_S, pid_update
+from plant.robot import Robot
+
+__all__ = ["Plant", "PlantState", "Preset", "Simulator"]
+
+_NOISE_BLOCK = 1024  # ticks of noise drawn together (a function of seed and block index)
+
+
+class Preset(str, enum.Enum):
+    """``ideal``: the paper's model as written. ``realistic``: plus gearbox friction, a
+    per-wheel spread of motor parameters, encoder quantisation and speed noise."""
+
+    IDEAL = "ideal"
+    REALISTIC = "realistic"
+
+
+# Layout of the flat state vector: name -> size (n: number of wheels).
+_FIELDS = (
+    ("pose", 3),  # x [m], y [m], phi [rad]
+    ("velocity", 3),  # v1 [m/s], v2 [m/s], omega [rad/s]
+    ("current", None),  # armature currents [A]
+    ("wheel_angle", None),  # psi [rad]
+    ("reading", None),  # encoder reading at the last tick [rad]
+    ("integral", None),  # PID error sum [r/min sample]
+    ("prev_error", None),  # PID e_{k-1} [r/min]
+    ("pending_duty", None),  # duty computed on the last tick, applied on the next [-]
+    ("duty", None),  # duty in effect during the last tick [-]
+    ("measured_speed", None),  # speed the PID measured on the last tick [rad/s]
+    ("saturated", None),  # 1.0 where the PID output was at its PWM limit
+)
+
+
+def _layout(n: int) -> dict[str, slice]:
+    out, i = {}, 0
+    for name, size in _FIELDS:
+        size = n if size is None else size
+        out[name] = slice(i, i + size)
+        i += size
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class PlantState:
+    """Full plant state at time ``t``. ``x`` is the flat vector; fields are views of it.
+
+    t : s, simulation time; tick : PID ticks done since t = 0.
+    """
+
+    t: float
+    tick: int
+    x: np.ndarray
+
+    def _get(self, name):
+        return self.x[_layout(self._n)[name]]
+
+    @property
+    def _n(self) -> int:
+        return (self.x.size - 6) // 9
+
+    pose = property(lambda self: self._get("pose"))  # (3,) x [m], y [m], phi [rad]
+    velocity = property(lambda self: self._get("velocity"))  # (3,) v1, v2 [m/s], omega [rad/s]
+    current = property(lambda self: self._get("current"))  # (n,) [A]
+    wheel_angle = property(lambda self: self._get("wheel_angle"))  # (n,) [rad]
+    integral = property(lambda self: self._get("integral"))
+    duty = property(lambda self: self._get("duty"))  # (n,) duty in effect [-1, 1]
+    measured_speed = property(lambda self: self._get("measured_speed"))  # (n,) [rad/s]
+    saturated = property(lambda self: self._get("saturated") > 0.5)  # (n,) bool
+
+    def __eq__(self, other):
+        return (
+            isinstance(other, PlantState)
+            and self.tick == other.tick
+            and self.t == other.t
+            and np.array_equal(self.x, other.x)
+        )
+
+
+class Plant:
+    """The simulated robot: model, motors, PIDs, for one robot and preset.
+
+    Parameters
+    ----------
+    robot : the robot description
+    preset : ``"ideal"`` or ``"realistic"``
+    seed : draws the per-wheel parameter spread and the measurement noise
+    substeps : RK4 steps per PID tick
+    """
+
+    def __init__(self, robot: Robot, preset: Preset | str = Preset.REALISTIC, seed: int = 0,
+                 substeps: int = 5):
+        try:
+            self.preset = Preset(preset)
+        except ValueError:
+            raise ValueError(f"preset must be 'ideal' or 'realistic', got {preset!r}") from None
+        if not (isinstance(substeps, int) and substeps >= 1):
+            raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
+        self.robot = robot
+        self.seed = int(seed)
+        self.substeps = substeps
+        self.n = robot.n_wheels
+        self.model = Model(robot)
+        self.period = robot.pid.period
+        self.layout = _layout(self.n)
+        self.size = 6 + 9 * self.n
+        self.params = self._draw_parameters()
+        self.tick_function = self._build_tick()
+        self._noise_cache: dict[int, np.ndarray] = {}
+        self._bind(compile_function(self.tick_function))
+
+    # ------------------------------------------------------------------ construction
+
+    @property
+    def realistic(self) -> bool:
+        return self.preset is Preset.REALISTIC
+
+    def _draw_parameters(self) -> np.ndarray:
+        """Per-wheel (R, C_m = C_e, Coulomb, viscous), shape (4, n), fixed for this plant."""
+        m, rz, n = self.robot.motor, self.robot.realism, self.n
+        if not self.realistic:
+            return np.array([[m.resistance] * n, [m.torque_constant] * n,
+                             [0.0] * n, [0.0] * n])
+        rng = np.random.default_rng([self.seed, 0x5EED])
+
+        def spread(sigma):  # multiplicative, clipped at 3 sigma
+            return 1.0 + sigma * np.clip(rng.standard_normal(n), -3.0, 3.0)
+
+        return np.array([
+            m.resistance * spread(rz.spread_resistance),
+            m.torque_constant * spread(rz.spread_torque_constant),
+            rz.friction_coulomb * spread(rz.spread_friction),
+            rz.friction_viscous * spread(rz.spread_friction),
+        ])
+
+    def motor_parameters(self, p) -> MotorParameters:
+        """The motor parameters for parameter rows ``p`` (numeric or symbolic), per wheel."""
+        m = self.robot.motor
+        ratio = m.back_emf_constant / m.torque_constant  # keeps C_e = C_m when both spread
+        return MotorParameters(
+            resistance=p[0, :].T, inductance=m.inductance, torque_constant=p[1, :].T,
+            back_emf_constant=ratio * p[1, :].T, gear_ratio=m.gear_ratio,
+            gear_efficiency=m.gear_efficiency, supply_voltage=m.supply_voltage,
+        )
+
+    def rate(self, y, duty, p):
+        """Continuous dynamics of (pose, xi, current, wheel_angle) with duty held (CasADi)."""
+        n = self.n
+        pose, xi, current = y[0:3], y[3:6], y[6:6 + n]
+        mp = self.motor_parameters(p)
+        psi_dot = self.model.wheel_speeds(xi)
+        friction = friction_torque(psi_dot, p[2, :].T, p[3, :].T,
+                                   self.robot.realism.friction_smoothing, CASADI)
+        tau = motor_torque(mp, current) - friction
+        return ca.vertcat(
+            self.model.pose_rate(pose, xi),
+            self.model.dynamics(xi, tau),
+            current_rate(mp, duty, current, psi_dot),
+            psi_dot,
+        )
+
+    def _build_tick(self) -> ca.Function:
+        n, L = self.n, self.layout
+        z = ca.SX.sym("z", self.size)
+        setpoint = ca.SX.sym("setpoint", n)  # rad/s
+        noise = ca.SX.sym("noise", n)  # rad/s
+        p = ca.SX.sym("p", 4, n)
+        pid = self.robot.pid
+        angle = z[L["wheel_angle"]]
+        if self.realistic:
+            step = 2.0 * math.pi / self.robot.encoder.counts_per_rev
+            reading = ca.floor(angle / step) * step
+        else:
+            reading = angle
+        measured = (reading - z[L["reading"]]) / self.period + noise
+        out = pid_update(pid.kp, pid.ki, pid.kd, float(pid.pwm_max), z[L["integral"]],
+                         z[L["prev_error"]], setpoint * RPM_PER_RAD_S,
+                         measured * RPM_PER_RAD_S, CASADI)
+        applied = z[L["pending_duty"]] if pid.delay_ticks else out.duty
+        y = z[0:6 + 2 * n]
+        h = self.period / self.substeps
+        for _ in range(self.substeps):
+            k1 = self.rate(y, applied, p)
+            k2 = self.rate(y + 0.5 * h * k1, applied, p)
+            k3 = self.rate(y + 0.5 * h * k2, applied, p)
+            k4 = self.rate(y + h * k3, applied, p)
+            y = y + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        z_next = ca.vertcat(y, reading, out.integral, out.error, out.duty, applied, measured,
+                            out.saturated)
+        return ca.Function("tick", [z, setpoint, noise, p], [z_next],
+                           ["z", "setpoint", "noise", "p"], ["z_next"])
+
+    def _bind(self, f: ca.Function) -> None:
+        """Fixed argument and result arrays bound to ``f``'s buffer: a tick is one native call."""
+        self._z = np.zeros(self.size)
+        self._setpoint = np.zeros(self.n)
+        self._noise = np.zeros(self.n)
+        self._p = np.asfortranarray(self.params).ravel(order="F").copy()
+        self._z_next = np.zeros(self.size)
+        self._buffer, self._evaluate = f.buffer()
+        for i, arg in enumerate((self._z, self._setpoint, self._noise, self._p)):
+            self._buffer.set_arg(i, memoryview(arg))
+        self._buffer.set_res(0, memoryview(self._z_next))
+        self._lock = threading.Lock()
+
+    def _run(self, state: PlantState, setpoints, count: int, record: bool):
+        sp = np.asarray(setpoints, dtype=float).reshape(-1)
+        if sp.shape != (self.n,):
+            raise ValueError(f"setpoints must have {self.n} entries, got {sp.size}")
+        if not np.all(np.isfinite(sp)):
+            raise ValueError("setpoints must be finite")
+        if state.x.shape != (self.size,):
+            raise ValueError(f"state does not belong to this plant ({state.x.size} != {self.size})")
+        noise = self.noise(state.tick, count)
+        rows = np.empty((count, self.size)) if record else None
+        with self._lock:
+            self._z[:] = state.x
+            self._setpoint[:] = sp
+            for k in range(count):
+                self._noise[:] = noise[:, k]
+                self._evaluate()
+                self._z[:] = self._z_next
+                if record:
+                    rows[k] = self._z_next
+            x = self._z_next.copy()
+        return PlantState(state.t + count * self.period, state.tick + count, x), rows
+
+    # ------------------------------------------------------------------ stepping
+
+    def initial_state(self, pose=(0.0, 0.0, 0.0), velocity=(0.0, 0.0, 0.0)) -> PlantState:
+        """At rest (or moving with ``velocity``, wheels rolling accordingly), PIDs reset."""
+        x = np.zeros(self.size)
+        x[self.layout["pose"]] = _finite_vector(pose, 3, "pose")
+        xi = _finite_vector(velocity, 3, "velocity")
+        x[self.layout["velocity"]] = xi
+        return PlantState(0.0, 0, x)
+
+    def noise(self, tick: int, count: int) -> np.ndarray:
+        """Speed-measurement noise for ticks ``tick .. tick+count-1``, shape (n, count) [rad/s]."""
+        sigma = self.robot.realism.speed_noise if self.realistic else 0.0
+        if sigma == 0.0:
+            return np.zeros((self.n, count))
+        cols = []
+        k = tick
+        while k < tick + count:
+            block, offset = divmod(k, _NOISE_BLOCK)
+            data = self._noise_cache.get(block)
+            if data is None:
+                rng = np.random.default_rng([self.seed, 0xD1CE, block])
+                data = sigma * rng.standard_normal((self.n, _NOISE_BLOCK))
+                if len(self._noise_cache) > 4:
+                    self._noise_cache.clear()
+                self._noise_cache[block] = data
+            take = min(_NOISE_BLOCK - offset, tick + count - k)
+            cols.append(data[:, offset:offset + take])
+            k += take
+        return cols[0] if len(cols) == 1 else np.hstack(cols)
+
+    def ticks_for(self, dt: float) -> int:
+        """Number of PID ticks in ``dt`` seconds; ``dt`` must be a positive multiple of the
+        PID period."""
+        if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
+        count = round(dt / self.period)
+        if count < 1 or abs(count * self.period - dt) > 1e-9 * max(1.0, dt):
+            raise ValueError(
+                f"dt = {dt} s is not a multiple of the PID period {self.period} s"
+            )
+        return count
+
+    def step(self, state: PlantState, setpoints, dt: float) -> PlantState:
+        """Advance ``dt`` seconds with the wheel-speed setpoints held.
+
+        Parameters
+        ----------
+        state : the state at ``state.t``
+        setpoints : array_like, shape (n,): wheel speeds [rad/s]
+        dt : s, a positive multiple of the PID period (5 ms for the paper's robot)
+        """
+        return self._run(state, setpoints, self.ticks_for(dt), record=False)[0]
+
+    def trajectory(self, state: PlantState, setpoints, dt: float):
+        """Like :meth:`step`, also returning the state vector after every tick.
+
+        Returns
+        -------
+        state : PlantState at ``state.t + dt``
+        rows : ndarray, shape (ticks, size); slice columns with :attr:`layout`
+        """
+        return self._run(state, setpoints, self.ticks_for(dt), record=True)
+
+    def kinetic_energy(self, state: PlantState) -> float:
+        """Kinetic energy of the robot (body, wheels, rotors) [J]."""
+        return float(self.model.kinetic_energy_fn(state.velocity))
+
+
+class Simulator:
+    """A plant with its state and a clock: the simulated robot as a process would run it."""
+
+    def __init__(self, plant: Plant, state: PlantState | None = None):
+        self.plant = plant
+        self.state = state if state is not None else plant.initial_state()
+
+    @property
+    def t(self) -> float:
+        return self.state.t
+
+    def advance(self, setpoints, dt: float) -> PlantState:
+        """Hold ``setpoints`` (rad/s, shape (n,)) for ``dt`` seconds."""
+        self.state = self.plant.step(self.state, setpoints, dt)
+        return self.state
+
+    def reset(self, pose=(0.0, 0.0, 0.0)) -> PlantState:
+        self.state = self.plant.initial_state(pose)
+        return self.state
+
+
+def _finite_vector(value, size: int, name: str) -> np.ndarray:
+    a = np.asarray(value, dtype=float).reshape(-1)
+    if a.shape != (size,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be {size} finite numbers, got {value!r}")
+    return a
