@@ -1,0 +1,255 @@
+"""The ``omniwheel`` command line.
+
+Every subcommand takes ``--json`` for machine-readable output with documented, stable keys
+(docs/cli.md). A bad robot file or argument prints one line naming what is wrong and exits
+with status 2; no traceback. Heavy imports happen inside the subcommands, so ``--help`` is fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from typing import NoReturn, Sequence
+
+__all__ = ["main"]
+
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:  # one line, no usage dump
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def _emit(obj, as_json: bool, text: str) -> None:
+    if as_json:
+        json.dump(obj, sys.stdout, indent=2, allow_nan=False)
+        sys.stdout.write("\n")
+    else:
+        sys.stdout.write(text.rstrip("\n") + "\n")
+
+
+def _load_robot(path):
+    from plant.robot import load_robot
+
+    return load_robot(path)
+
+
+# ----------------------------------------------------------------------------- robot show
+
+
+def robot_summary(robot) -> dict:
+    """The ``omniwheel robot show --json`` document."""
+    from plant.model import Model
+
+    model = Model(robot)
+    m = robot.motor
+    return {
+        "name": robot.name,
+        "wheels": robot.n_wheels,
+        "kinematic_matrix": robot.kinematic_matrix.tolist(),
+        "wheel_speed_limit": robot.limits.wheel_speed,
+        "wheel_torque_limit": robot.wheel_torque_limit,
+        "no_load_wheel_speed": robot.no_load_wheel_speed,
+        "stall_wheel_torque": robot.stall_wheel_torque,
+        "body_speed_limit": robot.limits.body_speed,
+        "body_acceleration_limit": robot.limits.body_acceleration,
+        "mass": robot.total_mass,
+        "mass_matrix": model.mass_matrix.tolist(),
+        "center_of_mass": model.com.tolist(),
+        "footprint_radius": robot.body.footprint_radius,
+        "wheel": [
+            {
+                "name": w.name,
+                "position": list(w.position),
+                "axis": list(w.axis),
+                "roller": list(w.roller),
+                "radius": w.radius,
+                "s": w.s,
+                "inertia": float(robot.wheel_inertias[i]),
+            }
+            for i, w in enumerate(robot.wheels)
+        ],
+        "motor": {
+            "supply_voltage": m.supply_voltage,
+            "resistance": m.resistance,
+            "inductance": m.inductance,
+            "electrical_time_constant": m.inductance / m.resistance,
+            "torque_constant": m.torque_constant,
+            "back_emf_constant": m.back_emf_constant,
+            "rotor_inertia": m.rotor_inertia,
+            "gear_ratio": m.gear_ratio,
+            "gear_efficiency": m.gear_efficiency,
+        },
+        "pid": {
+            "kp": robot.pid.kp, "ki": robot.pid.ki, "kd": robot.pid.kd,
+            "rate": robot.pid.rate, "pwm_max": robot.pid.pwm_max,
+            "delay_ticks": robot.pid.delay_ticks,
+        },
+    }
+
+
+def _robot_show_text(s: dict) -> str:
+    lines = [f"robot {s['name']}: {s['wheels']} wheels, mass {s['mass']:.3f} kg, "
+             f"footprint radius {s['footprint_radius']} m"]
+    lines.append("kinematic matrix (wheel rad/s per v1 [m/s], v2 [m/s], omega [rad/s]):")
+    for w, row in zip(s["wheel"], s["kinematic_matrix"]):
+        lines.append(f"  {w['name']:>14}: " + "  ".join(f"{c:+9.3f}" for c in row))
+    lines.append("mass matrix (eq. 5, xi = v1, v2, omega):")
+    for row in s["mass_matrix"]:
+        lines.append("  " + "  ".join(f"{c:10.4f}" for c in row))
+    lines.append(f"wheel speed limit   {s['wheel_speed_limit']:.3f} rad/s "
+                 f"(no-load {s['no_load_wheel_speed']:.3f} rad/s)")
+    lines.append(f"wheel torque limit  {s['wheel_torque_limit']:.4f} N m "
+                 f"(stall {s['stall_wheel_torque']:.4f} N m)")
+    m = s["motor"]
+    lines.append(f"motor: {m['supply_voltage']} V, R {m['resistance']} Ohm, L {m['inductance']} H "
+                 f"(L/R {m['electrical_time_constant'] * 1e3:.2f} ms), C_m {m['torque_constant']}, "
+                 f"gear {m['gear_ratio']}:1 at {m['gear_efficiency']}")
+    p = s["pid"]
+    lines.append(f"pid: Kp {p['kp']}, Ki {p['ki']}, Kd {p['kd']} per sample at {p['rate']} Hz, "
+                 f"PWM +-{p['pwm_max']}, delay {p['delay_ticks']} tick")
+    return "\n".join(lines)
+
+
+def cmd_robot_show(args) -> int:
+    robot = _load_robot(args.robot)
+    summary = robot_summary(robot)
+    _emit(summary, args.json, _robot_show_text(summary))
+    return 0
+
+
+# ----------------------------------------------------------------------------- tune pid
+
+
+def tune_pid(robot, preset: str = "realistic", seed: int = 0, progress: bool = True) -> dict:
+    """The ``omniwheel tune pid --json`` document."""
+    from plant.tuning import (PAPER_CHOICE, PAPER_FIGURE_7, grid_search, ziegler_nichols)
+    from plant.wheel_air import WheelRig
+
+    zn = ziegler_nichols(WheelRig.from_robot(robot, "ideal"))
+    grid = grid_search(WheelRig.from_robot(robot, preset), seed=seed, progress=progress)
+    figure = [grid.entry(grid.index_of(*gains)) for gains in PAPER_FIGURE_7]
+    gains3 = ("kp", "ki", "kd")
+    return {
+        "ziegler_nichols": {
+            "rig": "ideal",
+            "ultimate_gain": zn.ultimate_gain,
+            "period_s": zn.period_s,
+            "period_samples": zn.period_samples,
+            "simulated_period_s": zn.simulated_period_s,
+            "amplitude_ratio_below": zn.decay_below,
+            "amplitude_ratio_above": zn.growth_above,
+            "paper": dict(zip(gains3, zn.paper)),
+            "classic": dict(zip(gains3, zn.classic)),
+        },
+        "grid": {
+            "rig": preset,
+            "seed": seed,
+            "runs": grid.runs,
+            "settled_runs": int(sum(1 for t in grid.t_set if math.isfinite(t))),
+            "criterion": "min t_set (2 % band, 10 Hz log), ties by min sigma",
+            "best": grid.entry(grid.best_index()),
+            "paper_choice": grid.entry(grid.index_of(*PAPER_CHOICE)),
+            "figure_7": figure,
+            "elapsed_s": grid.elapsed_s,
+        },
+    }
+
+
+def _fmt_entry(e: dict) -> str:
+    t = "never" if e["t_set_s"] is None else f"{e['t_set_s']:.1f} s"
+    s = "-" if e["sigma_rpm"] is None else f"{e['sigma_rpm']:.3f} r/min"
+    return f"Kp {e['kp']:.1f}  Ki {e['ki']:.2f}  Kd {e['kd']:.1f}:  t_set {t}, sigma {s}"
+
+
+def _tune_text(d: dict) -> str:
+    z, g = d["ziegler_nichols"], d["grid"]
+    lines = [
+        "Ziegler-Nichols on the ideal wheel-in-air model:",
+        f"  ultimate gain K = {z['ultimate_gain']:.3f} counts per r/min, "
+        f"period T = {z['period_s'] * 1e3:.2f} ms ({z['period_samples']:.2f} samples)",
+        "  paper's formulas: Kp {kp:.3f}  Ki {ki:.4f}  Kd {kd:.3f}".format(**z["paper"]),
+        "  classic ZN:       Kp {kp:.3f}  Ki {ki:.4f}  Kd {kd:.3f}".format(**z["classic"]),
+        "  (the paper got    Kp 16.2    Ki 0.307   Kd 19.5)",
+        f"Fine-tuning grid on the {g['rig']} rig: {g['runs']} runs of a 3 s step to 170 r/min "
+        f"in {g['elapsed_s']:.2f} s ({g['settled_runs']} settled)",
+        f"  best:          {_fmt_entry(g['best'])}",
+        f"  paper's choice {_fmt_entry(g['paper_choice'])}",
+        "  paper's Figure 7 gain sets:",
+    ]
+    lines += [f"    {_fmt_entry(e)}" for e in g["figure_7"]]
+    return "\n".join(lines)
+
+
+def cmd_tune_pid(args) -> int:
+    robot = _load_robot(args.robot)
+    result = tune_pid(robot, args.preset, args.seed, progress=not args.no_progress)
+    if args.plot:
+        from plant.plots import plot_step_responses
+
+        plot_step_responses(robot, args.preset, args.plot, seed=args.seed)
+    _emit(result, args.json, _tune_text(result))
+    return 0
+
+
+# ----------------------------------------------------------------------------- parser
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="omniwheel", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    robot = sub.add_parser("robot", help="inspect a robot description")
+    robot_sub = robot.add_subparsers(dest="robot_command", required=True, parser_class=_Parser)
+    show = robot_sub.add_parser("show", help="description, kinematic matrix and limits")
+    show.add_argument("--robot", metavar="FILE", help="robot TOML file (default: the paper's)")
+    show.add_argument("--json", action="store_true", help="print JSON (docs/cli.md)")
+    show.set_defaults(func=cmd_robot_show)
+
+    tune = sub.add_parser("tune", help="controller tuning")
+    tune_sub = tune.add_subparsers(dest="tune_command", required=True, parser_class=_Parser)
+    pid = tune_sub.add_parser("pid", help="Ziegler-Nichols and the paper's 52,111-run grid")
+    pid.add_argument("--robot", metavar="FILE", help="robot TOML file (default: the paper's)")
+    pid.add_argument("--preset", choices=("ideal", "realistic"), default="realistic",
+                     help="wheel rig of the grid (default: realistic, like the paper's bench)")
+    pid.add_argument("--seed", type=_seed, default=0, help="measurement-noise seed (default 0)")
+    pid.add_argument("--plot", metavar="FILE.png", help="plot the Figure 7 step responses")
+    pid.add_argument("--no-progress", action="store_true", help="no progress bar")
+    pid.add_argument("--json", action="store_true", help="print JSON (docs/cli.md)")
+    pid.set_defaults(func=cmd_tune_pid)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from plant.robot import RobotFileError
+
+    try:
+        return args.func(args)
+    except (RobotFileError, UsageError) as exc:
+        print(f"omniwheel: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,54 @@
+"""Shared fixtures: the paper's robot, its model and plants (built once per session)."""
+
+from __future__ import annotations
+
+import copy
+import sys
+
+import pytest
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+from importlib import resources
+
+from plant.model import Model
+from plant.robot import DEFAULT_ROBOT, load_robot
+
+
+@pytest.fixture(scope="session")
+def robot():
+    return load_robot()
+
+
+@pytest.fixture(scope="session")
+def model(robot):
+    return Model(robot)
+
+
+@pytest.fixture(scope="session")
+def robot_table():
+    """The default robot file as parsed TOML (a fresh deep copy per use via ``copy``)."""
+    text = resources.files("plant.robots").joinpath(f"{DEFAULT_ROBOT}.toml").read_text()
+    return tomllib.loads(text)
+
+
+@pytest.fixture
+def table(robot_table):
+    return copy.deepcopy(robot_table)
+
+
+@pytest.fixture(scope="session")
+def ideal_plant(robot):
+    from plant.simulator import Plant
+
+    return Plant(robot, "ideal", seed=0)
+
+
+@pytest.fixture(scope="session")
+def realistic_plant(robot):
+    from plant.simulator import Plant
+
+    return Plant(robot, "realistic", seed=0)

@@ -1,0 +1,88 @@
+"""The command line: JSON keys, human output, one-line errors with exit status 2."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from bridge.cli import main
+
+EQ6 = [[21.053, 21.053, 4.764], [-21.053, 21.053, 4.764],
+       [-21.053, -21.053, 4.764], [21.053, -21.053, 4.764]]
+
+
+def _exe():
+    path = shutil.which("omniwheel")
+    return [path] if path else [sys.executable, "-m", "bridge.cli"]
+
+
+def run(*args, input=None):
+    return subprocess.run([*_exe(), *args], capture_output=True, text=True, input=input,
+                          timeout=120)
+
+
+def test_robot_show_json_keys(capsys):
+    assert main(["robot", "show", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["wheels"] == 4
+    np.testing.assert_array_equal(np.round(doc["kinematic_matrix"], 3), EQ6)
+    assert doc["wheel_speed_limit"] == 32.0
+    assert doc["wheel_torque_limit"] == pytest.approx(0.7853, abs=5e-5)
+    assert doc["no_load_wheel_speed"] == pytest.approx(35.874, abs=5e-4)
+
+
+def test_robot_show_text(capsys):
+    assert main(["robot", "show"]) == 0
+    out = capsys.readouterr().out
+    assert "+21.053" in out and "+4.764" in out and "front-right" in out
+
+
+def test_tune_pid_json_keys(capsys, tmp_path):
+    plot = tmp_path / "fig7.png"
+    assert main(["tune", "pid", "--json", "--no-progress", "--plot", str(plot)]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    zn = doc["ziegler_nichols"]
+    for key in ("ultimate_gain", "period_s"):
+        assert zn[key] > 0
+    for form in ("paper", "classic"):
+        assert set(zn[form]) == {"kp", "ki", "kd"}
+    grid = doc["grid"]
+    assert grid["runs"] == 52111
+    keys = {"kp", "ki", "kd", "t_set_s", "sigma_rpm"}
+    assert set(grid["best"]) == keys and set(grid["paper_choice"]) == keys
+    assert grid["paper_choice"]["kp"] == 17.1 and grid["paper_choice"]["kd"] == 19.3
+    assert grid["elapsed_s"] > 0
+    assert len(grid["figure_7"]) == 3
+    assert plot.stat().st_size > 10_000
+
+
+def _one_line_error(proc, *words):
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert "Traceback" not in proc.stderr
+    for w in words:
+        assert w in lines[0]
+
+
+def test_bad_robot_file_is_one_line_naming_the_field(tmp_path):
+    from importlib import resources
+
+    text = resources.files("plant.robots").joinpath("kilin2017.toml").read_text()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace("radius = 0.0475\nmass = 0.3", "radius = -0.0475\nmass = 0.3", 1))
+    _one_line_error(run("robot", "show", "--robot", str(bad)), "wheels[0].radius", "positive")
+    _one_line_error(run("tune", "pid", "--robot", str(bad)), "wheels[0].radius")
+    _one_line_error(run("robot", "show", "--robot", str(tmp_path / "none.toml")), "not found")
+
+
+def test_bad_arguments_are_one_line(tmp_path):
+    _one_line_error(run("tune", "pid", "--seed", "-3"), "--seed", "non-negative")
+    _one_line_error(run("tune", "pid", "--preset", "perfect"), "--preset")
+    _one_line_error(run("robot", "display"), "robot")
+    _one_line_error(run(), "required")

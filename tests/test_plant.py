@@ -1,0 +1,151 @@
+"""The plant simulator: the paper's lines open loop, determinism, the functional core."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from plant.simulator import Plant, PlantState, Simulator
+
+V, DURATION = 0.5, 2.0
+HEADINGS = [n * 30 for n in range(13)]
+
+
+def line_setpoints(robot, heading_deg, speed=V):
+    th = np.radians(heading_deg)
+    return robot.kinematic_matrix @ [speed * np.cos(th), speed * np.sin(th), 0.0]
+
+
+@pytest.mark.parametrize("heading", HEADINGS)
+def test_ideal_plant_follows_each_paper_line_open_loop(robot, ideal_plant, heading):
+    """Constant eq. 6 setpoints for 2 s from rest: the robot moves along the line."""
+    state, rows = ideal_plant.trajectory(ideal_plant.initial_state(),
+                                         line_setpoints(robot, heading), DURATION)
+    pose = rows[:, ideal_plant.layout["pose"]]
+    th = np.radians(heading)
+    along = pose[:, 0] * np.cos(th) + pose[:, 1] * np.sin(th)
+    across = -pose[:, 0] * np.sin(th) + pose[:, 1] * np.cos(th)
+    assert np.max(np.abs(np.degrees(pose[:, 2]))) < 0.1  # heading drift (measured: 0)
+    # the start-up lag costs a few centimetres of the nominal 1 m (measured 0.944..0.955 m)
+    assert 0.93 < along[-1] < V * DURATION
+    # while the PWM saturates the robot starts off the line's direction (measured 8.8 mm)
+    assert np.max(np.abs(across)) < 0.012
+    np.testing.assert_allclose(state.velocity, [V * np.cos(th), V * np.sin(th), 0], atol=2e-3)
+
+
+def test_realistic_open_loop_heading_drift_at_210_degrees(robot, record_property, capsys):
+    """Report the open-loop drift the paper measured at 8 degrees on the real robot. The
+    realistic preset's imperfections break the symmetry that keeps the ideal plant straight."""
+    drifts = []
+    for seed in (0, 1, 2):
+        plant = Plant(robot, "realistic", seed=seed)
+        _, rows = plant.trajectory(plant.initial_state(), line_setpoints(robot, 210), DURATION)
+        drifts.append(np.degrees(np.max(np.abs(rows[:, 2]))))
+    record_property("heading_drift_210_deg", drifts)
+    with capsys.disabled():
+        print(f"\nrealistic open-loop heading drift at 210 deg, seeds 0-2: "
+              f"{', '.join(f'{d:.3f}' for d in drifts)} deg (real robot: 8 deg)", end="")
+    assert all(d > 0.01 for d in drifts)  # the asymmetry is there
+    assert len(set(np.round(drifts, 9))) == 3  # each seed is a different robot
+
+
+def test_same_seed_same_run_different_seed_different_run(robot, realistic_plant):
+    sp = line_setpoints(robot, 60)
+    a = realistic_plant.step(realistic_plant.initial_state(), sp, 0.5)
+    b = Plant(robot, "realistic", seed=0).step(Plant(robot, "realistic", seed=0)
+                                                .initial_state(), sp, 0.5)
+    c = Plant(robot, "realistic", seed=1)
+    c = c.step(c.initial_state(), sp, 0.5)
+    assert a == b
+    assert not np.allclose(a.x, c.x)
+
+
+def test_step_composes(robot, realistic_plant):
+    """step is a pure function of (state, setpoints, dt): two 10 ms steps are one 20 ms step."""
+    p = realistic_plant
+    sp = line_setpoints(robot, 120)
+    s0 = p.step(p.initial_state(), sp, 0.3)
+    once = p.step(s0, sp, 0.02)
+    twice = p.step(p.step(s0, sp, 0.01), sp, 0.01)
+    assert once == twice
+    assert once.t == pytest.approx(0.32) and once.tick == 64
+    assert p.step(s0, sp, 0.02) == once  # and repeatable
+
+
+def test_substeps_converge(robot):
+    sp = line_setpoints(robot, 30) + 2.0  # add some rotation
+    fine = Plant(robot, "ideal", substeps=40)
+    coarse = Plant(robot, "ideal", substeps=5)
+    a = fine.step(fine.initial_state(), sp, 1.0)
+    b = coarse.step(coarse.initial_state(), sp, 1.0)
+    np.testing.assert_allclose(a.pose, b.pose, atol=1e-7)
+    np.testing.assert_allclose(a.current, b.current, atol=1e-5)
+
+
+def test_duty_stays_in_range_and_saturation_is_flagged(robot, realistic_plant):
+    p = realistic_plant
+    rng = np.random.default_rng(2)
+    state = p.initial_state()
+    saw_saturation = False
+    for _ in range(20):
+        state, rows = p.trajectory(state, rng.uniform(-30, 30, 4), 0.05)
+        duty = rows[:, p.layout["duty"]]
+        sat = rows[:, p.layout["saturated"]]
+        assert np.all(np.abs(duty) <= 1.0)
+        assert set(np.unique(sat)) <= {0.0, 1.0}
+        saw_saturation |= bool(sat.any())
+    assert saw_saturation
+
+
+def test_bad_inputs_are_rejected_with_clear_errors(ideal_plant):
+    s = ideal_plant.initial_state()
+    with pytest.raises(ValueError, match="not a multiple of the PID period"):
+        ideal_plant.step(s, np.zeros(4), 0.0123)
+    with pytest.raises(ValueError, match="positive finite"):
+        ideal_plant.step(s, np.zeros(4), -0.01)
+    with pytest.raises(ValueError, match="4 entries"):
+        ideal_plant.step(s, np.zeros(3), 0.01)
+    with pytest.raises(ValueError, match="finite"):
+        ideal_plant.step(s, [0, np.nan, 0, 0], 0.01)
+    with pytest.raises(ValueError, match="preset"):
+        Plant(ideal_plant.robot, "noisy")
+
+
+def test_simulator_clock(robot, ideal_plant):
+    sim = Simulator(ideal_plant)
+    for _ in range(10):
+        sim.advance(line_setpoints(robot, 0), 0.01)
+    assert sim.t == pytest.approx(0.1)
+    assert sim.state.tick == 20
+    assert sim.reset().t == 0.0
+
+
+def test_native_code_and_casadi_vm_agree(robot, tmp_path):
+    """The compiled tick (plant.compiled) gives the same numbers as CasADi's VM."""
+    code = (
+        "import numpy as np\n"
+        "from plant.robot import load_robot\n"
+        "from plant.simulator import Plant\n"
+        "r = load_robot(); p = Plant(r, 'realistic', seed=3)\n"
+        "s = p.step(p.initial_state(), r.kinematic_matrix @ [0.3, -0.2, 0.5], 0.5)\n"
+        "np.save(%r, s.x)\n"
+    )
+    outs = []
+    for jit in ("0", "1"):
+        path = str(tmp_path / f"x{jit}.npy")
+        env = dict(os.environ, OMNIWHEEL_JIT=jit, OMNIWHEEL_CACHE=str(tmp_path / "cache"))
+        subprocess.run([sys.executable, "-c", code % path], env=env, check=True)
+        outs.append(np.load(path))
+    np.testing.assert_allclose(outs[0], outs[1], rtol=1e-12, atol=1e-12)
+
+
+def test_initial_state_at_a_pose(ideal_plant):
+    s = ideal_plant.initial_state(pose=(1.0, -2.0, 0.5))
+    assert isinstance(s, PlantState)
+    np.testing.assert_array_equal(s.pose, [1.0, -2.0, 0.5])
+    with pytest.raises(ValueError, match="pose"):
+        ideal_plant.initial_state(pose=(1.0, np.inf, 0.0))
