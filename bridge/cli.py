@@ -199,6 +199,76 @@ def cmd_tune_pid(args) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------- plan
+
+
+def read_request_argument(text: str):
+    """REQUEST as given on the command line: ``-`` (stdin), inline JSON, or a file path."""
+    if text == "-":
+        return sys.stdin.read()
+    if text.lstrip().startswith("{"):
+        return text
+    try:
+        with open(text, encoding="utf-8") as f:
+            return f.read()
+    except OSError as exc:
+        raise UsageError(f"cannot read request file {text!r}: {exc.strerror}") from None
+
+
+def _plan_text(traj, request, robot, limits) -> str:
+    import numpy as np
+
+    lines = [f"{traj.status}: {request.task.type} task, duration {traj.duration:.3f} s, "
+             f"{len(traj.t)} samples at dt = {request.dt:g} s"]
+    lines += [f"  note: {n}" for n in traj.notes]
+    if traj.solver is not None:
+        s = traj.solver
+        lines.append(f"  solver: {s.name} ({s.transcription}, {s.intervals} intervals), "
+                     f"{s.iterations} iterations, solve {s.solve_time * 1e3:.1f} ms, "
+                     f"build {s.build_time * 1e3:.0f} ms, total {s.wall_time * 1e3:.0f} ms")
+    env = np.abs(traj.wheel_torque + limits.envelope_slope * traj.wheel_speed)
+    lines.append(f"  peak wheel speed {np.abs(traj.wheel_speed).max():.3f} rad/s "
+                 f"(limit {limits.wheel_speed:g}), peak torque {np.abs(traj.wheel_torque).max():.4f}"
+                 f" N m (limit {limits.wheel_torque:.4g}), envelope use "
+                 f"{env.max() / limits.envelope_torque:.1%}")
+    x, y, phi = traj.pose[-1]
+    lines.append(f"  end pose ({x:.4f} m, {y:.4f} m, {phi:.4f} rad)")
+    reach = robot.body.footprint_radius
+    for i, o in enumerate(request.obstacles):
+        gap = np.min(np.hypot(traj.pose[:, 0] - o.center[0], traj.pose[:, 1] - o.center[1]))
+        lines.append(f"  obstacle {i}: closest footprint gap {gap - o.radius - reach:.4f} m")
+    return "\n".join(lines)
+
+
+def cmd_plan(args) -> int:
+    from planner import Planner, PlanError, limits_for, parse_request
+
+    robot = _load_robot(args.robot)
+    try:
+        request = parse_request(read_request_argument(args.request))
+        planner = Planner(robot)
+        traj = planner.plan(request)
+    except PlanError as err:
+        doc = json.dumps(err.to_json())
+        if args.json:
+            print(doc)
+        else:
+            print(f"omniwheel: error: {doc}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.plot:
+        from planner.plots import plot_trajectory
+
+        plot_trajectory(robot, traj, args.plot, request,
+                        limits_for(robot, request, planner.options.supply_fraction))
+    if args.json:
+        json.dump(traj.to_json(), sys.stdout, allow_nan=False)
+        sys.stdout.write("\n")
+    else:
+        print(_plan_text(traj, request, robot, limits_for(robot, request,
+                                                          planner.options.supply_fraction)))
+    return 0
+
+
 # ----------------------------------------------------------------------------- parser
 
 
@@ -234,6 +304,14 @@ def build_parser() -> argparse.ArgumentParser:
     pid.add_argument("--no-progress", action="store_true", help="no progress bar")
     pid.add_argument("--json", action="store_true", help="print JSON (docs/cli.md)")
     pid.set_defaults(func=cmd_tune_pid)
+
+    plan = sub.add_parser("plan", help="plan a trajectory in-process (PROTOCOL.md PlanRequest)")
+    plan.add_argument("request", metavar="REQUEST",
+                      help="a PlanRequest: a JSON file, - for stdin, or inline JSON")
+    plan.add_argument("--robot", metavar="FILE", help="robot TOML file (default: the paper's)")
+    plan.add_argument("--plot", metavar="FILE.png", help="plot the path, wheel speeds, torques")
+    plan.add_argument("--json", action="store_true", help="print the PlanReply JSON")
+    plan.set_defaults(func=cmd_plan)
     return parser
 
 

@@ -23,11 +23,11 @@ from pathlib import Path
 
 import casadi as ca
 
-__all__ = ["cache_dir", "compile_function", "compiler"]
+__all__ = ["cache_dir", "compile_code", "compile_function", "compiler"]
 
 log = logging.getLogger(__name__)
 
-_FLAGS = ("-O2", "-shared", "-fPIC")
+_FLAGS = ("-shared", "-fPIC")
 
 
 def cache_dir() -> Path:
@@ -48,24 +48,33 @@ def compiler() -> str | None:
     return None
 
 
-def compile_function(f: ca.Function) -> ca.Function:
-    """``f`` compiled to native code (cached), or ``f`` itself when that is not possible."""
+def compile_code(name: str, code: str, optimisation: str = "-O2") -> Path | None:
+    """Compile C ``code`` to a shared library in the cache (once) and return its path; None
+    when no compiler is available or the build fails."""
     cc = compiler()
     if cc is None:
-        return f
-    gen = ca.CodeGenerator(f"{f.name()}.c")
-    gen.add(f)
-    code = gen.dump()
-    key = hashlib.sha256((code + cc + " ".join(_FLAGS) + ca.__version__).encode()).hexdigest()
+        return None
+    flags = (optimisation, *_FLAGS)
+    key = hashlib.sha256((code + cc + " ".join(flags) + ca.__version__).encode()).hexdigest()
     directory = cache_dir()
-    library = directory / f"{f.name()}-{key[:24]}.so"
+    library = directory / f"{name}-{key[:24]}.so"
     if not library.exists():
         try:
             directory.mkdir(parents=True, exist_ok=True)
-            _build(cc, code, library)
+            _build(cc, flags, code, library)
         except (OSError, subprocess.SubprocessError) as exc:
-            log.warning("native compilation of %s failed (%s); using CasADi's VM", f.name(), exc)
-            return f
+            log.warning("native compilation of %s failed (%s); using CasADi's VM", name, exc)
+            return None
+    return library
+
+
+def compile_function(f: ca.Function) -> ca.Function:
+    """``f`` compiled to native code (cached), or ``f`` itself when that is not possible."""
+    gen = ca.CodeGenerator(f"{f.name()}.c")
+    gen.add(f)
+    library = compile_code(f.name(), gen.dump())
+    if library is None:
+        return f
     try:
         return ca.external(f.name(), str(library))
     except RuntimeError as exc:  # a corrupt or foreign cache entry
@@ -73,11 +82,11 @@ def compile_function(f: ca.Function) -> ca.Function:
         return f
 
 
-def _build(cc: str, code: str, library: Path) -> None:
+def _build(cc: str, flags: tuple, code: str, library: Path) -> None:
     with tempfile.TemporaryDirectory(dir=library.parent) as tmp:
         source = Path(tmp) / "f.c"
         source.write_text(code)
         target = Path(tmp) / library.name
-        subprocess.run([cc, *_FLAGS, "-o", str(target), str(source), "-lm"], check=True,
+        subprocess.run([cc, *flags, "-o", str(target), str(source), "-lm"], check=True,
                        capture_output=True, timeout=300)
         os.replace(target, library)  # atomic: concurrent builders never see a partial file

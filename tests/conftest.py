@@ -52,3 +52,18 @@ def realistic_plant(robot):
     from plant.simulator import Plant
 
     return Plant(robot, "realistic", seed=0)
+
+
+@pytest.fixture(scope="session")
+def planner(robot):
+    from planner import Planner
+
+    return Planner(robot)
+
+
+@pytest.fixture(scope="session")
+def plan_limits(robot, planner):
+    """The limits the planner keeps for a request without limits of its own."""
+    from planner import limits_for
+
+    return lambda request=None: limits_for(robot, request, planner.options.supply_fraction)

@@ -86,3 +86,39 @@ def test_bad_arguments_are_one_line(tmp_path):
     _one_line_error(run("tune", "pid", "--preset", "perfect"), "--preset")
     _one_line_error(run("robot", "display"), "robot")
     _one_line_error(run(), "required")
+
+
+PLAN = '{"task": {"type": "line", "heading_deg": 90, "speed": 0.5, "duration": 1.0}}'
+
+
+def test_plan_inline_json(capsys):
+    assert main(["plan", PLAN, "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["status"] == "optimal" and doc["duration"] == pytest.approx(1.0)
+    assert len(doc["t"]) == 101 and len(doc["wheel_speed"][0]) == 4
+
+
+def test_plan_from_file_and_stdin_with_plot(tmp_path):
+    path = tmp_path / "req.json"
+    path.write_text(PLAN)
+    plot = tmp_path / "plan.png"
+    proc = run("plan", str(path), "--plot", str(plot))
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith("optimal: line task, duration 1.000 s")
+    assert plot.stat().st_size > 10_000
+    proc = run("plan", "-", "--json", input=PLAN)
+    assert proc.returncode == 0 and json.loads(proc.stdout)["status"] == "optimal"
+
+
+def test_plan_errors_print_the_error_object():
+    proc = run("plan", '{"task": {"type": "circle", "radius": -1, "speed": 1, "rotate": true}}',
+               "--json")
+    assert proc.returncode == 2
+    assert json.loads(proc.stdout) == {"error": {"code": "invalid_request",
+                                                 "message": "must be positive, got -1.0",
+                                                 "field": "task.radius"}}
+    proc = run("plan", '{"task": {"type": "pose", "goal": [1, 0, 0]}, "obstacles": '
+                       '[{"type": "circle", "center": [1, 0], "radius": 0.3}]}')
+    _one_line_error(proc, '"code": "infeasible"', '"field": "task.goal"')
+    _one_line_error(run("plan", "no-such-file.json"), "cannot read request file")
+    _one_line_error(run("plan", "{not json"), "invalid_request")

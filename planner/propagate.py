@@ -1,0 +1,80 @@
+"""Forward integration of eq. 5 under piecewise-constant wheel torques.
+
+Used to sample a plan at the request's ``dt`` (so that the samples obey the model exactly)
+and by the trajectory checker (with finer steps). One RK4 step function of
+``plant.model.Model``'s ODE, mapped over chunks of segments: one CasADi call per chunk.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from plant.model import Model
+
+__all__ = ["Propagator"]
+
+_CHUNK = 128
+
+
+class Propagator:
+    """Integrates ``x_dot = f(x, tau)`` over segments with the torque held on each.
+
+    Parameters
+    ----------
+    model : the robot model
+    max_step : s, longest RK4 step; each segment is split into ceil(h / max_step) steps
+    """
+
+    def __init__(self, model: Model, max_step: float = 2.5e-3, substeps: int = 4):
+        self.model = model
+        self.max_step = max_step
+        x = ca.SX.sym("x", 6)
+        u = ca.SX.sym("u", model.n)
+        h = ca.SX.sym("h")
+        y = x
+        dt = h / substeps
+        for _ in range(substeps):
+            k1 = model.ode_fn(y, u)
+            k2 = model.ode_fn(y + 0.5 * dt * k1, u)
+            k3 = model.ode_fn(y + 0.5 * dt * k2, u)
+            k4 = model.ode_fn(y + dt * k3, u)
+            y = y + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        self._steps_per_call = substeps
+        self._chunk = ca.Function("segment", [x, u, h], [y]).mapaccum("segments", _CHUNK)
+
+    def segments(self, x0, torques: np.ndarray, durations: np.ndarray) -> np.ndarray:
+        """States after each segment, shape (S + 1, 6) including ``x0``.
+
+        torques : (S, n) [N m]; durations : (S,) [s], each >= 0
+        """
+        torques = np.asarray(torques, float)
+        durations = np.asarray(durations, float)
+        # split long segments so that no RK4 step exceeds max_step
+        splits = np.maximum(1, np.ceil(durations / (self.max_step * self._steps_per_call)))
+        splits = splits.astype(int)
+        seg_u = np.repeat(torques, splits, axis=0)
+        seg_h = np.repeat(durations / splits, splits)
+        ends = np.cumsum(splits) - 1
+        out = np.empty((seg_h.size, 6))
+        x = np.asarray(x0, float).reshape(6)
+        for s in range(0, seg_h.size, _CHUNK):
+            u = seg_u[s:s + _CHUNK]
+            h = seg_h[s:s + _CHUNK]
+            pad = _CHUNK - h.size
+            if pad:
+                u = np.vstack([u, np.zeros((pad, self.model.n))])
+                h = np.concatenate([h, np.zeros(pad)])
+            xs = np.asarray(self._chunk(x, u.T, h[None, :])).T
+            out[s:s + _CHUNK] = xs[:_CHUNK - pad]
+            x = xs[_CHUNK - pad - 1]
+        return np.vstack([np.asarray(x0, float).reshape(1, 6), out[ends]])
+
+    def sample(self, x0, knots: np.ndarray, torques: np.ndarray, times: np.ndarray) -> np.ndarray:
+        """States at ``times`` (within [knots[0], knots[-1]]) under the control
+        ``torques[k]`` on ``[knots[k], knots[k+1])``, shape (len(times), 6)."""
+        grid = np.union1d(knots, times)
+        k = np.clip(np.searchsorted(knots, grid[:-1], side="right") - 1, 0, len(torques) - 1)
+        states = self.segments(x0, torques[k], np.diff(grid))
+        idx = np.searchsorted(grid, times)
+        return states[idx]
