@@ -269,6 +269,44 @@ def cmd_plan(args) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------- experiments
+
+
+def cmd_experiments_paper(args) -> int:
+    from pathlib import Path
+
+    from mpc.experiments import markdown_table, plot_figures, run_paper_experiments
+
+    robot = _load_robot(args.robot)
+    seeds = tuple(range(args.seeds))
+    results = run_paper_experiments(robot, seeds=seeds, progress=not args.no_progress)
+    summaries = [r.summary() for r in results]
+    table = markdown_table(summaries)
+    out = Path(args.out)
+    files = plot_figures(results, robot, out)
+    (out / "paper_experiments.md").write_text(
+        f"# The paper's experiments, {len(seeds)} seeds of the realistic plant\n\n"
+        "Errors against the planned trajectory; worst over the seeds.\n\n" + table + "\n")
+    (out / "paper_experiments.json").write_text(json.dumps(summaries, indent=2))
+    if args.json:
+        json.dump(summaries, sys.stdout, indent=2, allow_nan=False)
+        sys.stdout.write("\n")
+    else:
+        print(table)
+        print(f"\nwrote {', '.join(str(f) for f in files)}, {out / 'paper_experiments.md'}")
+    return 0
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return value
+
+
 # ----------------------------------------------------------------------------- parser
 
 
@@ -312,6 +350,18 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--plot", metavar="FILE.png", help="plot the path, wheel speeds, torques")
     plan.add_argument("--json", action="store_true", help="print the PlanReply JSON")
     plan.set_defaults(func=cmd_plan)
+
+    exp = sub.add_parser("experiments", help="the paper's experiments in simulation")
+    exp_sub = exp.add_subparsers(dest="experiments_command", required=True, parser_class=_Parser)
+    paper = exp_sub.add_parser("paper", help="13 lines and two circles, open and closed loop")
+    paper.add_argument("--robot", metavar="FILE", help="robot TOML file (default: the paper's)")
+    paper.add_argument("--out", metavar="DIR", default="experiments",
+                       help="directory for the figures and the table (default ./experiments)")
+    paper.add_argument("--seeds", type=_positive_int, default=3,
+                       help="realistic-plant seeds per scenario (default 3)")
+    paper.add_argument("--no-progress", action="store_true", help="no progress bar")
+    paper.add_argument("--json", action="store_true", help="print JSON (docs/cli.md)")
+    paper.set_defaults(func=cmd_experiments_paper)
     return parser
 
 

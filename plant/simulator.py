@@ -153,11 +153,12 @@ class Plant:
         return self.preset is Preset.REALISTIC
 
     def _draw_parameters(self) -> np.ndarray:
-        """Per-wheel (R, C_m = C_e, Coulomb, viscous), shape (4, n), fixed for this plant."""
+        """Per-wheel (R, C_m = C_e, Coulomb, viscous, torque scale), shape (5, n), fixed for
+        this plant but for the torque scale (fault injection, :meth:`set_torque_scale`)."""
         m, rz, n = self.robot.motor, self.robot.realism, self.n
         if not self.realistic:
             return np.array([[m.resistance] * n, [m.torque_constant] * n,
-                             [0.0] * n, [0.0] * n])
+                             [0.0] * n, [0.0] * n, [1.0] * n])
         rng = np.random.default_rng([self.seed, 0x5EED])
 
         def spread(sigma):  # multiplicative, clipped at 3 sigma
@@ -168,7 +169,18 @@ class Plant:
             m.torque_constant * spread(rz.spread_torque_constant),
             rz.friction_coulomb * spread(rz.spread_friction),
             rz.friction_viscous * spread(rz.spread_friction),
+            np.ones(n),
         ])
+
+    def set_torque_scale(self, scale) -> None:
+        """Fault injection: scale each motor's torque (1 = healthy, 0.8 = a 20 % loss). Takes
+        effect on the next step; the back-EMF is unchanged (a weakened gearbox, not motor)."""
+        scale = np.asarray(scale, dtype=float).reshape(-1)
+        if scale.shape != (self.n,) or not np.all(np.isfinite(scale)) or np.any(scale < 0):
+            raise ValueError(f"torque scale must be {self.n} non-negative numbers")
+        with self._lock:
+            self.params[4] = scale
+            self._p[:] = np.asfortranarray(self.params).ravel(order="F")
 
     def motor_parameters(self, p) -> MotorParameters:
         """The motor parameters for parameter rows ``p`` (numeric or symbolic), per wheel."""
@@ -188,7 +200,7 @@ class Plant:
         psi_dot = self.model.wheel_speeds(xi)
         friction = friction_torque(psi_dot, p[2, :].T, p[3, :].T,
                                    self.robot.realism.friction_smoothing, CASADI)
-        tau = motor_torque(mp, current) - friction
+        tau = p[4, :].T * motor_torque(mp, current) - friction
         return ca.vertcat(
             self.model.pose_rate(pose, xi),
             self.model.dynamics(xi, tau),
@@ -201,7 +213,7 @@ class Plant:
         z = ca.SX.sym("z", self.size)
         setpoint = ca.SX.sym("setpoint", n)  # rad/s
         noise = ca.SX.sym("noise", n)  # rad/s
-        p = ca.SX.sym("p", 4, n)
+        p = ca.SX.sym("p", 5, n)
         pid = self.robot.pid
         angle = z[L["wheel_angle"]]
         if self.realistic:

@@ -1,0 +1,459 @@
+"""A linear time-varying MPC on OSQP that sends wheel-speed setpoints to the wheel PIDs.
+
+Each tick (50 Hz by default), from the measured pose and body velocity:
+
+1. **linearise**: the prediction model (``mpc.prediction``) and its Jacobians along the
+   reference over the horizon, one call of a compiled, mapped CasADi function;
+2. **update**: the QP's vectors and the changed matrix values (the dynamics blocks and the
+   terminal cost), in the fixed sparsity pattern built once at construction;
+3. **solve**: OSQP, warm-started from the previous solution shifted by one period;
+4. **gate**: a setpoint goes out only from a solved (or "solved inaccurate") solution whose
+   values are finite and inside the limits. Otherwise the shifted previous solution is
+   followed for at most ``fallback_s`` (0.25 s), then the wheels are brought to rest at the
+   rate limit; the tick says why.
+
+Decision variables: the deviations of the states ``dx_1..dx_N`` and of the setpoints
+``dr_0..dr_N-1`` from the reference and its feedforward. The setpoint feedforward is the
+model inverse of the reference (``WheelResponse.feedforward``), so the PID lag is compensated
+before feedback sees an error.
+
+Cost: ``sum dx' Q dx + dr' R dr + w |N r|^2`` with ``N`` the projection onto setpoints that no
+body motion explains (the wheels would only fight), and the terminal cost from the discrete
+Riccati equation of the linearisation at the horizon's end. Constraints: the setpoints inside
+the wheel speed limit and their change per period inside the rate limit (from the torque
+envelope). Both act on the decision variables only, and the rate constraint starts from the
+last sent setpoint clamped into the limits, so the QP is always feasible: no state
+constraints, no softening needed.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import osqp
+import scipy.linalg
+import scipy.sparse as sp
+
+from plant.robot import Robot
+from mpc.identify import WheelResponse, identify
+from mpc.prediction import NX, PredictionModel
+from mpc.reference import Reference
+from planner.trajectory import Trajectory
+
+__all__ = ["Mpc", "MpcSettings", "MpcTick"]
+
+_ACCEPTED = {osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE}
+
+
+@dataclass(frozen=True)
+class MpcSettings:
+    """Tuning. Weights are per unit squared of the deviation from the reference.
+
+    horizon : periods; dt : s (a multiple of the PID period)
+    position_weight [1/m^2], heading_weight [1/rad^2], velocity_weight [1/(m/s)^2]
+    setpoint_weight [1/(rad/s)^2] on the deviation from the feedforward
+    consistency_weight [1/(rad/s)^2] on setpoints no body motion explains
+    rate_limit : rad/s per period; None: from the torque envelope (docs/mpc.md)
+    fallback_s : how long the shifted previous solution may be followed
+    eps_abs, eps_rel, max_iter, time_limit : OSQP (time_limit in s; 0: none)
+    """
+
+    horizon: int = 25
+    dt: float = 0.02
+    position_weight: float = 2e4
+    heading_weight: float = 2e4
+    velocity_weight: float = 20.0
+    setpoint_weight: float = 0.1
+    consistency_weight: float = 1.0
+    rate_limit: float | None = None
+    fallback_s: float = 0.25
+    eps_abs: float = 1e-3
+    eps_rel: float = 1e-3
+    max_iter: int = 400
+    time_limit: float = 0.0
+    rho: float = 1.0
+
+    def __post_init__(self):
+        if not (isinstance(self.horizon, int) and self.horizon >= 2):
+            raise ValueError(f"horizon must be an integer >= 2, got {self.horizon!r}")
+        for name in ("dt", "position_weight", "heading_weight", "fallback_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be positive and finite, got {value!r}")
+
+
+@dataclass
+class MpcTick:
+    """What one tick decided. ``setpoints`` is what goes out (rad/s, shape (n,))."""
+
+    t: float
+    setpoints: np.ndarray
+    mode: str  # "mpc" | "fallback" | "rest" | "idle"
+    status: str  # OSQP status text
+    reason: str = ""
+    iterations: int = 0
+    timings: dict = field(default_factory=dict)  # s: linearise, update, solve, total
+
+
+class Mpc:
+    """The setpoint-level MPC for one robot.
+
+    Parameters
+    ----------
+    robot : the robot description
+    settings : :class:`MpcSettings`
+    response : the identified wheel response; identified from the plant when None
+    """
+
+    def __init__(self, robot: Robot, settings: MpcSettings | None = None,
+                 response: WheelResponse | None = None):
+        self.robot = robot
+        self.settings = s = settings or MpcSettings()
+        self.response = response or identify(robot, dt=s.dt)
+        if abs(self.response.dt - s.dt) > 1e-12:
+            raise ValueError("the wheel response was identified at a different period")
+        self.n = robot.n_wheels
+        self.N = s.horizon
+        self.model = PredictionModel(robot, self.response, s.horizon)
+        K = robot.kinematic_matrix
+        self.K = K
+        self.null = np.eye(self.n) - K @ np.linalg.pinv(K)  # setpoints no motion explains
+        self.wheel_limit = robot.limits.wheel_speed
+        self.rate_limit = s.rate_limit if s.rate_limit is not None else self._envelope_rate()
+        self.Q = np.diag([s.position_weight, s.position_weight, s.heading_weight,
+                          s.velocity_weight, s.velocity_weight, s.velocity_weight, 0, 0, 0])
+        self.R = s.setpoint_weight * np.eye(self.n) + s.consistency_weight * self.null
+        self._build_qp()
+        self._bind_linearise()
+        self.reference: Reference | None = None
+        self._terminal: list[np.ndarray] = []
+        self._last_sent = np.zeros(self.n)
+        self._xi_prev: np.ndarray | None = None
+        self._phi_prev: float | None = None
+        self._accepted: dict | None = None  # last accepted absolute plan
+        self.pattern = (self._A_indices.copy(), self._A_indptr.copy())
+
+    # ------------------------------------------------------------------ limits
+
+    def _envelope_rate(self) -> float:
+        """Largest setpoint change per period the motors can follow: the wheel acceleration
+        that 90 % of the stall torque on every wheel gives along the hardest body axis."""
+        from plant.model import Model
+
+        model = Model(self.robot)
+        K = model.kinematic_matrix
+        tau = 0.9 * self.robot.stall_wheel_torque
+        accel = []
+        for axis in range(3):
+            pattern = np.sign(K[:, axis])
+            xi_dot = np.linalg.solve(model.mass_matrix, K.T @ (tau * pattern))
+            accel.append(np.max(np.abs(K @ xi_dot)))
+        return float(min(accel) * self.settings.dt)
+
+    # ------------------------------------------------------------------ QP pattern
+
+    def _build_qp(self) -> None:
+        """The sparsity pattern, built once.
+
+        Variables ``z = (dX_1 .. dX_N, dr_0 .. dr_N-1)`` with ``dX = (pose, xi)`` (6): the
+        model's ``xi-`` state is the previous stage's ``xi``, so it is not a variable; the
+        dynamics rows link three stages. Rows: dynamics (6N), setpoint bounds (nN), rate
+        (nN). Every stored entry is listed in a fixed order (``self._A_order``), so that the
+        values of a tick are one gather away from OSQP's CSC data.
+        """
+        N, n = self.N, self.n
+        S = 6
+        nx, nu = S * N, n * N
+        self.nz = nx + nu
+        rows, cols = [], []
+
+        def block(r0, c0, h, w):
+            rr, cc = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+            rows.append((r0 + rr).ravel())
+            cols.append((c0 + cc).ravel())
+
+        for j in range(N):  # identity on dX_{j+1}
+            rows.append(S * j + np.arange(S))
+            cols.append(S * j + np.arange(S))
+        for j in range(1, N):  # -A_j[:6, :6] on dX_j
+            block(S * j, S * (j - 1), S, S)
+        for j in range(2, N):  # -A_j[:6, 6:9] on xi_{j-1}, the velocity part of dX_{j-1}
+            block(S * j, S * (j - 2) + 3, S, 3)
+        for j in range(N):  # -B_j[:6] on dr_j
+            block(S * j, nx + n * j, S, n)
+        m_dyn = S * N
+        rows.append(m_dyn + np.arange(nu))  # setpoint bounds
+        cols.append(nx + np.arange(nu))
+        m_rate = m_dyn + nu
+        rows.append(m_rate + np.arange(nu))  # rate: dr_0, then dr_j - dr_{j-1}
+        cols.append(nx + np.arange(nu))
+        rows.append(m_rate + n + np.arange(nu - n))
+        cols.append(nx + np.arange(nu - n))
+        self.m = m_rate + nu
+        self.m_dyn, self.m_rate = m_dyn, m_rate
+        self._A_perm, self._A_indices, self._A_indptr = _pattern(rows, cols, self.m, self.nz)
+        self._A_fixed = np.concatenate([np.ones(nu), np.ones(nu), -np.ones(nu - n)])
+
+        # cost J = sum dX'Q dX + [dX_N, xi_N-1]' P_N [..] + sum dr'R dr + 2 g'z; OSQP minimises
+        # 1/2 z'Pz + q'z, so its P is twice ours. The terminal block (9x9, from the Riccati
+        # equation of the 9-state model) owns the velocity diagonal of dX_N-1 as well.
+        q6 = np.diag(self.Q)[:S]
+        prow, pcol, self._P_stage = [], [], []
+        for j in range(N - 1):
+            keep = np.arange(S) if j < N - 2 else np.arange(3)  # dX_N-1's xi: terminal's
+            prow.append(S * j + keep)
+            pcol.append(S * j + keep)
+            self._P_stage.append(2 * q6[keep])
+        self._P_stage = np.concatenate(self._P_stage)
+        self._terminal_vars = np.r_[S * (N - 1) + np.arange(S), S * (N - 2) + 3 + np.arange(3)]
+        tr, tc = np.triu_indices(NX)
+        va, vb = self._terminal_vars[tr], self._terminal_vars[tc]
+        self._terminal_entries = (tr, tc)
+        prow.append(np.minimum(va, vb))
+        pcol.append(np.maximum(va, vb))
+        self._terminal_extra = np.zeros(NX)
+        self._terminal_extra[6:9] = np.diag(self.Q)[3:6]  # dX_N-1's velocity stage cost
+        ru, cu = np.triu_indices(n)
+        for j in range(N):
+            prow.append(nx + n * j + ru)
+            pcol.append(nx + n * j + cu)
+        self._P_R = np.tile(2 * self.R[ru, cu], N)
+        self._P_perm, self._P_indices, self._P_indptr = _pattern(prow, pcol, self.nz, self.nz)
+        P0 = self._P_data(np.eye(NX))
+        A0 = self._A_data(np.ones((N, NX, NX)), np.ones((N, NX, n)))  # every entry stored
+        self.solver = osqp.OSQP()
+        st = self.settings
+        self.solver.setup(
+            sp.csc_matrix((P0, self._P_indices, self._P_indptr), shape=(self.nz, self.nz)),
+            np.zeros(self.nz),
+            sp.csc_matrix((A0, self._A_indices, self._A_indptr), shape=(self.m, self.nz)),
+            -np.ones(self.m), np.ones(self.m), verbose=False, warm_starting=True,
+            polishing=False, eps_abs=st.eps_abs, eps_rel=st.eps_rel, max_iter=st.max_iter,
+            rho=st.rho, check_termination=5, adaptive_rho=True,
+            **({"time_limit": st.time_limit} if st.time_limit else {}))
+
+    def _P_data(self, terminal: np.ndarray) -> np.ndarray:
+        tr, tc = self._terminal_entries
+        term = terminal + np.diag(self._terminal_extra)
+        ours = np.concatenate([self._P_stage, 2 * term[tr, tc], self._P_R])
+        return ours[self._P_perm]
+
+    def _A_data(self, A: np.ndarray, B: np.ndarray) -> np.ndarray:
+        """A (N, 9, 9), B (N, 9, n): the model's Jacobians along the horizon."""
+        S = 6
+        ours = np.concatenate([np.ones(S * self.N), -A[1:, :S, :S].ravel(),
+                               -A[2:, :S, 6:9].ravel(), -B[:, :S, :].ravel(), self._A_fixed])
+        return ours[self._A_perm]
+
+    def update_solver_settings(self, **kwargs) -> None:
+        """Change OSQP settings at run time (max_iter, time_limit, eps_abs, ...)."""
+        self.solver.update_settings(**kwargs)
+
+    # ------------------------------------------------------------------ trajectory
+
+    def set_trajectory(self, trajectory: Trajectory, t0: float = 0.0) -> None:
+        """Track ``trajectory`` starting at absolute time ``t0``. Precomputes the terminal
+        costs (Riccati) along it."""
+        self.reference = Reference(trajectory, t0)
+        dt, N = self.settings.dt, self.N
+        count = int(math.ceil(self.reference.duration / dt)) + 2
+        times = t0 + (np.arange(count + 1) + N - 1) * dt  # last stage of each tick's horizon
+        x_ref, r_ref = self._reference_inputs(times)
+        F, A, B = self._linearise(x_ref[:-1], r_ref)
+        self._terminal = [self._riccati(A[k], B[k]) for k in range(count)]
+        self._accepted = None
+
+    def _riccati(self, A, B) -> np.ndarray:
+        try:
+            P = scipy.linalg.solve_discrete_are(A, B, self.Q, self.R)
+        except (np.linalg.LinAlgError, ValueError):
+            P = self.Q.copy() * 10.0
+        return 0.5 * (P + P.T)
+
+    def _reference_inputs(self, times: np.ndarray):
+        """Reference states at ``times`` (m,) and the feedforward setpoints (m-1, n) that
+        take the model from each to the next."""
+        dt = self.settings.dt
+        pose, xi = self.reference.states(np.r_[times[0] - dt, times])
+        pose, xi_prev, xi = pose[1:], xi[:-1], xi[1:]
+        x_ref = np.hstack([pose, xi, xi_prev])
+        u = self.response.feedforward(xi[1:], xi[:-1], xi_prev[:-1])
+        return x_ref, u @ self.K.T
+
+    def _linearise(self, x_ref: np.ndarray, r_ref: np.ndarray):
+        """F (m, 9), A (m, 9, 9), B (m, 9, n) along m reference points: one native call per
+        horizon-sized chunk, through fixed buffers (no conversions)."""
+        m, N = len(x_ref), self.N
+        outF, outA, outB = [], [], []
+        for s in range(0, m, N):
+            xs, rs = x_ref[s:s + N], r_ref[s:s + N]
+            keep = len(xs)
+            self._lin_x[:, :keep] = xs.T
+            self._lin_x[:, keep:] = xs[-1:].T
+            self._lin_r[:, :keep] = rs.T
+            self._lin_r[:, keep:] = rs[-1:].T
+            self._lin_eval()
+            # a mapped matrix output is [M_0, M_1, ...] side by side
+            outF.append(self._lin_F.T[:keep])
+            outA.append(self._lin_A.reshape(NX, N, NX).transpose(1, 0, 2)[:keep])
+            outB.append(self._lin_B.reshape(NX, N, self.n).transpose(1, 0, 2)[:keep])
+        if len(outF) == 1:
+            return outF[0].copy(), outA[0].copy(), outB[0].copy()
+        return np.concatenate(outF), np.concatenate(outA), np.concatenate(outB)
+
+    def _bind_linearise(self) -> None:
+        N, n = self.N, self.n
+        flat = [np.zeros(NX * N), np.zeros(n * N), np.zeros(NX * N), np.zeros(NX * NX * N),
+                np.zeros(NX * n * N)]
+        buf, self._lin_eval = self.model.linearise.buffer()
+        buf.set_arg(0, memoryview(flat[0]))
+        buf.set_arg(1, memoryview(flat[1]))
+        for i in range(3):
+            buf.set_res(i, memoryview(flat[2 + i]))
+        self._lin_buffer, self._lin_flat = buf, flat  # keep the memory alive
+        self._lin_x = flat[0].reshape((NX, N), order="F")
+        self._lin_r = flat[1].reshape((n, N), order="F")
+        self._lin_F = flat[2].reshape((NX, N), order="F")
+        self._lin_A = flat[3].reshape((NX, NX * N), order="F")
+        self._lin_B = flat[4].reshape((NX, n * N), order="F")
+
+    # ------------------------------------------------------------------ tick
+
+    def tick(self, t: float, pose, velocity) -> MpcTick:
+        """One control period at time ``t`` from the measured pose (world) and body velocity.
+
+        Parameters
+        ----------
+        t : s, the same clock as ``set_trajectory``'s ``t0``
+        pose : (3,) x [m], y [m], phi [rad]; velocity : (3,) v1, v2 [m/s], omega [rad/s]
+        """
+        t_start = time.perf_counter()
+        pose = np.asarray(pose, float).reshape(3)
+        velocity = np.asarray(velocity, float).reshape(3)
+        if self.reference is None:
+            return self._rest(t, "no trajectory", t_start)
+        if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(velocity))):
+            return self._failure(t, "measured state is not finite", "invalid_input", t_start, 0)
+        s, N, n, dt = self.settings, self.N, self.n, self.settings.dt
+        # measured state in the reference's heading branch
+        times = t + np.arange(N + 1) * dt
+        x_ref, r_ref = self._reference_inputs(times)
+        phi = x_ref[0, 2] + math.remainder(pose[2] - x_ref[0, 2], 2 * math.pi)
+        xi_prev = self._xi_prev if self._xi_prev is not None else velocity
+        x0 = np.r_[pose[:2], phi, velocity, xi_prev]
+        self._xi_prev = velocity
+        t_lin = time.perf_counter()
+        F, A, B = self._linearise(x_ref[:-1], r_ref)
+        c = F - x_ref[1:]  # model defect along the reference
+        t_upd = time.perf_counter()
+        dx0 = x0 - x_ref[0]
+        rhs = c[:, :6].copy()
+        rhs[0] += A[0, :6, :] @ dx0  # pose, xi and xi- of now are known
+        rhs[1] += A[1, :6, 6:9] @ dx0[3:6]  # xi- of the next stage is xi of now
+        k = int(round((t - self.reference.t0) / dt))
+        terminal = self._terminal[min(max(k, 0), len(self._terminal) - 1)]
+        lim, rate = self.wheel_limit, self.rate_limit
+        last = np.clip(self._last_sent, -lim, lim)  # feasibility: the start is inside
+        lo_r = (-lim - r_ref).ravel()
+        hi_r = (lim - r_ref).ravel()
+        lo_rate = np.empty((N, n))
+        hi_rate = np.empty((N, n))
+        lo_rate[0] = last - rate - r_ref[0]
+        hi_rate[0] = last + rate - r_ref[0]
+        diff = r_ref[:-1] - r_ref[1:]
+        lo_rate[1:] = diff - rate
+        hi_rate[1:] = diff + rate
+        lower = np.concatenate([rhs.ravel(), lo_r, lo_rate.ravel()])
+        upper = np.concatenate([rhs.ravel(), hi_r, hi_rate.ravel()])
+        q = np.zeros(self.nz)
+        q[6 * N:] = (2 * s.consistency_weight * (r_ref @ self.null.T)).ravel()
+        self.solver.update(q=q, l=lower, u=upper,
+                           Px=self._P_data(terminal), Ax=self._A_data(A, B))
+        self._warm(x_ref, r_ref)
+        t_solve = time.perf_counter()
+        result = self.solver.solve()
+        t_done = time.perf_counter()
+        timings = {"linearise": t_upd - t_lin, "update": t_solve - t_upd,
+                   "solve": t_done - t_solve, "osqp_solve": result.info.solve_time}
+        status = result.info.status
+        z = result.x
+        ok = result.info.status_val in _ACCEPTED and z is not None and np.all(np.isfinite(z))
+        if ok:
+            dr = z[6 * N:].reshape(N, n)
+            r_abs = r_ref + dr
+            # OSQP meets constraints to its tolerance; beyond a few times that, reject
+            slack = 10 * (s.eps_abs + s.eps_rel * lim)
+            ok = (np.all(np.abs(r_abs) <= lim + slack)
+                  and np.all(np.abs(np.diff(np.vstack([last, r_abs]), axis=0)) <= rate + slack))
+            if not ok:
+                status = f"{status} (outside the limits)"
+            else:  # what goes out is inside the limits exactly
+                r_abs[0] = np.clip(np.clip(r_abs[0], last - rate, last + rate), -lim, lim)
+        if not ok:
+            return self._failure(t, f"OSQP: {status}", status, t_start,
+                                 result.info.iter, timings)
+        dxs = z[:6 * N].reshape(N, 6)
+        self._accepted = {"t": t, "r": r_abs, "x": x_ref[1:, :6] + dxs, "z": z, "y": result.y}
+        self._last_sent = r_abs[0].copy()
+        timings["total"] = time.perf_counter() - t_start
+        return MpcTick(t, r_abs[0].copy(), "mpc", status, "", result.info.iter, timings)
+
+    def _warm(self, x_ref, r_ref) -> None:
+        prev = self._accepted
+        if prev is None:
+            return
+        N = self.N
+        x_abs = np.vstack([prev["x"][1:], prev["x"][-1:]])[:N]  # shifted by one period
+        r_abs = np.vstack([prev["r"][1:], prev["r"][-1:]])[:N]
+        z = np.concatenate([(x_abs - x_ref[1:, :6]).ravel(), (r_abs - r_ref).ravel()])
+        self.solver.warm_start(x=z, y=prev["y"])
+
+    def _failure(self, t, reason, status, t_start, iterations, timings=None) -> MpcTick:
+        timings = dict(timings or {})
+        prev = self._accepted
+        age = math.inf if prev is None else t - prev["t"]
+        if prev is not None and age <= self.settings.fallback_s + 1e-9:
+            j = min(int(round(age / self.settings.dt)), self.N - 1)
+            r = np.clip(prev["r"][j], self._last_sent - self.rate_limit,
+                        self._last_sent + self.rate_limit)
+            self._last_sent = r.copy()
+            timings["total"] = time.perf_counter() - t_start
+            return MpcTick(t, r, "fallback", status,
+                           f"{reason}; following the previous solution ({age:.3f} s old)",
+                           iterations, timings)
+        tick = self._rest(t, f"{reason}; no valid solution for {age:.3f} s: bringing the "
+                             "wheels to rest", t_start)
+        tick.status, tick.iterations = status, iterations
+        return tick
+
+    def _rest(self, t, reason, t_start) -> MpcTick:
+        step = np.clip(-self._last_sent, -self.rate_limit, self.rate_limit)
+        self._last_sent = self._last_sent + step
+        return MpcTick(t, self._last_sent.copy(), "rest" if self.reference is not None
+                       else "idle", "", reason,
+                       timings={"total": time.perf_counter() - t_start})
+
+    def stop(self) -> None:
+        """Forget the trajectory: following ticks bring the wheels to rest."""
+        self.reference = None
+        self._accepted = None
+
+    def reset(self, last_sent=None) -> None:
+        """Start afresh (for example after the robot was moved by hand)."""
+        self._last_sent = np.zeros(self.n) if last_sent is None else np.asarray(last_sent, float)
+        self._xi_prev = None
+        self._accepted = None
+
+
+def _pattern(rows, cols, m, n):
+    """CSC pattern of the listed entries, and for each CSC position the index of its entry in
+    the list (so that ``values[perm]`` is the CSC data of values given in list order)."""
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    tagged = sp.coo_matrix((np.arange(1, rows.size + 1, dtype=float), (rows, cols)),
+                           shape=(m, n)).tocsc()
+    if tagged.nnz != rows.size:
+        raise AssertionError("duplicate entries in a QP pattern")
+    return tagged.data.astype(int) - 1, tagged.indices.copy(), tagged.indptr.copy()

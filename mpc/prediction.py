@@ -1,0 +1,62 @@
+"""The MPC's prediction model: pose kinematics of eq. 5 plus the identified wheel response.
+
+State ``x = (x, y, phi, v1, v2, omega, v1-, v2-, omega-)`` (pose, body velocity now and one
+period ago), input the wheel-speed setpoints ``r`` (n). One period ``dt``::
+
+    u      = K^+ r                                   (eq. 3, least squares)
+    xi+    = A1 xi + A2 xi- + B u                    (mpc.identify)
+    pose+  = pose + dt * pose_rate(pose_mid, xi_mid) (explicit midpoint; pose_rate is
+                                                      plant.model.Model.pose_rate)
+
+written once in CasADi; the MPC evaluates it and its Jacobians along the whole horizon in one
+call of a mapped, natively compiled function.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from plant.compiled import compile_function
+from plant.model import Model
+from plant.robot import Robot
+from mpc.identify import WheelResponse
+
+__all__ = ["PredictionModel"]
+
+NX = 9
+
+
+class PredictionModel:
+    def __init__(self, robot: Robot, response: WheelResponse, horizon: int):
+        self.robot = robot
+        self.response = response
+        self.dt = response.dt
+        self.n = robot.n_wheels
+        self.K = robot.kinematic_matrix
+        self.K_pinv = np.linalg.pinv(self.K)
+        x = ca.SX.sym("x", NX)
+        r = ca.SX.sym("r", self.n)
+        self.step_fn = ca.Function("predict", [x, r], [self.step(x, r)], ["x", "r"], ["x_next"])
+        f = self.step(x, r)
+        # dense outputs: the controller reads them through CasADi's buffer interface, which
+        # passes the stored entries only
+        lin = ca.Function("linearise", [x, r], [f, ca.densify(ca.jacobian(f, x)),
+                                                 ca.densify(ca.jacobian(f, r))])
+        self.linearise = compile_function(
+            ca.Function("mpc_linearise", [x, r], lin(x, r)).map(horizon))
+        self.horizon = horizon
+
+    def step(self, x, r):
+        """One period of the model (CasADi SX or MX)."""
+        w = self.response
+        pose, xi, xi_prev = x[0:3], x[3:6], x[6:9]
+        u = ca.DM(self.K_pinv) @ r
+        xi_next = ca.DM(w.A1) @ xi + ca.DM(w.A2) @ xi_prev + ca.DM(w.B) @ u
+        xi_mid = 0.5 * (xi + xi_next)
+        pose_mid = pose + 0.5 * self.dt * Model.pose_rate(pose, xi)
+        pose_next = pose + self.dt * Model.pose_rate(pose_mid, xi_mid)
+        return ca.vertcat(pose_next, xi_next, xi)
+
+    def step_numeric(self, x, r) -> np.ndarray:
+        return np.asarray(self.step_fn(x, r)).ravel()

@@ -1,0 +1,60 @@
+"""Reference states along a planned trajectory, extended past its end by its final twist."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from planner.trajectory import Trajectory
+
+__all__ = ["Reference"]
+
+
+class Reference:
+    """Pose (heading unwrapped) and body velocity of ``trajectory`` at any time.
+
+    Before the start it holds the first sample; after the end it continues with the final
+    body velocity held (a straight line, or an arc when omega != 0), so that a horizon that
+    runs past the end still has a physically consistent reference.
+    """
+
+    def __init__(self, trajectory: Trajectory, t0: float = 0.0):
+        self.traj = trajectory
+        self.t0 = float(t0)
+        self.t = trajectory.t - trajectory.t[0]
+        self.pose = trajectory.pose.copy()
+        self.pose[:, 2] = np.unwrap(self.pose[:, 2])
+        self.velocity = trajectory.velocity
+        self.duration = float(self.t[-1])
+        self._data = np.hstack([self.pose, self.velocity])
+
+    def states(self, times) -> tuple[np.ndarray, np.ndarray]:
+        """(pose (m, 3), velocity (m, 3)) at absolute ``times`` (m,)."""
+        tau = np.asarray(times, float) - self.t0
+        inside = np.clip(tau, 0.0, self.duration)
+        hi = np.clip(np.searchsorted(self.t, inside, side="right"), 1, len(self.t) - 1)
+        lo = hi - 1
+        w = ((inside - self.t[lo]) / (self.t[hi] - self.t[lo]))[:, None]
+        both = self._data[lo] * (1.0 - w) + self._data[hi] * w
+        pose, vel = both[:, :3], both[:, 3:]
+        late = tau > self.duration
+        if np.any(late):
+            extra = tau[late] - self.duration
+            p_end, xi = self.pose[-1], self.velocity[-1]
+            pose[late] = p_end + _twist_displacement(p_end[2], xi, extra)
+            vel[late] = xi
+        return pose, vel
+
+
+def _twist_displacement(phi0: float, xi: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """World displacement (dx, dy, dphi) after ``tau`` of constant body velocity ``xi``."""
+    w = xi[2]
+    wt = w * tau
+    if abs(w) < 1e-9:
+        s, c1 = tau, 0.5 * w * tau**2  # int_0^tau sin(w s) ds ~ w tau^2 / 2
+    else:
+        s, c1 = np.sin(wt) / w, (1 - np.cos(wt)) / w
+    # int_0^tau R(w s) ds @ v = [[s, -c1], [c1, s]] @ v, then rotate by phi0
+    bx = s * xi[0] - c1 * xi[1]
+    by = c1 * xi[0] + s * xi[1]
+    c, sn = np.cos(phi0), np.sin(phi0)
+    return np.column_stack([c * bx - sn * by, sn * bx + c * by, wt])

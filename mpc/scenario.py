@@ -1,0 +1,180 @@
+"""Closed-loop scenarios in-process: planner, MPC and plant, no transport.
+
+    result = run_closed_loop(robot, request, seed=1)      # plan, then track it with the MPC
+    result = run_open_loop(robot, request, seed=1)        # the paper's way: eq. 6 setpoints
+
+Both run the same plant (``plant.simulator.Plant``, realistic preset by default) for the
+task's duration and measure against the same reference, the planned trajectory (the feasible
+version of the paper's theoretical one: it starts from rest).
+
+The open loop sends what the authors sent: wheel speeds precomputed by eq. 6 from the task's
+nominal body velocity (for a circle without rotation, the body velocity turns with the
+tangent), stepped from rest at t = 0, updated at the MPC's rate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from plant.robot import Robot
+from plant.simulator import Plant
+from mpc.controller import Mpc, MpcSettings
+from planner.core import Planner
+from planner.request import CircleTask, LineTask, PlanRequest, parse_request
+from planner.trajectory import Trajectory
+
+__all__ = ["Fault", "RunResult", "nominal_body_velocity", "run_closed_loop", "run_open_loop"]
+
+
+@dataclass(frozen=True)
+class Fault:
+    """Scale wheel ``wheel``'s motor torque by ``scale`` on ``[start, start + duration)`` s."""
+
+    wheel: int
+    scale: float
+    start: float
+    duration: float
+
+
+@dataclass
+class RunResult:
+    """One run. Arrays over the control ticks: t (m,), pose (m, 3) measured after each tick,
+    reference pose (m, 3), setpoints (m, n)."""
+
+    name: str
+    mode: str  # "closed_loop" | "open_loop"
+    seed: int
+    t: np.ndarray
+    pose: np.ndarray
+    velocity: np.ndarray
+    reference: np.ndarray
+    setpoints: np.ndarray
+    ticks: list = field(default_factory=list)  # MpcTick per tick (closed loop)
+    trajectory: Trajectory | None = None
+
+    @property
+    def position_error(self) -> np.ndarray:
+        return np.hypot(self.pose[:, 0] - self.reference[:, 0],
+                        self.pose[:, 1] - self.reference[:, 1])
+
+    @property
+    def heading_error(self) -> np.ndarray:
+        return np.remainder(self.pose[:, 2] - self.reference[:, 2] + math.pi,
+                            2 * math.pi) - math.pi
+
+    def metrics(self) -> dict:
+        e = self.position_error
+        return {"max_heading_error_deg": float(np.degrees(np.max(np.abs(self.heading_error)))),
+                "rms_position_error_m": float(np.sqrt(np.mean(e**2))),
+                "final_position_error_m": float(e[-1])}
+
+    def mpc_stats(self) -> dict:
+        total = np.array([tk.timings.get("total", np.nan) for tk in self.ticks])
+        return {"solve_time_median_s": float(np.nanmedian(total)) if total.size else None,
+                "solve_time_p99_s": float(np.nanpercentile(total, 99)) if total.size else None,
+                "ticks": len(self.ticks),
+                "failures": sum(1 for tk in self.ticks if tk.mode != "mpc")}
+
+
+def _record(plant, state, dt, reference_at, setpoint_of, duration, fault, on_tick=None):
+    steps = int(round(duration / dt))
+    n = plant.n
+    out_t, out_pose, out_vel, out_ref, out_sp = [], [], [], [], []
+    for k in range(steps):
+        t = k * dt
+        if fault is not None:
+            scale = np.ones(n)
+            if fault.start <= t < fault.start + fault.duration:
+                scale[fault.wheel] = fault.scale
+            plant.set_torque_scale(scale)
+        sp = setpoint_of(t, state)
+        state = plant.step(state, sp, dt)
+        t1 = (k + 1) * dt
+        out_t.append(t1)
+        out_pose.append(state.pose.copy())
+        out_vel.append(state.velocity.copy())
+        out_ref.append(reference_at(t1))
+        out_sp.append(np.asarray(sp, float).copy())
+    if fault is not None:
+        plant.set_torque_scale(np.ones(n))
+    pose = np.array(out_pose)
+    pose[:, 2] = np.unwrap(pose[:, 2])
+    return (np.array(out_t), pose, np.array(out_vel), np.array(out_ref), np.array(out_sp))
+
+
+def run_closed_loop(robot: Robot, request, *, seed: int = 0, preset: str = "realistic",
+                    planner: Planner | None = None, mpc: Mpc | None = None,
+                    settings: MpcSettings | None = None, fault: Fault | None = None,
+                    name: str = "", trajectory: Trajectory | None = None,
+                    extra_time: float = 0.0) -> RunResult:
+    """Plan ``request`` and track it with the MPC on a plant of ``seed``.
+
+    ``extra_time`` runs on past the trajectory's end (the MPC holds its final motion)."""
+    if not isinstance(request, PlanRequest):
+        request = parse_request(request)
+    planner = planner or Planner(robot)
+    traj = trajectory or planner.plan(request)
+    mpc = mpc or Mpc(robot, settings)
+    mpc.reset()
+    mpc.set_trajectory(traj, 0.0)
+    plant = Plant(robot, preset, seed=seed)
+    state = plant.initial_state(request.start_pose, request.start_velocity)
+    dt = mpc.settings.dt
+    ticks = []
+
+    def setpoint_of(t, st):
+        tick = mpc.tick(t, st.pose, st.velocity)
+        ticks.append(tick)
+        return tick.setpoints
+
+    def reference_at(t):
+        return mpc.reference.states([t])[0][0]
+
+    t, pose, vel, ref, sp = _record(plant, state, dt, reference_at, setpoint_of,
+                                    traj.duration + extra_time, fault)
+    return RunResult(name or request.task.type, "closed_loop", seed, t, pose, vel, ref, sp,
+                     ticks, traj)
+
+
+def nominal_body_velocity(task, start_heading: float, t: float) -> np.ndarray:
+    """The task's nominal body velocity at ``t`` (instant start), as the paper fed eq. 6."""
+    if isinstance(task, LineTask):
+        th = math.radians(task.heading_deg) - start_heading
+        return np.array([task.speed * math.cos(th), task.speed * math.sin(th), 0.0])
+    if isinstance(task, CircleTask):
+        sense = -1.0 if task.clockwise else 1.0
+        if task.rotate:
+            return np.array([task.speed, 0.0, sense * task.speed / task.radius])
+        a = sense * task.speed * t / task.radius  # the tangent has turned by a
+        return np.array([task.speed * math.cos(a), task.speed * math.sin(a), 0.0])
+    raise ValueError("open loop runs the paper's line and circle tasks")
+
+
+def run_open_loop(robot: Robot, request, *, seed: int = 0, preset: str = "realistic",
+                  trajectory: Trajectory | None = None, planner: Planner | None = None,
+                  dt: float = 0.02, name: str = "") -> RunResult:
+    """Send the eq. 6 wheel speeds of the nominal motion, measured against the plan."""
+    if not isinstance(request, PlanRequest):
+        request = parse_request(request)
+    traj = trajectory or (planner or Planner(robot)).plan(request)
+    from mpc.reference import Reference
+
+    reference = Reference(traj)
+    K = robot.kinematic_matrix
+    phi0 = request.start_pose[2]
+    plant = Plant(robot, preset, seed=seed)
+    state = plant.initial_state(request.start_pose, request.start_velocity)
+
+    def setpoint_of(t, st):
+        return K @ nominal_body_velocity(request.task, phi0, t)
+
+    def reference_at(t):
+        return reference.states([t])[0][0]
+
+    t, pose, vel, ref, sp = _record(plant, state, dt, reference_at, setpoint_of, traj.duration,
+                                    None)
+    return RunResult(name or request.task.type, "open_loop", seed, t, pose, vel, ref, sp, [],
+                     traj)
