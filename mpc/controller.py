@@ -58,6 +58,9 @@ class MpcSettings:
     consistency_weight [1/(rad/s)^2] on setpoints no body motion explains
     rate_limit : rad/s per period; None: from the torque envelope (docs/mpc.md)
     fallback_s : how long the shifted previous solution may be followed
+    observer_gain : share of each one-period velocity prediction error added to the
+        disturbance estimate (0: no offset-free action)
+    max_disturbance : bound on the estimate [m/s, m/s, rad/s]
     eps_abs, eps_rel, max_iter, time_limit : OSQP (time_limit in s; 0: none)
     """
 
@@ -70,11 +73,13 @@ class MpcSettings:
     consistency_weight: float = 1.0
     rate_limit: float | None = None
     fallback_s: float = 0.25
-    eps_abs: float = 1e-3
-    eps_rel: float = 1e-3
+    eps_abs: float = 5e-4
+    eps_rel: float = 5e-4
     max_iter: int = 400
     time_limit: float = 0.0
     rho: float = 1.0
+    observer_gain: float = 0.15
+    max_disturbance: tuple = (0.3, 0.3, 1.5)
 
     def __post_init__(self):
         if not (isinstance(self.horizon, int) and self.horizon >= 2):
@@ -131,10 +136,22 @@ class Mpc:
         self.reference: Reference | None = None
         self._terminal: list[np.ndarray] = []
         self._last_sent = np.zeros(self.n)
+        self.disturbance = np.zeros(3)
+        self._predicted: np.ndarray | None = None  # this tick's model prediction of the next xi
         self._xi_prev: np.ndarray | None = None
         self._phi_prev: float | None = None
         self._accepted: dict | None = None  # last accepted absolute plan
-        self.pattern = (self._A_indices.copy(), self._A_indptr.copy())
+        self.last_qp: dict | None = None
+
+    def qp_matrices(self) -> tuple[sp.csc_matrix, sp.csc_matrix]:
+        """P (upper triangle) and A of the last tick's QP, in the fixed pattern."""
+        if self.last_qp is None:
+            raise RuntimeError("no tick yet")
+        P = sp.csc_matrix((self.last_qp["P"], self._P_indices, self._P_indptr),
+                          shape=(self.nz, self.nz))
+        A = sp.csc_matrix((self.last_qp["A"], self._A_indices, self._A_indptr),
+                          shape=(self.m, self.nz))
+        return P, A
 
     # ------------------------------------------------------------------ limits
 
@@ -280,7 +297,7 @@ class Mpc:
         pose, xi = self.reference.states(np.r_[times[0] - dt, times])
         pose, xi_prev, xi = pose[1:], xi[:-1], xi[1:]
         x_ref = np.hstack([pose, xi, xi_prev])
-        u = self.response.feedforward(xi[1:], xi[:-1], xi_prev[:-1])
+        u = self.response.feedforward(xi[1:], xi[:-1], xi_prev[:-1]) - self.disturbance
         return x_ref, u @ self.K.T
 
     def _linearise(self, x_ref: np.ndarray, r_ref: np.ndarray):
@@ -295,6 +312,7 @@ class Mpc:
             self._lin_x[:, keep:] = xs[-1:].T
             self._lin_r[:, :keep] = rs.T
             self._lin_r[:, keep:] = rs[-1:].T
+            self._lin_d[:] = self.disturbance[:, None]
             self._lin_eval()
             # a mapped matrix output is [M_0, M_1, ...] side by side
             outF.append(self._lin_F.T[:keep])
@@ -307,10 +325,11 @@ class Mpc:
     def _bind_linearise(self) -> None:
         N, n = self.N, self.n
         flat = [np.zeros(NX * N), np.zeros(n * N), np.zeros(NX * N), np.zeros(NX * NX * N),
-                np.zeros(NX * n * N)]
+                np.zeros(NX * n * N), np.zeros(3 * N)]
         buf, self._lin_eval = self.model.linearise.buffer()
         buf.set_arg(0, memoryview(flat[0]))
         buf.set_arg(1, memoryview(flat[1]))
+        buf.set_arg(2, memoryview(flat[5]))
         for i in range(3):
             buf.set_res(i, memoryview(flat[2 + i]))
         self._lin_buffer, self._lin_flat = buf, flat  # keep the memory alive
@@ -319,6 +338,7 @@ class Mpc:
         self._lin_F = flat[2].reshape((NX, N), order="F")
         self._lin_A = flat[3].reshape((NX, NX * N), order="F")
         self._lin_B = flat[4].reshape((NX, n * N), order="F")
+        self._lin_d = flat[5].reshape((3, N), order="F")
 
     # ------------------------------------------------------------------ tick
 
@@ -338,6 +358,7 @@ class Mpc:
         if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(velocity))):
             return self._failure(t, "measured state is not finite", "invalid_input", t_start, 0)
         s, N, n, dt = self.settings, self.N, self.n, self.settings.dt
+        self._observe(velocity)
         # measured state in the reference's heading branch
         times = t + np.arange(N + 1) * dt
         x_ref, r_ref = self._reference_inputs(times)
@@ -370,11 +391,22 @@ class Mpc:
         upper = np.concatenate([rhs.ravel(), hi_r, hi_rate.ravel()])
         q = np.zeros(self.nz)
         q[6 * N:] = (2 * s.consistency_weight * (r_ref @ self.null.T)).ravel()
-        self.solver.update(q=q, l=lower, u=upper,
-                           Px=self._P_data(terminal), Ax=self._A_data(A, B))
+        Px, Ax = self._P_data(terminal), self._A_data(A, B)
+        self.last_qp = {"P": Px, "q": q, "A": Ax, "l": lower, "u": upper}
+        bad = ~(lower <= upper)  # also catches NaN
+        if np.any(bad) or not (np.all(np.isfinite(Px)) and np.all(np.isfinite(Ax))):
+            row = int(np.argmax(bad)) if np.any(bad) else -1
+            return self._failure(t, f"infeasible QP data (row {row}: lower bound above upper, "
+                                    "or non-finite values); OSQP not called", "invalid_data",
+                                 t_start, 0)
+        try:
+            self.solver.update(q=q, l=lower, u=upper, Px=Px, Ax=Ax)
+        except (ValueError, osqp.OSQPException) as exc:  # e.g. inconsistent bounds
+            return self._failure(t, f"OSQP rejected the update ({exc})", "update_rejected",
+                                 t_start, 0)
         self._warm(x_ref, r_ref)
         t_solve = time.perf_counter()
-        result = self.solver.solve()
+        result = self.solver.solve(raise_error=False)
         t_done = time.perf_counter()
         timings = {"linearise": t_upd - t_lin, "update": t_solve - t_upd,
                    "solve": t_done - t_solve, "osqp_solve": result.info.solve_time}
@@ -398,8 +430,22 @@ class Mpc:
         dxs = z[:6 * N].reshape(N, 6)
         self._accepted = {"t": t, "r": r_abs, "x": x_ref[1:, :6] + dxs, "z": z, "y": result.y}
         self._last_sent = r_abs[0].copy()
+        self._predict(x0, self._last_sent)
         timings["total"] = time.perf_counter() - t_start
         return MpcTick(t, r_abs[0].copy(), "mpc", status, "", result.info.iter, timings)
+
+    def _observe(self, velocity: np.ndarray) -> None:
+        """Offset-free action: integrate the one-period prediction error of the body velocity
+        into a velocity deficit of the wheels (the model's unit-gain input disturbance)."""
+        if self._predicted is not None and self.settings.observer_gain > 0:
+            error = np.linalg.solve(self.response.B, velocity - self._predicted)
+            bound = np.asarray(self.settings.max_disturbance)
+            self.disturbance = np.clip(self.disturbance + self.settings.observer_gain * error,
+                                       -bound, bound)
+        self._predicted = None
+
+    def _predict(self, x0: np.ndarray, setpoints: np.ndarray) -> None:
+        self._predicted = self.model.step_numeric(x0, setpoints, self.disturbance)[3:6]
 
     def _warm(self, x_ref, r_ref) -> None:
         prev = self._accepted
@@ -442,10 +488,15 @@ class Mpc:
         self._accepted = None
 
     def reset(self, last_sent=None) -> None:
-        """Start afresh (for example after the robot was moved by hand)."""
+        """Start afresh (for example after the robot was moved by hand): a run after a reset
+        does not depend on what ran before it."""
         self._last_sent = np.zeros(self.n) if last_sent is None else np.asarray(last_sent, float)
         self._xi_prev = None
         self._accepted = None
+        self.disturbance = np.zeros(3)
+        self._predicted = None
+        self.solver.warm_start(x=np.zeros(self.nz), y=np.zeros(self.m))
+        self.solver.update_settings(rho=self.settings.rho)  # undo the adaptation
 
 
 def _pattern(rows, cols, m, n):

@@ -8,7 +8,8 @@ ARX model in body-velocity space at the MPC's period::
     xi[k+1] = A1 xi[k] + A2 xi[k-1] + B u[k],     u = K^+ r  (setpoints r, eq. 3 inverse)
 
 with unit steady-state gain imposed (``B = I - A1 - A2``: the PIDs' integrators remove any
-steady error), fitted by least squares to a random-step excitation of the ideal plant.
+steady error), fitted by least squares to a random-step excitation of the plant (a
+realistic one by default: its friction shapes the response the MPC must predict).
 
 Why this model (measured, docs/mpc.md): over a 25-step (0.5 s) horizon it predicts the body
 velocities of the *realistic* plant within 0.032 m/s and 0.11 rad/s RMS under aggressive
@@ -105,15 +106,17 @@ def _horizon_rms(A1, A2, B, U, Y, horizon: int) -> np.ndarray:
     return np.sqrt(np.mean(np.square(errors), axis=0))
 
 
-def identify(robot: Robot, dt: float = 0.02, seconds: float = 30.0, seed: int = 0,
-             amplitude=None, horizon: int = 25) -> WheelResponse:
+def identify(robot: Robot, dt: float = 0.02, seconds: float = 30.0, seed: int = 100,
+             amplitude=None, horizon: int = 25, preset: str = "realistic") -> WheelResponse:
     """Identify the wheels' closed-loop response of ``robot`` at period ``dt``.
 
     Parameters
     ----------
     dt : s, the MPC period (a multiple of the PID period)
-    seconds : simulated excitation time (ideal plant); 10 s more of the realistic plant
-        validate it
+    seconds : simulated excitation time; 10 s more of another realistic plant validate it
+    seed, preset : the plant identified. The default is a realistic plant of seed 100: a
+        robot of the same build as, but other than, the seeds 0-2 the experiments run on,
+        as a lab would identify one robot and run the fleet on it. On hardware: the robot.
     amplitude : (3,) body-velocity step amplitudes [m/s, m/s, rad/s]; default a quarter of
         the top speed along the worst direction and an eighth of the top rotation rate
         (0.27 m/s and 0.81 rad/s for the paper's robot)
@@ -125,7 +128,7 @@ def identify(robot: Robot, dt: float = 0.02, seconds: float = 30.0, seed: int = 
         amplitude = np.array([0.25 * v, 0.25 * v, 0.12 * w])
     steps = int(round(seconds / dt))
     hold = max(1, int(round(0.1 / dt)))
-    U, Y = _excite(robot, "ideal", seed, steps, dt, hold, amplitude)
+    U, Y = _excite(robot, preset, seed, steps, dt, hold, amplitude)
     A1, A2, B, rms = _fit(U, Y)
     Uv, Yv = _excite(robot, "realistic", seed + 1, int(round(10.0 / dt)), dt, hold, amplitude)
     return WheelResponse(dt, A1, A2, B, rms, _horizon_rms(A1, A2, B, Uv, Yv, horizon))

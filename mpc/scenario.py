@@ -155,7 +155,7 @@ def nominal_body_velocity(task, start_heading: float, t: float) -> np.ndarray:
 
 def run_open_loop(robot: Robot, request, *, seed: int = 0, preset: str = "realistic",
                   trajectory: Trajectory | None = None, planner: Planner | None = None,
-                  dt: float = 0.02, name: str = "") -> RunResult:
+                  dt: float = 0.02, name: str = "", fault: Fault | None = None) -> RunResult:
     """Send the eq. 6 wheel speeds of the nominal motion, measured against the plan."""
     if not isinstance(request, PlanRequest):
         request = parse_request(request)
@@ -175,6 +175,6 @@ def run_open_loop(robot: Robot, request, *, seed: int = 0, preset: str = "realis
         return reference.states([t])[0][0]
 
     t, pose, vel, ref, sp = _record(plant, state, dt, reference_at, setpoint_of, traj.duration,
-                                    None)
+                                    fault)
     return RunResult(name or request.task.type, "open_loop", seed, t, pose, vel, ref, sp, [],
                      traj)

@@ -1,0 +1,66 @@
+"""The paper's experiments in closed loop on the realistic plant, and a torque fault.
+
+Margins: the issue's goals (max heading error 0.5 deg, RMS position error 1 cm against the
+plan); measured on seeds 0-2 at 0.44 deg and 0.61 cm at worst (BENCHMARKS.md, docs/mpc.md).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mpc.controller import Mpc
+from mpc.experiments import SCENARIOS
+from mpc.identify import identify
+from mpc.scenario import Fault, run_closed_loop, run_open_loop
+from planner import parse_request
+
+
+@pytest.fixture(scope="module")
+def mpc(robot):
+    return Mpc(robot, response=identify(robot))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(SCENARIOS))
+def test_paper_scenario_tracks_in_closed_loop(robot, planner, mpc, name):
+    request = parse_request(SCENARIOS[name])
+    traj = planner.plan(request)
+    closed = run_closed_loop(robot, request, seed=1, planner=planner, mpc=mpc, trajectory=traj)
+    opened = run_open_loop(robot, request, seed=1, trajectory=traj)
+    c, o = closed.metrics(), opened.metrics()
+    assert c["max_heading_error_deg"] <= 0.5
+    assert c["rms_position_error_m"] <= 0.01
+    assert closed.mpc_stats()["failures"] == 0
+    # the open loop shows the paper's effect: it is the worse of the two on position
+    assert o["rms_position_error_m"] > 2 * c["rms_position_error_m"]
+    if name == "circle_with_rotation":
+        assert o["max_heading_error_deg"] > 5.0
+
+
+def test_wheel_speeds_and_rates_stay_inside_the_limits(robot, planner, mpc):
+    request = parse_request(SCENARIOS["circle_with_rotation"])
+    run = run_closed_loop(robot, request, seed=2, planner=planner, mpc=mpc)
+    assert np.max(np.abs(run.setpoints)) <= robot.limits.wheel_speed + 1e-9
+    assert np.max(np.abs(np.diff(run.setpoints, axis=0))) <= mpc.rate_limit + 1e-9
+
+
+def test_recovers_from_a_20_percent_torque_loss(robot, planner, mpc):
+    """Wheel 1 loses 20 % of its torque for 1 s in the middle of the circle with rotation.
+    Open loop the wheel PIDs absorb most of it, yet it shifts the end; closed loop, the MPC (and its disturbance
+    observer) keeps the goal margins through it and after it."""
+    request = parse_request(SCENARIOS["circle_with_rotation"])
+    traj = planner.plan(request)
+    fault = Fault(wheel=0, scale=0.8, start=1.5, duration=1.0)
+    open_hit = run_open_loop(robot, request, seed=0, trajectory=traj, fault=fault)
+    open_clean = run_open_loop(robot, request, seed=0, trajectory=traj)
+    shift = np.hypot(*(open_hit.pose[-1, :2] - open_clean.pose[-1, :2]))
+    assert shift > 0.003  # the fault matters: it moves the open-loop end by 5.8 mm
+    hit = run_closed_loop(robot, request, seed=0, planner=planner, mpc=mpc, trajectory=traj,
+                          fault=fault)
+    m = hit.metrics()
+    assert m["rms_position_error_m"] < 0.01 and m["final_position_error_m"] < 0.01
+    assert m["max_heading_error_deg"] < 0.5
+    after = hit.t >= 2.5
+    assert np.max(hit.position_error[after]) < 0.01
+    assert hit.mpc_stats()["failures"] == 0

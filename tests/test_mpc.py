@@ -1,0 +1,177 @@
+"""The OSQP MPC: LQR equivalence, a dense reference, the fixed pattern, status gating."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+import scipy.linalg
+
+from mpc.controller import Mpc, MpcSettings
+from mpc.identify import identify
+from mpc.prediction import NX
+from planner import Trajectory
+
+
+@pytest.fixture(scope="session")
+def response(robot):
+    return identify(robot)
+
+
+def rest_trajectory(n=4, duration=10.0):
+    t = np.array([0.0, duration])
+    z3, zn = np.zeros((2, 3)), np.zeros((2, n))
+    return Trajectory(t, z3, z3, zn, zn)
+
+
+def test_identified_response_has_unit_gain_and_predicts(response):
+    dc = np.linalg.solve(np.eye(3) - response.A1 - response.A2, response.B)
+    np.testing.assert_allclose(dc, np.eye(3), atol=1e-12)
+    # stable, and 25-step predictions on the realistic plant within what docs/mpc.md states
+    poles = np.linalg.eigvals(np.block([[response.A1, response.A2], [np.eye(3), np.zeros((3, 3))]]))
+    assert np.max(np.abs(poles)) < 0.9
+    assert np.all(response.horizon_rms[:2] < 0.045) and response.horizon_rms[2] < 0.15
+
+
+def test_first_move_equals_lqr_without_active_constraints(robot, response):
+    settings = MpcSettings(eps_abs=1e-9, eps_rel=1e-9, max_iter=20000)
+    mpc = Mpc(robot, settings, response)
+    mpc.set_trajectory(rest_trajectory(), 0.0)
+    x0 = 0.3 * np.array([0.002, -0.001, 0.004, 0.003, -0.002, 0.01])
+    tick = mpc.tick(0.0, x0[:3], x0[3:])
+    assert tick.mode == "mpc"
+    # the 9-state model at rest is LTI; its LQR with the same weights
+    x_ref, r_ref = mpc._reference_inputs(np.zeros(1))
+    _, A, B = mpc._linearise(np.zeros((1, NX)), np.zeros((1, robot.n_wheels)))
+    A, B = A[0], B[0]
+    P = scipy.linalg.solve_discrete_are(A, B, mpc.Q, mpc.R)
+    K = np.linalg.solve(mpc.R + B.T @ P @ B, B.T @ P @ A)
+    lqr = -K @ np.r_[x0, x0[3:]]  # xi- = xi at the first tick
+    assert np.max(np.abs(lqr)) < 0.5 * mpc.rate_limit  # really no active constraint
+    np.testing.assert_allclose(tick.setpoints, lqr, rtol=1e-4, atol=1e-7)
+
+
+def _dense_reference(P_upper, q, A, l, u):
+    """The same QP by qpOASES (through CasADi), a dense active-set method: exact on its
+    active set, unlike OSQP's ADMM."""
+    H = P_upper + P_upper.T - np.diag(np.diag(P_upper))
+    solver = ca.conic("ref", "qpoases", {"h": ca.Sparsity.dense(*H.shape),
+                                         "a": ca.Sparsity.dense(*A.shape)},
+                      {"printLevel": "none", "error_on_fail": True})
+    res = solver(h=H, g=q, a=A, lba=l, uba=u)
+    return np.array(res["x"]).ravel()
+
+
+@pytest.mark.parametrize("task", [
+    {"type": "line", "heading_deg": 210, "speed": 0.5, "duration": 2.0},
+    {"type": "circle", "radius": 0.65, "speed": 1.0, "rotate": True},
+])
+def test_osqp_agrees_with_a_dense_solve(robot, response, planner, task):
+    """Horizon 6, from rest: the rate limit is active on the first moves."""
+    settings = MpcSettings(horizon=6, eps_abs=1e-9, eps_rel=1e-9, max_iter=50000)
+    mpc = Mpc(robot, settings, response)
+    traj = planner.plan({"task": task})
+    mpc.set_trajectory(traj, 0.0)
+    for t in (0.0, 0.02, 0.04):
+        mpc.tick(t, traj.pose[0], traj.velocity[0])
+        P, A = mpc.qp_matrices()
+        qp = mpc.last_qp
+        ref = _dense_reference(P.toarray(), qp["q"], A.toarray(), qp["l"], qp["u"])
+        osqp_x = mpc.solver.solve(raise_error=False).x
+        np.testing.assert_allclose(osqp_x, ref, atol=1e-5)
+    dr = ref[6 * settings.horizon:].reshape(settings.horizon, -1)
+    assert np.any(np.isclose(np.abs(np.diff(dr + mpc._reference_inputs(
+        0.04 + np.arange(settings.horizon + 1) * 0.02)[1], axis=0)), mpc.rate_limit, atol=1e-6))
+
+
+def test_sparsity_pattern_never_changes(robot, response, planner):
+    mpc = Mpc(robot, MpcSettings(), response)
+    traj = planner.plan({"task": {"type": "circle", "radius": 0.65, "speed": 1.0,
+                                  "rotate": True}})
+    mpc.set_trajectory(traj, 0.0)
+    indices, indptr = mpc._A_indices.copy(), mpc._A_indptr.copy()
+    p_indices, p_indptr = mpc._P_indices.copy(), mpc._P_indptr.copy()
+    rng = np.random.default_rng(0)
+    for k in range(40):
+        t = 0.1 * k
+        pose, vel = mpc.reference.states([t])
+        mpc.tick(t, pose[0] + rng.normal(0, 0.01, 3), vel[0] + rng.normal(0, 0.05, 3))
+        P, A = mpc.qp_matrices()
+        np.testing.assert_array_equal(A.indices, indices)
+        np.testing.assert_array_equal(A.indptr, indptr)
+        np.testing.assert_array_equal(P.indices, p_indices)
+        np.testing.assert_array_equal(P.indptr, p_indptr)
+        # and the pattern holds every entry of this tick's Jacobians: rebuild the dynamics
+        # blocks densely from them and compare
+        times = t + np.arange(mpc.N + 1) * mpc.settings.dt
+        x_ref, r_ref = mpc._reference_inputs(times)
+        _, Aj, Bj = mpc._linearise(x_ref[:-1], r_ref)
+        dense = A.toarray()
+        for j in range(1, mpc.N):
+            np.testing.assert_array_equal(dense[6 * j:6 * j + 6, 6 * (j - 1):6 * j], -Aj[j, :6, :6])
+        for j in range(mpc.N):
+            cols = slice(6 * mpc.N + 4 * j, 6 * mpc.N + 4 * j + 4)
+            np.testing.assert_array_equal(dense[6 * j:6 * j + 6, cols], -Bj[j, :6, :])
+
+
+def _line_mpc(robot, response, planner, **settings):
+    mpc = Mpc(robot, MpcSettings(**settings), response)
+    traj = planner.plan({"task": {"type": "line", "heading_deg": 30, "speed": 0.5,
+                                  "duration": 2.0}})
+    mpc.set_trajectory(traj, 0.0)
+    return mpc, traj
+
+
+def _run_ticks(mpc, traj, start, count):
+    out = []
+    for k in range(count):
+        t = start + 0.02 * k
+        pose, vel = mpc.reference.states([t])
+        out.append(mpc.tick(t, pose[0], vel[0]))
+    return out
+
+
+def test_gating_on_max_iter_falls_back_then_stops(robot, response, planner):
+    mpc, traj = _line_mpc(robot, response, planner)
+    good = _run_ticks(mpc, traj, 0.0, 20)
+    assert all(t.mode == "mpc" for t in good)
+    plan = mpc._accepted["r"].copy()
+    mpc.update_solver_settings(max_iter=1)
+    bad = _run_ticks(mpc, traj, 0.4, 25)
+    fallback = [t for t in bad if t.mode == "fallback"]
+    rest = [t for t in bad if t.mode == "rest"]
+    assert len(fallback) == 12  # 0.02 .. 0.24 s after the last good solution (at 0.38 s)
+    assert "maximum iterations" in fallback[0].reason and "previous solution" in fallback[0].reason
+    np.testing.assert_allclose(fallback[1].setpoints, plan[2], atol=mpc.rate_limit)
+    assert rest and "bringing the wheels to rest" in rest[0].reason
+    assert rest[0].t == pytest.approx(0.38 + 0.26) and "0.260 s" in rest[0].reason
+    # at rest mode the setpoints fall to zero at the rate limit, never faster
+    sent = np.array([good[-1].setpoints] + [t.setpoints for t in bad])
+    assert np.all(np.abs(np.diff(sent, axis=0)) <= mpc.rate_limit + 1e-9)
+    more = _run_ticks(mpc, traj, 0.9, 30)
+    np.testing.assert_allclose(more[-1].setpoints, 0.0, atol=1e-12)
+    mpc.update_solver_settings(max_iter=400)
+    assert _run_ticks(mpc, traj, 1.5, 1)[0].mode == "mpc"  # and it recovers
+
+
+def test_gating_on_an_infeasible_bound(robot, response, planner):
+    mpc, traj = _line_mpc(robot, response, planner)
+    _run_ticks(mpc, traj, 0.0, 5)
+    mpc.rate_limit = -1.0  # lower above upper: no QP can be solved
+    ticks = _run_ticks(mpc, traj, 0.1, 20)
+    assert ticks[0].mode == "fallback" and "lower bound above upper" in ticks[0].reason
+    assert ticks[-1].mode == "rest"
+    assert all(np.all(np.isfinite(t.setpoints)) for t in ticks)
+
+
+def test_non_finite_measurement_is_a_failure(robot, response, planner):
+    mpc, traj = _line_mpc(robot, response, planner)
+    tick = mpc.tick(0.0, [np.nan, 0, 0], [0, 0, 0])
+    assert tick.mode == "rest" and "not finite" in tick.reason
+
+
+def test_time_limit_status_is_gated(robot, response, planner):
+    mpc, traj = _line_mpc(robot, response, planner, time_limit=1e-7)
+    ticks = _run_ticks(mpc, traj, 0.0, 3)
+    assert all(t.mode != "mpc" or t.status == "solved" for t in ticks)
+    assert any("time limit" in t.status for t in ticks)
