@@ -98,7 +98,8 @@ def do_mpc_comparison(seed: int = 0) -> dict:
     r_ref = model.set_variable("_tvp", "r_ref", (n, 1))
     P = model.set_variable("_tvp", "P", (NX, NX))
     ref_prev = model.set_variable("_tvp", "ref_prev", (3, 1))
-    model.set_rhs("x", ours.model.step_fn(x, r))
+    d = model.set_variable("_tvp", "d", (3, 1))  # the same disturbance observer as ours
+    model.set_rhs("x", ours.model.step_fn(x, r, d))
     model.set_rhs("r_prev", r)
     model.setup()
     nmpc = do_mpc.controller.MPC(model)
@@ -119,6 +120,8 @@ def do_mpc_comparison(seed: int = 0) -> dict:
     nmpc.set_nl_cons("rate_down", r_prev - r, ub=rate)
     template = nmpc.get_tvp_template()
     clock = {"t": 0.0}
+    observer = {"d": np.zeros(3), "predicted": None}
+    ours.reset()  # its reference and observer state now serve do-mpc
 
     def tvp_fun(t_now):
         t = clock["t"]
@@ -127,6 +130,7 @@ def do_mpc_comparison(seed: int = 0) -> dict:
         k = int(round(t / dt))
         P_N = ours._terminal[min(k, len(ours._terminal) - 1)]
         for j in range(N + 1):
+            template["_tvp", j, "d"] = observer["d"]
             template["_tvp", j, "ref"] = x_ref[j, :6]
             template["_tvp", j, "ref_prev"] = x_ref[j, 6:9]
             template["_tvp", j, "r_ref"] = rr[min(j, N - 1)]
@@ -146,12 +150,19 @@ def do_mpc_comparison(seed: int = 0) -> dict:
     for k in range(steps):
         clock["t"] = k * dt
         x0 = np.r_[state.pose, state.velocity, xi_prev, last]
+        if observer["predicted"] is not None:  # the observer of mpc.controller, same gain
+            err = np.linalg.solve(ours.response.B, state.velocity - observer["predicted"])
+            observer["d"] = np.clip(observer["d"] + ours.settings.observer_gain * err,
+                                    -np.array(ours.settings.max_disturbance),
+                                    np.array(ours.settings.max_disturbance))
+        ours.disturbance = observer["d"]  # feedforward of the reference, as in ours
         if k == 0:
             nmpc.x0 = x0
             nmpc.set_initial_guess()
         t0 = time.perf_counter()
         u = np.asarray(nmpc.make_step(x0)).ravel()
         times.append(time.perf_counter() - t0)
+        observer["predicted"] = ours.model.step_numeric(x0[:NX], u, observer["d"])[3:6]
         xi_prev = state.velocity.copy()
         state = plant.step(state, u, dt)
         last = u

@@ -430,7 +430,9 @@ class Mpc:
         dxs = z[:6 * N].reshape(N, 6)
         self._accepted = {"t": t, "r": r_abs, "x": x_ref[1:, :6] + dxs, "z": z, "y": result.y}
         self._last_sent = r_abs[0].copy()
-        self._predict(x0, self._last_sent)
+        # the velocity rows of the model are linear: its prediction from the measured state
+        # is the linearisation's, exactly
+        self._predicted = (F[0] + A[0] @ dx0 + B[0] @ (self._last_sent - r_ref[0]))[3:6]
         timings["total"] = time.perf_counter() - t_start
         return MpcTick(t, r_abs[0].copy(), "mpc", status, "", result.info.iter, timings)
 
@@ -443,9 +445,6 @@ class Mpc:
             self.disturbance = np.clip(self.disturbance + self.settings.observer_gain * error,
                                        -bound, bound)
         self._predicted = None
-
-    def _predict(self, x0: np.ndarray, setpoints: np.ndarray) -> None:
-        self._predicted = self.model.step_numeric(x0, setpoints, self.disturbance)[3:6]
 
     def _warm(self, x_ref, r_ref) -> None:
         prev = self._accepted
