@@ -307,6 +307,201 @@ def _positive_int(text: str) -> int:
     return value
 
 
+# ----------------------------------------------------------------------------- services
+
+
+def _robot_id(text: str) -> str:
+    from bridge.net import Keys
+
+    try:
+        Keys(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def _rate_factor(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}") from None
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
+    return value
+
+
+def _zenoh_guard(fn):
+    """Run a service; a bad endpoint or config file is a one-line error."""
+    def run(args):
+        try:
+            return fn(args)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+    return run
+
+
+@_zenoh_guard
+def cmd_router(args) -> int:
+    from bridge.processes import run_router
+
+    return run_router(args)
+
+
+@_zenoh_guard
+def cmd_plant(args) -> int:
+    robot = _load_robot(args.robot)
+    if args.serial:
+        return _firmware(args, robot)
+    from bridge.processes import run_plant
+
+    return run_plant(args, robot)
+
+
+def _firmware(args, robot) -> int:
+    import serial
+
+    from bridge.net import install_shutdown
+    from bridge.serial_link import FirmwareEmulator
+
+    try:
+        port = serial.Serial(args.serial, baudrate=args.baud, timeout=0)
+    except (serial.SerialException, OSError) as exc:
+        raise UsageError(f"cannot open serial port {args.serial}: {exc}") from None
+    stop = install_shutdown()
+    emu = FirmwareEmulator(port, robot, args.preset, args.seed, args.rate_factor)
+    print(f"omniwheel plant: firmware emulation on {args.serial}", flush=True)
+    try:
+        emu.run(stop)
+    finally:
+        port.close()
+    return 0
+
+
+@_zenoh_guard
+def cmd_planner(args) -> int:
+    from bridge.processes import run_planner
+
+    return run_planner(args, _load_robot(args.robot))
+
+
+@_zenoh_guard
+def cmd_mpc(args) -> int:
+    from bridge.processes import run_mpc
+
+    return run_mpc(args, _load_robot(args.robot))
+
+
+@_zenoh_guard
+def cmd_robot_bridge(args) -> int:
+    import serial
+
+    import zenoh
+
+    from bridge.net import install_shutdown, open_session
+    from bridge.serial_link import RobotBridge
+
+    robot = _load_robot(args.robot)
+    try:
+        port = serial.Serial(args.port, baudrate=args.baud, timeout=0)
+    except (serial.SerialException, OSError) as exc:
+        raise UsageError(f"cannot open serial port {args.port}: {exc}") from None
+    stop = install_shutdown()
+    session = open_session(args)
+    bridge = RobotBridge(session, port, robot, args.id, args.prefix,
+                         external_pose=args.pose == "external")
+    print(f"omniwheel robot-bridge {args.id} on {args.port}", flush=True)
+    try:
+        bridge.run(stop)
+    finally:
+        bridge.close()
+        port.close()
+        session.close()
+    del zenoh
+    return 0
+
+
+@_zenoh_guard
+def cmd_up(args) -> int:
+    from bridge.net import DEFAULT_ENDPOINT, install_shutdown
+    from bridge.processes import Supervisor
+
+    _load_robot(args.robot)  # a bad robot file is reported here, not by four children
+    endpoint = (args.listen or [DEFAULT_ENDPOINT])[0]
+    stop = install_shutdown()
+    sup = Supervisor(endpoint, ids=args.id or ["r1"], robot_file=args.robot,
+                     preset=args.preset, rate_factor=args.rate_factor, prefix=args.prefix,
+                     log_dir=args.log_dir)
+    try:
+        sup.start()
+    except RuntimeError as exc:
+        raise UsageError(str(exc)) from None
+    print(f"omniwheel up on {endpoint}: {', '.join(sup.children)}; Ctrl-C stops", flush=True)
+    try:
+        while not stop.wait(0.2):
+            for name, proc in sup.children.items():
+                if proc.poll() is not None:
+                    print(f"omniwheel up: {name} exited ({proc.returncode}); stopping",
+                          file=sys.stderr)
+                    stop.set()
+    finally:
+        sup.stop()
+    return 0
+
+
+@_zenoh_guard
+def cmd_track(args) -> int:
+    from planner import PlanError
+
+    from bridge.client import track
+    from bridge.net import Keys, open_session
+
+    robot = _load_robot(args.robot)
+    try:
+        request = json.loads(read_request_argument(args.request))
+    except json.JSONDecodeError as exc:
+        err = {"error": {"code": "invalid_request", "message": f"malformed JSON: {exc}"}}
+        print(f"omniwheel: error: {json.dumps(err)}", file=sys.stderr)
+        return EXIT_USAGE
+    session = open_session(args)
+    try:
+        report = track(session, Keys(args.id, args.prefix), request, robot.n_wheels,
+                       progress=not args.no_progress)
+    except PlanError as err:
+        print(f"omniwheel: error: {json.dumps(err.to_json())}", file=sys.stderr)
+        return EXIT_USAGE
+    finally:
+        session.close()
+    f = report.final
+    doc = {"run": report.run, "state": f.get("state"), "reason": f.get("reason", ""),
+           "duration": report.trajectory.duration,
+           "rms_position_error": f.get("rms_position_error"),
+           "max_heading_error": f.get("max_heading_error")}
+    if args.plot:
+        from bridge.demo import _plot
+
+        _plot(robot, [("track", request, report)], args.plot)
+    if args.json:
+        print(json.dumps(doc))
+    else:
+        print(f"run {doc['run']}: {doc['state']}" + (f" ({doc['reason']})" if doc["reason"]
+                                                      else "")
+              + f", {doc['duration']:.2f} s, RMS position error "
+                f"{1e3 * (doc['rms_position_error'] or 0):.2f} mm, max heading error "
+                f"{math.degrees(doc['max_heading_error'] or 0):.3f} deg")
+    return 0 if report.ok else 1
+
+
+def cmd_demo(args) -> int:
+    from bridge.demo import run_demo
+
+    robot = _load_robot(args.robot)
+    results = run_demo(robot, out=args.out, progress=not args.no_progress,
+                       robot_file=args.robot)
+    if args.json:
+        print(json.dumps(results))
+    return 0 if all(r["state"] == "done" for r in results) else 1
+
+
 # ----------------------------------------------------------------------------- parser
 
 
@@ -362,6 +557,66 @@ def build_parser() -> argparse.ArgumentParser:
     paper.add_argument("--no-progress", action="store_true", help="no progress bar")
     paper.add_argument("--json", action="store_true", help="print JSON (docs/cli.md)")
     paper.set_defaults(func=cmd_experiments_paper)
+
+    from bridge.net import add_zenoh_arguments
+
+    def service(name, help_text, func, robot=True, robot_id=True, default_id="r1"):
+        p = sub.add_parser(name, help=help_text)
+        if robot:
+            p.add_argument("--robot", metavar="FILE", help="robot TOML file (default: the paper's)")
+        if robot_id:
+            p.add_argument("--id", type=_robot_id, default=default_id,
+                           help=f"robot id (default {default_id})")
+        add_zenoh_arguments(p)
+        p.set_defaults(func=func)
+        return p
+
+    service("router", "a Zenoh router (default on tcp/127.0.0.1:7447)", cmd_router,
+            robot=False, robot_id=False)
+    pl = service("plant", "the simulated robot as a process (or its firmware, --serial)",
+                 cmd_plant)
+    pl.add_argument("--preset", choices=("realistic", "ideal"), default="realistic")
+    pl.add_argument("--seed", type=_seed, default=0, help="the simulated robot's seed")
+    pl.add_argument("--rate-factor", type=_rate_factor, default=1.0,
+                    help="simulated seconds per wall second (default 1)")
+    pl.add_argument("--serial", metavar="DEV", help="emulate the firmware on serial port DEV")
+    pl.add_argument("--baud", type=int, default=115200)
+    pn = service("planner", "the PlanRequest service", cmd_planner, default_id="*")
+    pn.add_argument("--workers", type=_positive_int, default=2)
+    service("mpc", "the tracking service (TrackRequest) of one robot", cmd_mpc)
+    rb = sub.add_parser("robot-bridge", help="a real robot on Zenoh")
+    rb_sub = rb.add_subparsers(dest="bridge_kind", required=True, parser_class=_Parser)
+    ser = rb_sub.add_parser("serial", help="over a serial link (frame format: docs/serial.md)")
+    ser.add_argument("--port", metavar="DEV", required=True, help="serial device")
+    ser.add_argument("--baud", type=int, default=115200)
+    ser.add_argument("--pose", choices=("odometry", "external"), default="odometry",
+                     help="pose from wheel odometry, or from <prefix>/<id>/pose (mocap)")
+    ser.add_argument("--robot", metavar="FILE", help="robot TOML file (default: the paper's)")
+    ser.add_argument("--id", type=_robot_id, default="r1")
+    add_zenoh_arguments(ser)
+    ser.set_defaults(func=cmd_robot_bridge)
+    up = sub.add_parser("up", help="router, plant, planner and MPC as child processes")
+    up.add_argument("--robot", metavar="FILE", help="robot TOML file (default: the paper's)")
+    up.add_argument("--id", type=_robot_id, action="append",
+                    help="robot id (repeatable: one plant and MPC each; default r1)")
+    up.add_argument("--preset", choices=("realistic", "ideal"), default="realistic")
+    up.add_argument("--rate-factor", type=_rate_factor, default=1.0)
+    up.add_argument("--log-dir", metavar="DIR", help="write each child's output there")
+    add_zenoh_arguments(up)
+    up.set_defaults(func=cmd_up)
+    tr = service("track", "plan and track a request over Zenoh, with a progress bar",
+                 cmd_track)
+    tr.add_argument("request", metavar="REQUEST", help="PlanRequest: file, - or inline JSON")
+    tr.add_argument("--plot", metavar="FILE.png", help="plot the plan and the robot's path")
+    tr.add_argument("--no-progress", action="store_true")
+    tr.add_argument("--json", action="store_true", help="print the result as JSON")
+    demo = sub.add_parser("demo", help="the showcase: everything on one machine, < 1 min")
+    demo.add_argument("--robot", metavar="FILE", help="robot TOML file (default: the paper's)")
+    demo.add_argument("--out", metavar="FILE.png", default="demo.png",
+                      help="the plot (default ./demo.png)")
+    demo.add_argument("--no-progress", action="store_true")
+    demo.add_argument("--json", action="store_true")
+    demo.set_defaults(func=cmd_demo)
     return parser
 
 

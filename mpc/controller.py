@@ -160,15 +160,8 @@ class Mpc:
         that 90 % of the stall torque on every wheel gives along the hardest body axis."""
         from plant.model import Model
 
-        model = Model(self.robot)
-        K = model.kinematic_matrix
-        tau = 0.9 * self.robot.stall_wheel_torque
-        accel = []
-        for axis in range(3):
-            pattern = np.sign(K[:, axis])
-            xi_dot = np.linalg.solve(model.mass_matrix, K.T @ (tau * pattern))
-            accel.append(np.max(np.abs(K @ xi_dot)))
-        return float(min(accel) * self.settings.dt)
+        limit = Model(self.robot).wheel_acceleration_limit(0.9 * self.robot.stall_wheel_torque)
+        return limit * self.settings.dt
 
     # ------------------------------------------------------------------ QP pattern
 
@@ -281,6 +274,15 @@ class Mpc:
         x_ref, r_ref = self._reference_inputs(times)
         F, A, B = self._linearise(x_ref[:-1], r_ref)
         self._terminal = [self._riccati(A[k], B[k]) for k in range(count)]
+        self._accepted = None
+
+    def retime(self, t0: float) -> None:
+        """Move the trajectory's start to absolute time ``t0`` (cheap: the precomputed terminal
+        costs depend on the time since the start only). Lets a service prepare a trajectory
+        first and start it at the next state sample."""
+        if self.reference is None:
+            raise RuntimeError("no trajectory set")
+        self.reference.t0 = float(t0)
         self._accepted = None
 
     def _riccati(self, A, B) -> np.ndarray:

@@ -171,6 +171,18 @@ class Model:
         rhs = ca.vertcat(force - bias_v, moment - bias_omega)
         return ca.DM(self._mass_matrix_inverse) @ rhs
 
+    def wheel_acceleration_limit(self, torque: float) -> float:
+        """Largest wheel acceleration [rad/s^2] that ``torque`` [N m] on every wheel gives
+        along the hardest body axis (v1, v2 or omega): the rate at which any wheel-speed
+        change is safely followable. Used to ramp setpoints (MPC, watchdog, stop)."""
+        K = self.kinematic_matrix
+        accel = []
+        for axis in range(3):
+            tau = torque * np.sign(K[:, axis])
+            xi_dot = np.linalg.solve(self.mass_matrix, K.T @ tau)
+            accel.append(np.max(np.abs(K @ xi_dot)))
+        return float(min(accel))
+
     @staticmethod
     def pose_rate(pose, xi):
         """World-frame pose rate (x_dot, y_dot, phi_dot), shape (3,)."""

@@ -1,0 +1,179 @@
+"""The binary streams of PROTOCOL.md (version 1): little-endian, packed, no padding.
+
+Setpoint (commander -> robot)::
+
+    u8 version | u8 n | u16 flags | u32 seq | f64 stamp | f32 ttl | n x f32 wheel_speed
+    flags bit 0: stop now
+
+State (robot -> everyone)::
+
+    u8 version | u8 n | u16 flags | u32 seq | f64 stamp | 3 x f64 pose | 3 x f64 velocity |
+    n x f32 wheel_speed | n x f32 wheel_current
+    flags bit 0: setpoint expired (watchdog engaged); bit 1: saturated
+
+A receiver drops any message whose length does not match its header, whose version it does
+not know, or that holds a non-finite number where a finite one is required:
+:func:`decode_setpoint` and :func:`decode_state` raise :class:`CodecError` naming why, and
+:class:`DropCounter` counts drops by reason.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import threading
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "VERSION", "SETPOINT_STOP", "STATE_EXPIRED", "STATE_SATURATED",
+    "CodecError", "DropCounter", "Setpoint", "State",
+    "decode_setpoint", "decode_state", "encode_setpoint", "encode_state",
+]
+
+VERSION = 1
+SETPOINT_STOP = 1 << 0
+STATE_EXPIRED = 1 << 0
+STATE_SATURATED = 1 << 1
+
+_SETPOINT_HEAD = struct.Struct("<BBHIdf")  # 20 bytes
+_STATE_HEAD = struct.Struct("<BBHId6d")  # 16 + 48 bytes
+MAX_WHEELS = 255
+
+
+class CodecError(ValueError):
+    """A message that must be dropped; ``reason`` is a short stable tag for counters."""
+
+    def __init__(self, reason: str, detail: str):
+        self.reason = reason
+        super().__init__(f"{reason}: {detail}")
+
+
+@dataclass(frozen=True, eq=False)
+class Setpoint:
+    wheel_speed: np.ndarray  # (n,) rad/s
+    stamp: float  # s, sender's (the robot's) clock
+    ttl: float  # s
+    seq: int = 0
+    flags: int = 0
+
+    @property
+    def stop(self) -> bool:
+        return bool(self.flags & SETPOINT_STOP)
+
+
+@dataclass(frozen=True, eq=False)
+class State:
+    pose: np.ndarray  # (3,) x, y [m], phi [rad], world
+    velocity: np.ndarray  # (3,) v1, v2 [m/s], omega [rad/s], body
+    wheel_speed: np.ndarray  # (n,) rad/s
+    wheel_current: np.ndarray  # (n,) A, NaN where not measured
+    stamp: float  # s, robot (or simulation) clock
+    seq: int = 0
+    flags: int = 0
+
+    @property
+    def expired(self) -> bool:
+        return bool(self.flags & STATE_EXPIRED)
+
+    @property
+    def saturated(self) -> bool:
+        return bool(self.flags & STATE_SATURATED)
+
+
+def _check_u(value: int, bits: int, name: str) -> int:
+    value = int(value)
+    if not 0 <= value < (1 << bits):
+        raise ValueError(f"{name} must fit in {bits} bits, got {value}")
+    return value
+
+
+def encode_setpoint(sp: Setpoint) -> bytes:
+    speeds = np.asarray(sp.wheel_speed, dtype="<f4").reshape(-1)
+    if not 1 <= speeds.size <= MAX_WHEELS:
+        raise ValueError(f"a setpoint carries 1..{MAX_WHEELS} wheels, got {speeds.size}")
+    if not (np.all(np.isfinite(speeds)) and math.isfinite(sp.stamp) and math.isfinite(sp.ttl)):
+        raise ValueError("setpoint values must be finite")
+    head = _SETPOINT_HEAD.pack(VERSION, speeds.size, _check_u(sp.flags, 16, "flags"),
+                               _check_u(sp.seq, 32, "seq"), float(sp.stamp), float(sp.ttl))
+    return head + speeds.tobytes()
+
+
+def decode_setpoint(data: bytes, wheels: int | None = None) -> Setpoint:
+    """Parse a Setpoint; ``wheels``: the receiver's wheel count (a mismatch is a drop)."""
+    data = bytes(data)
+    if len(data) < _SETPOINT_HEAD.size:
+        raise CodecError("truncated", f"{len(data)} bytes, the header alone is "
+                                      f"{_SETPOINT_HEAD.size}")
+    version, n, flags, seq, stamp, ttl = _SETPOINT_HEAD.unpack_from(data)
+    if version != VERSION:
+        raise CodecError("version", f"unknown version {version}")
+    if len(data) != _SETPOINT_HEAD.size + 4 * n:
+        raise CodecError("length", f"{len(data)} bytes for n = {n}")
+    if wheels is not None and n != wheels:
+        raise CodecError("wheels", f"n = {n}, this robot has {wheels} wheels")
+    speeds = np.frombuffer(data, dtype="<f4", count=n, offset=_SETPOINT_HEAD.size).astype(float)
+    if not (math.isfinite(stamp) and math.isfinite(ttl) and np.all(np.isfinite(speeds))):
+        raise CodecError("non_finite", "a stamp, ttl or wheel speed is not finite")
+    if ttl < 0:
+        raise CodecError("ttl", f"negative ttl {ttl}")
+    return Setpoint(speeds, stamp, ttl, seq, flags)
+
+
+def encode_state(st: State) -> bytes:
+    speeds = np.asarray(st.wheel_speed, dtype="<f4").reshape(-1)
+    currents = np.asarray(st.wheel_current, dtype="<f4").reshape(-1)
+    if not 1 <= speeds.size <= MAX_WHEELS or currents.size != speeds.size:
+        raise ValueError("wheel_speed and wheel_current must have the same 1..255 entries")
+    pose = np.asarray(st.pose, float).reshape(3)
+    vel = np.asarray(st.velocity, float).reshape(3)
+    if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(vel))
+            and np.all(np.isfinite(speeds)) and math.isfinite(st.stamp)):
+        raise ValueError("state values must be finite (currents may be NaN)")
+    head = _STATE_HEAD.pack(VERSION, speeds.size, _check_u(st.flags, 16, "flags"),
+                            _check_u(st.seq, 32, "seq"), float(st.stamp), *pose, *vel)
+    return head + speeds.tobytes() + currents.tobytes()
+
+
+def decode_state(data: bytes, wheels: int | None = None) -> State:
+    data = bytes(data)
+    if len(data) < _STATE_HEAD.size:
+        raise CodecError("truncated", f"{len(data)} bytes, the header alone is {_STATE_HEAD.size}")
+    version, n, flags, seq, stamp, *rest = _STATE_HEAD.unpack_from(data)
+    if version != VERSION:
+        raise CodecError("version", f"unknown version {version}")
+    if len(data) != _STATE_HEAD.size + 8 * n:
+        raise CodecError("length", f"{len(data)} bytes for n = {n}")
+    if wheels is not None and n != wheels:
+        raise CodecError("wheels", f"n = {n}, this robot has {wheels} wheels")
+    pose, vel = np.array(rest[:3]), np.array(rest[3:])
+    tail = np.frombuffer(data, dtype="<f4", count=2 * n, offset=_STATE_HEAD.size).astype(float)
+    speeds, currents = tail[:n], tail[n:]
+    if not (math.isfinite(stamp) and np.all(np.isfinite(pose)) and np.all(np.isfinite(vel))
+            and np.all(np.isfinite(speeds))):
+        raise CodecError("non_finite", "stamp, pose, velocity or a wheel speed is not finite")
+    return State(pose, vel, speeds, currents, stamp, seq, flags)
+
+
+class DropCounter:
+    """Thread-safe counts of accepted and dropped messages, per key and reason."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self.accepted: Counter = Counter()
+        self.dropped: Counter = Counter()
+
+    def accept(self, key: str) -> None:
+        with self._lock:
+            self.accepted[key] += 1
+
+    def drop(self, key: str, reason: str) -> None:
+        with self._lock:
+            self.dropped[f"{key}:{reason}"] += 1
+
+    def snapshot(self) -> dict:
+        with self._lock:
+            return {"accepted": dict(self.accepted), "dropped": dict(self.dropped),
+                    "dropped_total": sum(self.dropped.values())}

@@ -1,0 +1,132 @@
+"""``omniwheel demo``: the whole system on one machine, over Zenoh, in under a minute.
+
+Starts a router, the plant (realistic preset), the planner and the MPC as child processes on a
+free loopback port, then, as a client over Zenoh: plans and tracks the paper's circle with
+rotation (V = 1 m/s, R = 0.65 m), then a slalom between three posts with a half turn (in 5 s
+at least copper loss: smooth torques a PID-driven robot can follow, where a minimum-time
+slalom at the torque limit cannot be tracked to the MPC's goals); prints the tracking
+metrics, writes a plot, shuts everything down.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import time
+
+import numpy as np
+
+__all__ = ["SHOWCASE", "free_endpoint", "run_demo"]
+
+SHOWCASE = [
+    ("circle with rotation (paper, Figure 10)",
+     {"task": {"type": "circle", "radius": 0.65, "speed": 1.0, "rotate": True}}),
+    ("slalom between posts with a half turn",
+     {"task": {"type": "waypoints", "points": [[0.9, -0.25], [1.7, 0.25], [2.5, -0.25, math.pi]],
+               "duration": 5.0},
+      "objective": "energy",
+      "obstacles": [{"type": "circle", "center": [0.9, 0.25], "radius": 0.12},
+                    {"type": "circle", "center": [1.7, -0.25], "radius": 0.12},
+                    {"type": "circle", "center": [2.5, 0.25], "radius": 0.12}]}),
+]
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def _final_error(report) -> float:
+    """Distance from the plan's end at the plan's end time (robot clock)."""
+    if len(report.path) < 2:
+        return float("nan")
+    t_end = report.t0 + report.trajectory.duration
+    x = np.interp(t_end, report.path_t, report.path[:, 0])
+    y = np.interp(t_end, report.path_t, report.path[:, 1])
+    return float(np.hypot(x - report.trajectory.pose[-1, 0], y - report.trajectory.pose[-1, 1]))
+
+
+def run_demo(robot, out: str = "demo.png", endpoint: str | None = None, progress: bool = True,
+             log_dir: str | None = None, robot_file: str | None = None) -> list[dict]:
+    import zenoh
+
+    from bridge.client import track
+    from bridge.net import Keys, zenoh_config
+    from bridge.processes import Supervisor
+
+    endpoint = endpoint or free_endpoint()
+    t_begin = time.monotonic()
+    results = []
+    sup = Supervisor(endpoint, ids=["r1"], robot_file=robot_file, log_dir=log_dir)
+    print(f"starting router, plant, planner and MPC on {endpoint} ...", flush=True)
+    sup.start()
+    print(f"up in {time.monotonic() - t_begin:.1f} s", flush=True)
+    reports = []
+    try:
+        session = zenoh.open(zenoh_config([endpoint]))
+        try:
+            keys = Keys("r1")
+            for title, request in SHOWCASE:
+                report = track(session, keys, request, robot.n_wheels, progress=progress)
+                reports.append((title, request, report))
+                f = report.final
+                row = {"name": title, "state": f.get("state"), "reason": f.get("reason", ""),
+                       "duration_s": report.trajectory.duration,
+                       "rms_position_error_m": f.get("rms_position_error"),
+                       "max_heading_error_deg": math.degrees(f.get("max_heading_error", 0.0)),
+                       "final_position_error_m": _final_error(report),
+                       "plan_status": report.trajectory.status}
+                results.append(row)
+                print(f"{title}: {row['state']}"
+                      + (f" ({row['reason']})" if row["reason"] else "")
+                      + f", {row['duration_s']:.2f} s, RMS position error "
+                        f"{1e3 * row['rms_position_error_m']:.2f} mm, max heading error "
+                        f"{row['max_heading_error_deg']:.3f} deg, final position error "
+                        f"{1e3 * row['final_position_error_m']:.2f} mm", flush=True)
+        finally:
+            session.close()
+    finally:
+        codes = sup.stop()
+    _plot(robot, reports, out)
+    print(f"wrote {out}; all processes stopped ({', '.join(f'{k} {v}' for k, v in codes.items())})"
+          f"; {time.monotonic() - t_begin:.1f} s in all", flush=True)
+    return results
+
+
+def _plot(robot, reports, out) -> None:
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Circle
+
+    from planner.request import parse_request
+
+    fig = Figure(figsize=(12, 5.5), layout="constrained")
+    for i, (title, request, report) in enumerate(reports):
+        ax = fig.add_subplot(1, len(reports), i + 1)
+        req = parse_request({**request, "start": {"pose": list(report.trajectory.pose[0])}})
+        for o in req.obstacles:
+            ax.add_patch(Circle(o.center, o.radius, color="0.5", alpha=0.6))
+            ax.add_patch(Circle(o.center, o.radius + robot.body.footprint_radius, fill=False,
+                                ls="--", color="0.5", lw=0.8))
+        ref = report.trajectory.pose
+        ax.plot(ref[:, 0], ref[:, 1], "k--", lw=1, label="plan")
+        if len(report.path):
+            keep = (report.path_t >= report.t0) & (
+                report.path_t <= report.t0 + report.trajectory.duration + 0.05)
+            p = report.path[keep]
+            ax.plot(p[:, 0], p[:, 1], "C0", lw=1.5, label="robot (over Zenoh)")
+            for k in np.linspace(0, len(p) - 1, 8).round().astype(int) if len(p) else []:
+                x, y, phi = p[k]
+                ax.add_patch(Circle((x, y), robot.body.footprint_radius, fill=False, color="C0",
+                                    lw=0.5, alpha=0.6))
+                ax.arrow(x, y, 0.18 * np.cos(phi), 0.18 * np.sin(phi), color="C0",
+                         width=0.004, head_width=0.03, length_includes_head=True)
+        f = report.final
+        ax.set_title(f"{title}\n{f.get('state')}: RMS {1e3 * f.get('rms_position_error', 0):.1f}"
+                     f" mm, max heading {math.degrees(f.get('max_heading_error', 0)):.2f} deg",
+                     fontsize=9)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.legend(fontsize=8, loc="best")
+    fig.savefig(out, dpi=110)

@@ -1,0 +1,140 @@
+"""Zenoh plumbing shared by every process: configuration, key space, shutdown.
+
+Every process takes ``--connect ENDPOINT`` and ``--listen ENDPOINT`` (repeatable) and
+``--zenoh-config FILE.json5``. Without them it runs in peer mode, connects to the router at
+``tcp/127.0.0.1:7447`` (``omniwheel router``), with multicast scouting off. A config file is
+taken as it is, with ``--connect``/``--listen`` added on top.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+__all__ = ["DEFAULT_ENDPOINT", "Keys", "add_zenoh_arguments", "install_shutdown",
+           "open_session", "publisher", "zenoh_config", "ROLES"]
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_PREFIX = "omniwheel"
+ROLES = ("plant", "robot", "mpc", "planner")
+
+
+def add_zenoh_arguments(parser) -> None:
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--connect", metavar="ENDPOINT", action="append", default=[],
+                   help=f"endpoint to connect to (repeatable; default {DEFAULT_ENDPOINT})")
+    g.add_argument("--listen", metavar="ENDPOINT", action="append", default=[],
+                   help="endpoint to listen on (repeatable)")
+    g.add_argument("--zenoh-config", metavar="FILE.json5",
+                   help="a zenoh configuration file, taken as it is")
+    g.add_argument("--prefix", default=DEFAULT_PREFIX, help="key prefix (default omniwheel)")
+
+
+def zenoh_config(connect=(), listen=(), config_file: str | None = None,
+                 mode: str = "peer") -> zenoh.Config:
+    """The session configuration (see the module doc)."""
+    for endpoint in (*connect, *listen):
+        if not isinstance(endpoint, str) or "/" not in endpoint:
+            raise ValueError(f"not a zenoh endpoint: {endpoint!r} (expected e.g. "
+                             f"tcp/127.0.0.1:7447)")
+    if config_file:
+        path = Path(config_file)
+        if not path.is_file():
+            raise ValueError(f"zenoh config file not found: {path}")
+        try:
+            conf = zenoh.Config.from_file(str(path))
+        except Exception as exc:  # zenoh raises its own error types for bad files
+            raise ValueError(f"cannot read zenoh config {path}: {exc}") from None
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(mode))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        if not connect and mode != "router":
+            connect = [DEFAULT_ENDPOINT]
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    return conf
+
+
+def open_session(args, mode: str = "peer") -> zenoh.Session:
+    return zenoh.open(zenoh_config(args.connect, args.listen, args.zenoh_config, mode))
+
+
+@dataclass(frozen=True)
+class Keys:
+    """The key space of PROTOCOL.md for robot ``robot_id`` (``*`` matches every robot)."""
+
+    robot_id: str
+    prefix: str = DEFAULT_PREFIX
+
+    def __post_init__(self):
+        bad = set("/*?#$ ") & set(self.robot_id) - ({"*"} if self.robot_id == "*" else set())
+        if not self.robot_id or bad:
+            raise ValueError(f"robot id {self.robot_id!r} must be a non-empty name without "
+                             "/, *, ?, #, $ or spaces")
+
+    def _k(self, name: str) -> str:
+        return f"{self.prefix}/{self.robot_id}/{name}"
+
+    plan = property(lambda self: self._k("plan"))
+    track = property(lambda self: self._k("track"))
+    status = property(lambda self: self._k("status"))
+    setpoint = property(lambda self: self._k("setpoint"))
+    state = property(lambda self: self._k("state"))
+    pose = property(lambda self: self._k("pose"))  # extension: external pose source
+
+    def alive(self, role: str) -> str:
+        return self._k(f"alive/{role}")
+
+    def stats(self, role: str) -> str:  # extension: counters of a process, JSON
+        return self._k(f"stats/{role}")
+
+    @staticmethod
+    def robot_of(key: str, prefix: str = DEFAULT_PREFIX) -> str:
+        parts = str(key).split("/")
+        return parts[1] if len(parts) > 2 and parts[0] == prefix else ""
+
+
+def publisher(session: zenoh.Session, key: str, realtime: bool = False):
+    """A publisher; ``realtime`` for control streams: drop under congestion, express, top
+    priority (a late setpoint is worth nothing)."""
+    if realtime:
+        return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
+                                         priority=zenoh.Priority.REAL_TIME, express=True)
+    return session.declare_publisher(key)
+
+
+def install_shutdown() -> threading.Event:
+    """An event set by SIGINT or SIGTERM (the main thread's handlers)."""
+    stop = threading.Event()
+
+    def handler(signum, frame):
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop
+
+
+def reply_json(query, key: str, doc: dict) -> None:
+    query.reply(key, zenoh.ZBytes(json.dumps(doc, allow_nan=False).encode()))
+
+
+def reply_error(query, code: str, message: str, field: str | None = None) -> None:
+    err = {"code": code, "message": message}
+    if field is not None:
+        err["field"] = field
+    query.reply_err(zenoh.ZBytes(json.dumps({"error": err}).encode()))
+
+
+def payload_bytes(obj) -> bytes:
+    """The payload of a sample or query as bytes (b"" when there is none)."""
+    p = getattr(obj, "payload", None)
+    return b"" if p is None else p.to_bytes()

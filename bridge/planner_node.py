@@ -1,0 +1,115 @@
+"""``omniwheel planner``: the PlanRequest queryable.
+
+Declares ``<prefix>/<id>/plan`` (one robot, or ``*`` for all). The Zenoh callback only queues
+the query; a pool of worker threads, each with its own :class:`planner.Planner`, solves and
+replies, so requests never block the transport or each other's queueing. Errors are
+PROTOCOL.md's error objects (``invalid_request``, ``infeasible``, ``solver_failed``,
+``busy`` when the queue is full); no request, however bad, takes the service down or changes
+its later answers (each worker's only memory is its cache of problem structures).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+import traceback
+
+import zenoh
+
+from bridge.net import Keys, payload_bytes, reply_error, reply_json
+from plant.robot import Robot
+from planner import PlanError, Planner, parse_request
+
+__all__ = ["PlannerNode"]
+
+log = logging.getLogger(__name__)
+
+MAX_REQUEST_BYTES = 4 << 20  # a request larger than 4 MiB is refused unread
+
+
+class PlannerNode:
+    def __init__(self, session: zenoh.Session, robot: Robot, robot_id: str = "*",
+                 workers: int = 2, queue_size: int = 256, prefix: str = "omniwheel"):
+        self.session = session
+        self.robot = robot
+        self.keys = Keys(robot_id, prefix)
+        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self.stats = {"received": 0, "answered": 0, "errors": {}, "busy": 0}
+        self._workers = [threading.Thread(target=self._work, name=f"planner-{i}", daemon=True)
+                         for i in range(workers)]
+        for w in self._workers:
+            w.start()
+        self._queryable = session.declare_queryable(self.keys.plan, self._on_query)
+        self._stats_q = session.declare_queryable(self.keys.stats("planner"), self._on_stats)
+        self._token = session.liveliness().declare_token(self.keys.alive("planner"))
+
+    def _count(self, key, sub=None):
+        with self._lock:
+            if sub is None:
+                self.stats[key] += 1
+            else:
+                self.stats[key][sub] = self.stats[key].get(sub, 0) + 1
+
+    def _on_query(self, query) -> None:
+        self._count("received")
+        try:
+            self._queue.put_nowait((query, time.monotonic()))
+        except queue.Full:
+            self._count("busy")
+            reply_error(query, "busy", "the planner's queue is full; try again")
+            query.drop()
+
+    def _on_stats(self, query) -> None:
+        with self._lock:
+            doc = {"role": "planner", "queued": self._queue.qsize(), **json.loads(
+                json.dumps(self.stats))}
+        reply_json(query, self.keys.stats("planner"), doc)
+
+    def _work(self) -> None:
+        planner = Planner(self.robot)
+        while not self._stop.is_set():
+            try:
+                query, _ = self._queue.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            try:
+                self._serve(planner, query)
+            finally:
+                try:
+                    query.drop()
+                except Exception:
+                    pass
+
+    def _serve(self, planner: Planner, query) -> None:
+        key = str(query.key_expr)
+        data = payload_bytes(query)
+        try:
+            if len(data) > MAX_REQUEST_BYTES:
+                raise PlanError("invalid_request", f"request of {len(data)} bytes exceeds "
+                                                   f"{MAX_REQUEST_BYTES}")
+            request = parse_request(data)
+            traj = planner.plan(request)
+            reply_json(query, key, traj.to_json())
+            self._count("answered")
+        except PlanError as err:
+            self._count("errors", err.code)
+            reply_error(query, err.code, err.message, err.field)
+        except Exception as exc:  # a bug must not take the service down
+            log.error("planner failed on a request: %s", traceback.format_exc())
+            self._count("errors", "solver_failed")
+            reply_error(query, "solver_failed", f"internal error: {type(exc).__name__}: {exc}")
+
+    def close(self) -> None:
+        self._stop.set()
+        for entity in (self._token, self._queryable, self._stats_q):
+            try:
+                entity.undeclare()
+            except Exception:
+                pass
+        for w in self._workers:
+            w.join(timeout=1.0)

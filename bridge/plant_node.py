@@ -1,0 +1,174 @@
+"""``omniwheel plant``: the simulated robot as a process on Zenoh.
+
+Subscribes to ``<prefix>/<id>/setpoint``, publishes ``<prefix>/<id>/state`` at 100 Hz of
+simulated time (``rate_factor`` times the wall clock), holds the liveliness token
+``<prefix>/<id>/alive/plant``, and runs the watchdog: a setpoint older than its ttl (its stamp
+against the plant's clock, the clock it publishes in State) or flagged "stop now" brings the
+wheels to rest at the torque-limited wheel deceleration (``Model.wheel_acceleration_limit``
+at 90 % of the stall torque), never by a step. Malformed setpoints are dropped and counted;
+the counters answer on ``<prefix>/<id>/stats/plant``.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from bridge.codec import (STATE_EXPIRED, STATE_SATURATED, CodecError, DropCounter, State,
+                          decode_setpoint, encode_state)
+from bridge.net import Keys, payload_bytes, publisher, reply_json
+from plant.model import Model
+from plant.robot import Robot
+from plant.simulator import Plant
+
+__all__ = ["PlantNode", "Watchdog"]
+
+log = logging.getLogger(__name__)
+
+PUBLISH_PERIOD = 0.01  # s of simulated time (100 Hz)
+
+
+class Watchdog:
+    """The plant's setpoint holder: the latest valid setpoint, held at most its ttl.
+
+    ``command(t, dt)`` returns the wheel speeds to apply over the next ``dt`` at plant time
+    ``t`` and whether the watchdog is engaged (ramping to rest)."""
+
+    def __init__(self, n: int, wheel_limit: float, decel: float):
+        self.n = n
+        self.wheel_limit = wheel_limit
+        self.decel = decel  # rad/s^2
+        self._lock = threading.Lock()
+        self._latest = None
+        self._last_seq = None
+        self._command = np.zeros(n)
+        self.expirations = 0
+        self._engaged = True
+
+    def offer(self, sp) -> bool:
+        """Take ``sp`` if it is newer than the held one (per-sender seq, latest value)."""
+        with self._lock:
+            if self._latest is not None and sp.stamp < self._latest.stamp:
+                return False
+            self._latest = sp
+            return True
+
+    def command(self, t: float, dt: float):
+        with self._lock:
+            sp = self._latest
+            fresh = (sp is not None and not sp.stop and t - sp.stamp <= sp.ttl
+                     and t - sp.stamp > -1.0)
+            if fresh:
+                target = np.clip(sp.wheel_speed, -self.wheel_limit, self.wheel_limit)
+                self._command = target
+                engaged = False
+            else:
+                step = self.decel * dt
+                self._command = self._command - np.clip(self._command, -step, step)
+                engaged = True
+            if engaged and not self._engaged:
+                self.expirations += 1
+            self._engaged = engaged
+            return self._command.copy(), engaged
+
+
+class PlantNode:
+    """The plant process' body: a simulator, a watchdog, a publisher, a clock."""
+
+    def __init__(self, session: zenoh.Session, robot: Robot, robot_id: str = "r1",
+                 preset: str = "realistic", seed: int = 0, rate_factor: float = 1.0,
+                 prefix: str = "omniwheel", pose=(0.0, 0.0, 0.0)):
+        if not (rate_factor > 0 and np.isfinite(rate_factor)):
+            raise ValueError(f"rate factor must be positive, got {rate_factor}")
+        self.session = session
+        self.robot = robot
+        self.keys = Keys(robot_id, prefix)
+        self.rate_factor = rate_factor
+        self.plant = Plant(robot, preset, seed=seed)
+        self.state = self.plant.initial_state(pose)
+        decel = Model(robot).wheel_acceleration_limit(0.9 * robot.stall_wheel_torque)
+        self.watchdog = Watchdog(robot.n_wheels, robot.limits.wheel_speed, decel)
+        self.counter = DropCounter()
+        self.seq = 0
+        self.published = 0
+        self._stop = threading.Event()
+        self._state_pub = publisher(session, self.keys.state, realtime=True)
+        self._sub = session.declare_subscriber(self.keys.setpoint, self._on_setpoint)
+        self._stats = session.declare_queryable(self.keys.stats("plant"), self._on_stats)
+        self._token = session.liveliness().declare_token(self.keys.alive("plant"))
+
+    def _on_setpoint(self, sample) -> None:
+        try:
+            sp = decode_setpoint(payload_bytes(sample), self.robot.n_wheels)
+        except CodecError as err:
+            self.counter.drop("setpoint", err.reason)
+            return
+        except Exception:  # never let a message take the process down
+            self.counter.drop("setpoint", "unreadable")
+            return
+        if self.watchdog.offer(sp):
+            self.counter.accept("setpoint")
+        else:
+            self.counter.drop("setpoint", "stale")
+
+    def _on_stats(self, query) -> None:
+        doc = {"role": "plant", "id": self.keys.robot_id, "t": self.state.t,
+               "published": self.published, "watchdog_expirations": self.watchdog.expirations,
+               **self.counter.snapshot()}
+        reply_json(query, self.keys.stats("plant"), doc)
+
+    def step(self) -> None:
+        """Advance one publishing period, one PID tick at a time (a setpoint that arrives
+        takes effect on the next tick, as in firmware), and publish the state."""
+        period = self.robot.pid.period
+        ticks = max(1, int(round(PUBLISH_PERIOD / period)))
+        engaged = False
+        for _ in range(ticks):
+            command, off = self.watchdog.command(self.state.t, period)
+            engaged |= off
+            self.state = self.plant.step(self.state, command, period)
+        self.publish(engaged)
+
+    def publish(self, engaged: bool) -> None:
+        flags = (STATE_EXPIRED if engaged else 0) | (
+            STATE_SATURATED if np.any(self.state.saturated) else 0)
+        msg = State(self.state.pose, self.state.velocity, self.state.measured_speed,
+                    self.state.current, self.state.t, self.seq, flags)
+        self._state_pub.put(encode_state(msg))
+        self.seq = (self.seq + 1) & 0xFFFFFFFF
+        self.published += 1
+
+    def run(self, stop: threading.Event | None = None, duration: float | None = None) -> None:
+        """Publish at 100 Hz of simulated time until ``stop`` is set (or ``duration`` s of
+        simulated time have passed). Each PID tick waits for its wall-clock time, so that
+        setpoints arriving during a period act from the next 5 ms tick."""
+        stop = stop or self._stop
+        tick = self.robot.pid.period
+        ticks = max(1, int(round(PUBLISH_PERIOD / tick)))
+        next_wall = time.monotonic()
+        t_end = None if duration is None else self.state.t + duration
+        while not stop.is_set() and (t_end is None or self.state.t < t_end - 1e-9):
+            engaged = False
+            for _ in range(ticks):
+                command, off = self.watchdog.command(self.state.t, tick)
+                engaged |= off
+                self.state = self.plant.step(self.state, command, tick)
+                next_wall += tick / self.rate_factor
+                delay = next_wall - time.monotonic()
+                if delay > 0:
+                    stop.wait(delay)
+                elif delay < -0.5:  # far behind (machine suspended): do not catch up
+                    next_wall = time.monotonic()
+            self.publish(engaged)
+
+    def close(self) -> None:
+        self._stop.set()
+        for entity in (self._token, self._sub, self._stats, self._state_pub):
+            try:
+                entity.undeclare()
+            except Exception:  # already gone with the session
+                pass

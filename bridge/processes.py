@@ -1,0 +1,221 @@
+"""The long-running processes (router, plant, planner, MPC) and the ``up`` supervisor.
+
+Each ``run_*`` opens its Zenoh session, serves until SIGINT or SIGTERM, then closes cleanly
+within a second (the MPC commands rest first).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import zenoh
+
+from bridge.net import DEFAULT_ENDPOINT, Keys, install_shutdown, open_session, zenoh_config
+
+__all__ = ["Supervisor", "run_mpc", "run_plant", "run_planner", "run_router", "wait_alive"]
+
+log = logging.getLogger(__name__)
+
+
+def _serve(stop: threading.Event, close) -> None:
+    try:
+        while not stop.wait(0.1):
+            pass
+    finally:
+        close()
+
+
+def run_router(args) -> int:
+    listen = args.listen or [DEFAULT_ENDPOINT]
+    stop = install_shutdown()
+    session = zenoh.open(zenoh_config(args.connect, listen, args.zenoh_config, mode="router"))
+    print(f"omniwheel router listening on {', '.join(listen)}", flush=True)
+    _serve(stop, session.close)
+    return 0
+
+
+def run_plant(args, robot) -> int:
+    from bridge.plant_node import PlantNode
+
+    stop = install_shutdown()
+    session = open_session(args)
+    node = PlantNode(session, robot, args.id, args.preset, args.seed, args.rate_factor,
+                     args.prefix)
+    print(f"omniwheel plant {args.id} ({args.preset}, x{args.rate_factor:g})", flush=True)
+    try:
+        node.run(stop)
+    finally:
+        node.close()
+        session.close()
+    return 0
+
+
+def run_planner(args, robot) -> int:
+    from bridge.planner_node import PlannerNode
+
+    stop = install_shutdown()
+    session = open_session(args)
+    node = PlannerNode(session, robot, args.id, workers=args.workers, prefix=args.prefix)
+    print(f"omniwheel planner for {args.id} ({args.workers} workers)", flush=True)
+
+    def close():
+        node.close()
+        session.close()
+
+    _serve(stop, close)
+    return 0
+
+
+def run_mpc(args, robot) -> int:
+    from bridge.mpc_node import MpcNode
+
+    stop = install_shutdown()
+    session = open_session(args)
+    node = MpcNode(session, robot, args.id, args.prefix)
+    print(f"omniwheel mpc {args.id}", flush=True)
+
+    def close():
+        node.close()
+        session.close()
+
+    _serve(stop, close)
+    return 0
+
+
+def wait_alive(session: zenoh.Session, keys: list[str], timeout: float) -> set[str]:
+    """Wait until a liveliness token exists on every key; returns the missing ones."""
+    missing = set(keys)
+    found = threading.Event()
+    lock = threading.Lock()
+
+    def on_token(sample):
+        if sample.kind == zenoh.SampleKind.PUT:
+            with lock:
+                missing.discard(str(sample.key_expr))
+                if not missing:
+                    found.set()
+
+    subs = [session.liveliness().declare_subscriber(k, on_token, history=True) for k in keys]
+    try:
+        found.wait(timeout)
+    finally:
+        for s in subs:
+            s.undeclare()
+    return set(missing)
+
+
+class Supervisor:
+    """Child processes of one deployment: started in order, stopped together.
+
+    ``omniwheel up`` and ``omniwheel demo`` use it; tests too."""
+
+    def __init__(self, endpoint: str, ids=("r1",), robot_file: str | None = None,
+                 preset: str = "realistic", rate_factor: float = 1.0, prefix: str = "omniwheel",
+                 router: bool = True, log_dir: str | None = None, seeds=None):
+        self.endpoint = endpoint
+        self.ids = list(ids)
+        self.robot_file = robot_file
+        self.preset = preset
+        self.rate_factor = rate_factor
+        self.prefix = prefix
+        self.router = router
+        self.log_dir = log_dir
+        self.seeds = list(seeds) if seeds is not None else list(range(len(self.ids)))
+        self.children: dict[str, subprocess.Popen] = {}
+
+    def _common(self) -> list[str]:
+        out = ["--connect", self.endpoint, "--prefix", self.prefix]
+        if self.robot_file:
+            out += ["--robot", self.robot_file]
+        return out
+
+    def spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
+        cmd = [sys.executable, "-m", "bridge.cli", *argv]
+        out = subprocess.DEVNULL
+        if self.log_dir:
+            out = open(os.path.join(self.log_dir, f"{name}.log"), "w")
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+        self.children[name] = proc
+        return proc
+
+    def start(self, timeout: float = 60.0) -> None:
+        if self.router:
+            self.spawn("router", ["router", "--listen", self.endpoint, "--prefix", self.prefix])
+        common = self._common()
+        self.spawn("planner", ["planner", "--id", "*", *common])
+        for rid, seed in zip(self.ids, self.seeds):
+            self.spawn(f"plant-{rid}", ["plant", "--id", rid, "--preset", self.preset,
+                                        "--seed", str(seed), "--rate-factor",
+                                        str(self.rate_factor), *common])
+            self.spawn(f"mpc-{rid}", ["mpc", "--id", rid, *common])
+        keys = []
+        for rid in self.ids:
+            k = Keys(rid, self.prefix)
+            keys += [k.alive("plant"), k.alive("mpc")]
+        session = zenoh.open(zenoh_config([self.endpoint]))
+        try:
+            deadline = time.monotonic() + timeout
+            missing = set(keys)
+            while missing and time.monotonic() < deadline:
+                self._check_children()
+                missing = wait_alive(session, sorted(missing), 0.5)
+            planner_up = self._planner_alive(session, deadline)
+        finally:
+            session.close()
+        if missing or not planner_up:
+            self.stop()
+            raise RuntimeError(f"processes did not come up within {timeout} s: "
+                               f"{sorted(missing) or ['planner']}")
+
+    def _planner_alive(self, session, deadline) -> bool:
+        key = f"{self.prefix}/*/alive/planner"
+        while time.monotonic() < deadline:
+            self._check_children()
+            replies = list(session.liveliness().get(key, timeout=0.5))
+            if any(r.ok is not None for r in replies):
+                return True
+        return False
+
+    def _check_children(self) -> None:
+        for name, proc in self.children.items():
+            if proc.poll() is not None:
+                raise RuntimeError(f"{name} exited with status {proc.returncode} at start-up")
+
+    def stop(self, timeout: float = 3.0) -> dict[str, int]:
+        """SIGTERM to every child (MPCs first, so that they command rest while the plants
+        still listen), then SIGKILL whatever is left after ``timeout``."""
+        order = sorted(self.children, key=lambda n: (not n.startswith("mpc"),
+                                                     n.startswith("router")))
+        for name in order:
+            proc = self.children[name]
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+            if name.startswith("mpc"):
+                try:
+                    proc.wait(timeout=1.5)
+                except subprocess.TimeoutExpired:
+                    pass
+        deadline = time.monotonic() + timeout
+        codes = {}
+        for name, proc in self.children.items():
+            try:
+                codes[name] = proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                codes[name] = proc.wait()
+        return codes
+
+    def __enter__(self):
+        self.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop()
