@@ -494,9 +494,13 @@ def cmd_track(args) -> int:
 def cmd_demo(args) -> int:
     from bridge.demo import run_demo
 
+    import contextlib
+
     robot = _load_robot(args.robot)
-    results = run_demo(robot, out=args.out, progress=not args.no_progress,
-                       robot_file=args.robot)
+    human = contextlib.redirect_stdout(sys.stderr) if args.json else contextlib.nullcontext()
+    with human:  # with --json, stdout carries the JSON alone
+        results = run_demo(robot, out=args.out, progress=not args.no_progress,
+                           robot_file=args.robot)
     if args.json:
         print(json.dumps(results))
     return 0 if all(r["state"] == "done" for r in results) else 1

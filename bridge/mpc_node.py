@@ -31,7 +31,7 @@ import zenoh
 
 from bridge.codec import SETPOINT_STOP, CodecError, DropCounter, Setpoint, decode_state, \
     encode_setpoint
-from bridge.net import Keys, payload_bytes, publisher, reply_error, reply_json
+from bridge.net import Keys, Trace, payload_bytes, publisher, reply_error, reply_json
 from mpc.controller import Mpc, MpcSettings
 from plant.robot import Robot
 from planner import PlanError, Trajectory, parse_request
@@ -78,6 +78,7 @@ class MpcNode:
         self._seq = 0
         self._requests: queue.Queue = queue.Queue(maxsize=32)
         self.finished: list[dict] = []
+        self.trace = Trace(f"mpc-{robot_id}")
         self._sp_pub = publisher(session, self.keys.setpoint, realtime=True)
         self._status_pub = publisher(session, self.keys.status)
         self._state_sub = session.declare_subscriber(self.keys.state, self._on_state)
@@ -295,7 +296,9 @@ class MpcNode:
     def _send(self, speeds, stamp: float, flags: int = 0) -> None:
         sp = Setpoint(np.asarray(speeds, float), stamp, SETPOINT_TTL, self._seq, flags)
         self._seq = (self._seq + 1) & 0xFFFFFFFF
-        self._sp_pub.put(encode_setpoint(sp))
+        data = encode_setpoint(sp)
+        self.trace(sp.seq, stamp)
+        self._sp_pub.put(data)
 
     def _status(self, run: _Run, state: str, t: float, err: float, head: float,
                 reason: str = "", final: bool = False) -> None:
@@ -346,6 +349,7 @@ class MpcNode:
         with self._new_state:
             self._new_state.notify_all()
         self._control.join(timeout=0.5)
+        self.trace.write()
         for entity in (self._token, self._track_q, self._stats_q, self._live_sub,
                        self._state_sub, self._status_pub, self._sp_pub):
             try:

@@ -138,3 +138,30 @@ def payload_bytes(obj) -> bytes:
     """The payload of a sample or query as bytes (b"" when there is none)."""
     p = getattr(obj, "payload", None)
     return b"" if p is None else p.to_bytes()
+
+
+class Trace:
+    """Wall-clock times of messages, for the transport benchmark: enabled by setting
+    ``OMNIWHEEL_TRACE_DIR``; written as ``<dir>/<name>.csv`` (seq, wall time, robot time) when
+    the process closes. Off, it costs one attribute test per message."""
+
+    def __init__(self, name: str):
+        import os
+
+        self.dir = os.environ.get("OMNIWHEEL_TRACE_DIR")
+        self.name = name
+        self.rows: list[tuple] = []
+
+    def __call__(self, seq: int, stamp: float) -> None:
+        if self.dir is not None:
+            import time
+
+            self.rows.append((seq, time.time(), stamp))
+
+    def write(self) -> None:
+        if self.dir is None or not self.rows:
+            return
+        import os
+
+        with open(os.path.join(self.dir, f"{self.name}.csv"), "w") as f:
+            f.writelines(f"{seq},{wall!r},{stamp!r}\n" for seq, wall, stamp in self.rows)

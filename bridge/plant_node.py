@@ -20,7 +20,7 @@ import zenoh
 
 from bridge.codec import (STATE_EXPIRED, STATE_SATURATED, CodecError, DropCounter, State,
                           decode_setpoint, encode_state)
-from bridge.net import Keys, payload_bytes, publisher, reply_json
+from bridge.net import Keys, Trace, payload_bytes, publisher, reply_json
 from plant.model import Model
 from plant.robot import Robot
 from plant.simulator import Plant
@@ -93,6 +93,7 @@ class PlantNode:
         decel = Model(robot).wheel_acceleration_limit(0.9 * robot.stall_wheel_torque)
         self.watchdog = Watchdog(robot.n_wheels, robot.limits.wheel_speed, decel)
         self.counter = DropCounter()
+        self.trace = Trace(f"plant-{robot_id}")
         self.seq = 0
         self.published = 0
         self._stop = threading.Event()
@@ -110,6 +111,7 @@ class PlantNode:
         except Exception:  # never let a message take the process down
             self.counter.drop("setpoint", "unreadable")
             return
+        self.trace(sp.seq, sp.stamp)
         if self.watchdog.offer(sp):
             self.counter.accept("setpoint")
         else:
@@ -167,6 +169,7 @@ class PlantNode:
 
     def close(self) -> None:
         self._stop.set()
+        self.trace.write()
         for entity in (self._token, self._sub, self._stats, self._state_pub):
             try:
                 entity.undeclare()

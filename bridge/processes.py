@@ -118,7 +118,8 @@ class Supervisor:
 
     def __init__(self, endpoint: str, ids=("r1",), robot_file: str | None = None,
                  preset: str = "realistic", rate_factor: float = 1.0, prefix: str = "omniwheel",
-                 router: bool = True, log_dir: str | None = None, seeds=None):
+                 router: bool = True, log_dir: str | None = None, seeds=None,
+                 mpc: bool = True):
         self.endpoint = endpoint
         self.ids = list(ids)
         self.robot_file = robot_file
@@ -128,6 +129,7 @@ class Supervisor:
         self.router = router
         self.log_dir = log_dir
         self.seeds = list(seeds) if seeds is not None else list(range(len(self.ids)))
+        self.mpc = mpc
         self.children: dict[str, subprocess.Popen] = {}
 
     def _common(self) -> list[str]:
@@ -155,11 +157,12 @@ class Supervisor:
             self.spawn(f"plant-{rid}", ["plant", "--id", rid, "--preset", self.preset,
                                         "--seed", str(seed), "--rate-factor",
                                         str(self.rate_factor), *common])
-            self.spawn(f"mpc-{rid}", ["mpc", "--id", rid, *common])
+            if self.mpc:
+                self.spawn(f"mpc-{rid}", ["mpc", "--id", rid, *common])
         keys = []
         for rid in self.ids:
             k = Keys(rid, self.prefix)
-            keys += [k.alive("plant"), k.alive("mpc")]
+            keys += [k.alive("plant")] + ([k.alive("mpc")] if self.mpc else [])
         session = zenoh.open(zenoh_config([self.endpoint]))
         try:
             deadline = time.monotonic() + timeout

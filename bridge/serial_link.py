@@ -14,7 +14,8 @@ Types:
   device's own timeout engaged, bit 1: saturated).
 
 Reception (:class:`FrameParser`): scan for 0xA5, read the length, wait for the whole frame,
-check the CRC. A bad CRC, a length out of range or an unknown type drops the start byte only
+check the CRC; the device then also requires the payload to be exactly a setpoint for its
+wheel count, with finite speeds, and the sequence number to move forward (modulo 2^16). A bad CRC, a length out of range or an unknown type drops the start byte only
 and the scan resumes one byte later, so a corrupted frame never executes and a good frame
 after it is found again; every outcome is counted. The device stops its wheels (ramping at
 its torque limit) when no valid setpoint arrived for its own timeout, whatever the host does.
@@ -107,6 +108,20 @@ def decode_telemetry_payload(payload: bytes, wheels: int):
 class FrameParser:
     """Incremental frame reader with resynchronisation and counters."""
 
+    @staticmethod
+    def _valid_frame_after(buf: bytearray) -> int | None:
+        i = buf.find(bytes([START]), 1)
+        while i >= 0:
+            if i + 2 <= len(buf):
+                length = buf[i + 1]
+                total = 1 + 3 + length + 2
+                if 1 <= length <= MAX_LEN and i + total <= len(buf):
+                    body = bytes(buf[i + 1:i + total - 2])
+                    if struct.unpack_from("<H", buf, i + total - 2)[0] == crc16(body):
+                        return i
+            i = buf.find(bytes([START]), i + 1)
+        return None
+
     def __init__(self, kinds=(TYPE_SETPOINT, TYPE_TELEMETRY)):
         self.kinds = set(kinds)
         self.buffer = bytearray()
@@ -134,7 +149,15 @@ class FrameParser:
                 continue
             total = 1 + 3 + length + 2  # start, len + seq, type + payload, crc
             if len(buf) < total:
-                break
+                # incomplete: perhaps a corrupted length. If a complete valid frame starts
+                # later in the buffer, the head cannot be a frame that ends after it: skip.
+                later = self._valid_frame_after(buf)
+                if later is None:
+                    break
+                self.counts["skipped_bytes"] += later
+                self.counts["bad_length"] += 1
+                del buf[:later]
+                continue
             body = bytes(buf[1:total - 2])
             (crc,) = struct.unpack_from("<H", buf, total - 2)
             if crc != crc16(body):
@@ -178,6 +201,7 @@ class FirmwareEmulator:
         self.counts: Counter = Counter()
         self.executed: list[tuple[int, np.ndarray]] = []
         self._seq = 0
+        self._last_rx_seq = None
 
     def _read(self) -> None:
         waiting = self.port.in_waiting
@@ -189,6 +213,11 @@ class FirmwareEmulator:
             except ValueError:
                 self.counts["bad_setpoint"] += 1
                 continue
+            if self._last_rx_seq is not None and not 0 < (frame.seq - self._last_rx_seq) % 65536 \
+                    < 32768:
+                self.counts["old_seq"] += 1  # a replayed or garbage frame
+                continue
+            self._last_rx_seq = frame.seq
             from bridge.codec import Setpoint
 
             # the device judges age by its own clock at arrival: ttl, capped by its timeout

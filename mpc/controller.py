@@ -68,7 +68,7 @@ class MpcSettings:
     dt: float = 0.02
     position_weight: float = 2e4
     heading_weight: float = 2e4
-    velocity_weight: float = 20.0
+    velocity_weight: float = 40.0
     setpoint_weight: float = 0.1
     consistency_weight: float = 1.0
     rate_limit: float | None = None

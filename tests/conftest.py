@@ -67,3 +67,37 @@ def plan_limits(robot, planner):
     from planner import limits_for
 
     return lambda request=None: limits_for(robot, request, planner.options.supply_fraction)
+
+
+# ----------------------------------------------------------------------------- services
+
+
+def pytest_collection_modifyitems(config, items):
+    """Service tests start real processes: keep each module's tests in file order."""
+
+
+@pytest.fixture(scope="module")
+def free_endpoint():
+    from bridge.demo import free_endpoint as pick
+
+    return pick()
+
+
+def start_deployment(endpoint, tmp_path_factory, **kw):
+    from bridge.processes import Supervisor
+
+    logs = tmp_path_factory.mktemp("logs")
+    sup = Supervisor(endpoint, log_dir=str(logs), **kw)
+    sup.start(timeout=90)
+    return sup
+
+
+@pytest.fixture(scope="module")
+def client_session(free_endpoint):
+    import zenoh
+
+    from bridge.net import zenoh_config
+
+    session = zenoh.open(zenoh_config([free_endpoint]))
+    yield session
+    session.close()

@@ -122,3 +122,45 @@ def test_plan_errors_print_the_error_object():
     _one_line_error(proc, '"code": "infeasible"', '"field": "task.goal"')
     _one_line_error(run("plan", "no-such-file.json"), "cannot read request file")
     _one_line_error(run("plan", "{not json"), "invalid_request")
+
+
+@pytest.mark.parametrize("args, words", [
+    (["plant", "--rate-factor", "-1"], ["--rate-factor", "positive"]),
+    (["mpc", "--id", "a/b"], ["--id"]),
+    (["planner", "--connect", "nonsense"], ["not a zenoh endpoint"]),
+    (["plant", "--zenoh-config", "/nonexistent.json5"], ["zenoh config file not found"]),
+    (["robot-bridge", "serial", "--port", "/dev/omniwheel-none"], ["cannot open serial port"]),
+    (["plant", "--serial", "/dev/omniwheel-none"], ["cannot open serial port"]),
+    (["up", "--robot", "/nonexistent.toml"], ["not found"]),
+    (["track", "{", "--connect", "tcp/127.0.0.1:1"], ["invalid_request"]),
+])
+def test_service_commands_refuse_bad_arguments_in_one_line(args, words):
+    _one_line_error(run(*args), *words)
+
+
+@pytest.mark.slow
+def test_up_then_track_then_ctrl_c(tmp_path):
+    """The CLI end to end: `omniwheel up`, `omniwheel track`, SIGINT stops everything."""
+    import signal
+    import time
+
+    from bridge.demo import free_endpoint
+
+    endpoint = free_endpoint()
+    up = subprocess.Popen([*_exe(), "up", "--listen", endpoint, "--log-dir", str(tmp_path)],
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        line = up.stdout.readline()
+        assert line.startswith("omniwheel up on"), line
+        proc = run("track", '{"task": {"type": "line", "heading_deg": 120, "speed": 0.5, '
+                            '"duration": 1.5}}', "--connect", endpoint, "--json",
+                   "--no-progress", "--plot", str(tmp_path / "run.png"))
+        assert proc.returncode == 0, proc.stderr
+        doc = json.loads(proc.stdout)
+        assert doc["state"] == "done" and doc["rms_position_error"] < 0.01
+        assert (tmp_path / "run.png").stat().st_size > 10_000
+    finally:
+        up.send_signal(signal.SIGINT)
+        start = time.monotonic()
+        assert up.wait(timeout=10) == 0
+        assert time.monotonic() - start < 5.0  # the supervisor, then each child within 1 s

@@ -1,0 +1,180 @@
+"""Faults over Zenoh: a killed MPC, a killed plant, a lossy link, shutdown by signal."""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from bridge.client import latest_state, request_plan, track
+from bridge.codec import decode_state
+from bridge.net import Keys, payload_bytes, zenoh_config
+from bridge.processes import wait_alive
+from bridge.relay import LossyRelay
+from plant.model import Model
+
+pytestmark = pytest.mark.slow
+CIRCLE = {"task": {"type": "circle", "radius": 0.65, "speed": 1.0, "rotate": True}}
+
+
+@pytest.fixture
+def deployment(tmp_path_factory):
+    from conftest import start_deployment
+
+    from bridge.demo import free_endpoint
+
+    endpoint = free_endpoint()
+    sup = start_deployment(endpoint, tmp_path_factory, ids=["r1"])
+    session = zenoh.open(zenoh_config([endpoint]))
+    yield sup, session, endpoint
+    session.close()
+    sup.stop()
+
+
+class StateLog:
+    """Every State of one robot, with an event per condition."""
+
+    def __init__(self, session, keys, wheels):
+        self.lock = threading.Lock()
+        self.states = []
+        self.wheels = wheels
+        self.new = threading.Condition(self.lock)
+        self.sub = session.declare_subscriber(keys.state, self._on)
+
+    def _on(self, sample):
+        st = decode_state(payload_bytes(sample), self.wheels)
+        with self.new:
+            self.states.append(st)
+            self.new.notify_all()
+
+    def wait(self, predicate, timeout):
+        deadline = time.monotonic() + timeout
+        with self.new:
+            while True:
+                hit = next((s for s in self.states if predicate(s)), None)
+                if hit is not None:
+                    return hit
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self.new.wait(left)
+
+
+def start_run(session, keys, robot):
+    state = latest_state(session, keys, robot.n_wheels, at_rest=True)
+    traj = request_plan(session, keys, {**CIRCLE, "start": {"pose": list(state.pose)}})
+    (reply,) = list(session.get(keys.track, payload=json.dumps(
+        {"version": 1, "trajectory": traj.to_json()}).encode(), timeout=30.0))
+    return json.loads(reply.ok.payload.to_bytes())
+
+
+def wheels_at_rest(robot):
+    """At rest: every wheel below 1 % of its no-load speed (0.36 rad/s). The realistic wheels
+    never stop dead under a zero setpoint: their PIDs hunt by a few encoder counts."""
+    limit = 0.01 * robot.no_load_wheel_speed
+    K = robot.kinematic_matrix
+    return lambda s: np.max(np.abs(K @ s.velocity)) < limit
+
+
+def test_kill_9_the_mpc_and_the_wheels_rest_within_ttl_plus_ramp(deployment, robot):
+    sup, session, _ = deployment
+    keys = Keys("r1")
+    log = StateLog(session, keys, robot.n_wheels)
+    run = start_run(session, keys, robot)
+    at_rest = wheels_at_rest(robot)
+    moving = log.wait(lambda s: s.stamp > run["t0"] + 1.0, 10.0)
+    assert moving is not None and not at_rest(moving)
+    sup.children["mpc-r1"].send_signal(signal.SIGKILL)
+    with log.lock:
+        killed = log.states[-1]
+    decel = Model(robot).wheel_acceleration_limit(0.9 * robot.stall_wheel_torque)
+    ramp = np.max(np.abs(robot.kinematic_matrix @ killed.velocity)) / decel
+    ttl = 0.1
+    expired = log.wait(lambda s: s.stamp > killed.stamp and s.expired, 5.0)
+    assert expired is not None and expired.stamp - killed.stamp <= ttl + 0.03
+    rest = log.wait(lambda s: s.stamp > killed.stamp and at_rest(s), 10.0)
+    assert rest is not None
+    # ttl, then the torque-limited ramp of the setpoints, which the PID-controlled wheels
+    # follow with their closed-loop lag (t90 of a step: 55 ms, docs/mpc.md), published every
+    # 10 ms
+    lag = 0.055 + 0.01
+    assert rest.stamp - killed.stamp <= ttl + ramp + lag, (rest.stamp - killed.stamp, ramp)
+
+
+def test_kill_the_plant_and_the_mpc_aborts_and_says_so(deployment, robot):
+    sup, session, _ = deployment
+    keys = Keys("r1")
+    finals, got = [], threading.Event()
+
+    def on_status(sample):
+        doc = json.loads(payload_bytes(sample))
+        if doc.get("state") in ("done", "aborted"):
+            finals.append(doc)
+            got.set()
+
+    sub = session.declare_subscriber(keys.status, on_status)
+    log = StateLog(session, keys, robot.n_wheels)
+    run = start_run(session, keys, robot)
+    assert log.wait(lambda s: s.stamp > run["t0"] + 0.5, 10.0) is not None
+    sup.children["plant-r1"].send_signal(signal.SIGKILL)
+    killed_at = time.monotonic()
+    assert got.wait(5.0)
+    sub.undeclare()
+    final = finals[0]
+    assert final["run"] == run["run"] and final["state"] == "aborted"
+    assert "lost the plant" in final["reason"]
+    assert time.monotonic() - killed_at < 2.0
+    assert "rms_position_error" in final and "max_heading_error" in final
+
+
+def test_a_run_completes_with_20_percent_of_the_setpoints_lost(tmp_path_factory, robot):
+    from conftest import start_deployment
+
+    from bridge.demo import free_endpoint
+
+    endpoint = free_endpoint()
+    sup = start_deployment(endpoint, tmp_path_factory, ids=["r1"], mpc=False)
+    session = zenoh.open(zenoh_config([endpoint]))
+    relay = LossyRelay(session, "r1", outer="omniwheel", inner="lossy", drop=0.2, seed=3)
+    try:
+        sup.spawn("mpc-lossy", ["mpc", "--id", "r1", "--prefix", "lossy", "--connect", endpoint])
+        assert not wait_alive(session, [Keys("r1", "lossy").alive("mpc")], 60.0)
+        line = {"task": {"type": "line", "heading_deg": 45, "speed": 0.5, "duration": 2.0}}
+        report = track(session, Keys("r1", "lossy"), line, robot.n_wheels)
+        assert report.ok, report.final
+        lost = relay.dropped / (relay.dropped + relay.forwarded)
+        assert 0.12 < lost < 0.28
+        assert report.final["rms_position_error"] <= 0.01  # measured: 2-4 mm
+    finally:
+        relay.close()
+        session.close()
+        sup.stop()
+
+
+def test_sigterm_stops_every_process_within_a_second_wheels_to_rest_first(deployment, robot):
+    sup, session, _ = deployment
+    keys = Keys("r1")
+    log = StateLog(session, keys, robot.n_wheels)
+    run = start_run(session, keys, robot)
+    assert log.wait(lambda s: s.stamp > run["t0"] + 1.0, 10.0) is not None
+    mpc = sup.children["mpc-r1"]
+    with log.lock:
+        t_signal = log.states[-1].stamp
+    start = time.monotonic()
+    mpc.send_signal(signal.SIGTERM)
+    assert mpc.wait(timeout=5.0) == 0
+    assert time.monotonic() - start < 1.0
+    # the MPC sent "stop now": the plant ramps down before any ttl could have run out
+    stopped = log.wait(lambda s: s.stamp > t_signal and s.expired, 5.0)
+    assert stopped is not None and stopped.stamp - t_signal < 0.1
+    for name in ("plant-r1", "planner", "router"):
+        proc = sup.children[name]
+        start = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=5.0) == 0, name
+        assert time.monotonic() - start < 1.0, name

@@ -1,0 +1,224 @@
+"""The serial link: frames, resynchronisation, and the bridge to emulated firmware over ptys."""
+
+from __future__ import annotations
+
+import os
+import random
+import select
+import struct
+import threading
+import time
+
+import numpy as np
+import pytest
+import serial
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from bridge.serial_link import (DEVICE_TIMEOUT, TYPE_SETPOINT, TYPE_TELEMETRY, FirmwareEmulator,
+                                FrameParser, crc16, decode_telemetry_payload, encode_frame,
+                                setpoint_payload)
+
+
+def test_crc_is_ccitt_false():
+    assert crc16(b"123456789") == 0x29B1
+
+
+def test_frame_layout():
+    frame = encode_frame(0x1234, TYPE_SETPOINT, setpoint_payload([1, 2, 3, 4], 0.1, 1))
+    assert frame[0] == 0xA5 and frame[1] == 1 + 5 + 16
+    assert frame[2:4] == b"\x34\x12" and frame[4] == TYPE_SETPOINT
+    assert frame[5:10] == struct.pack("<HHB", 1, 100, 4)
+    assert struct.unpack("<H", frame[-2:])[0] == crc16(frame[1:-2])
+    (parsed,) = FrameParser().feed(frame)
+    assert parsed.seq == 0x1234 and parsed.kind == TYPE_SETPOINT
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(st.lists(st.lists(st.floats(-30, 30, width=32), min_size=4, max_size=4), min_size=1,
+                max_size=30),
+       st.integers(0, 2**32 - 1), st.floats(0.0, 0.3))
+def test_corrupted_streams_yield_only_sent_frames(batches, seed, rate):
+    rng = random.Random(seed)
+    frames = [encode_frame(i, TYPE_SETPOINT, setpoint_payload(s, 0.1)) for i, s in
+              enumerate(batches)]
+    sent = {f for f in frames}
+    stream = bytearray()
+    clean = []
+    for f in frames:
+        noisy = bytearray(f)
+        hit = rng.random() < rate
+        if hit:
+            for _ in range(rng.randint(1, 4)):
+                noisy[rng.randrange(len(noisy))] ^= 1 << rng.randrange(8)
+        if rng.random() < 0.2:
+            stream += bytes(rng.randrange(256) for _ in range(rng.randint(1, 8)))  # line noise
+        stream += noisy
+        if bytes(noisy) == f:
+            clean.append(f)
+    parser = FrameParser()
+    got = []
+    pos = 0
+    while pos < len(stream):  # arbitrary chunking, as a serial port delivers
+        k = rng.randint(1, 40)
+        got += parser.feed(bytes(stream[pos:pos + k]))
+        pos += k
+    rebuilt = [encode_frame(g.seq, g.kind, g.payload) for g in got]
+    assert all(r in sent for r in rebuilt)  # nothing that was not sent
+    for f in clean:  # and every clean frame is found again after corruption
+        assert f in rebuilt
+
+
+class CorruptingLink:
+    """Two pty pairs and a forwarding thread: A's bytes reach B (and back), with bit flips
+    at ``rate`` per byte while ``corrupt`` is set."""
+
+    def __init__(self, rate: float, seed: int = 0):
+        self.a_master, a_slave = os.openpty()
+        self.b_master, b_slave = os.openpty()
+        self.a_name, self.b_name = os.ttyname(a_slave), os.ttyname(b_slave)
+        self._slaves = (a_slave, b_slave)
+        self.rate = rate
+        self.rng = random.Random(seed)
+        self.corrupt = threading.Event()
+        self.corrupt.set()
+        self.flipped = 0
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._pump, daemon=True)
+        for fd in (self.a_master, self.b_master, *self._slaves):
+            import tty
+
+            tty.setraw(fd)
+        self.thread.start()
+
+    def _pump(self):
+        pairs = {self.a_master: self.b_master, self.b_master: self.a_master}
+        while not self._stop.is_set():
+            ready, _, _ = select.select(list(pairs), [], [], 0.05)
+            for fd in ready:
+                try:
+                    data = bytearray(os.read(fd, 4096))
+                except OSError:
+                    return
+                if fd == self.a_master and self.corrupt.is_set():
+                    for i in range(len(data)):
+                        if self.rng.random() < self.rate:
+                            data[i] ^= 1 << self.rng.randrange(8)
+                            self.flipped += 1
+                os.write(pairs[fd], bytes(data))
+
+    def close(self):
+        self._stop.set()
+        self.thread.join(1)
+        for fd in (self.a_master, self.b_master, *self._slaves):
+            os.close(fd)
+
+
+def test_bridge_to_firmware_over_a_corrupting_pty_link(robot):
+    link = CorruptingLink(rate=0.01, seed=5)
+    host = serial.Serial(link.a_name, timeout=0)
+    device = serial.Serial(link.b_name, timeout=0)
+    emu = FirmwareEmulator(device, robot, "ideal", rate_factor=1.0)
+    stop = threading.Event()
+    thread = threading.Thread(target=emu.run, args=(stop,), daemon=True)
+    thread.start()
+    sent = {}
+    try:
+        rng = np.random.default_rng(1)
+        for seq in range(400):  # 2 s of setpoints at 200 Hz through a noisy line
+            speeds = rng.uniform(-5, 5, 4).astype(np.float32).astype(float)
+            frame = encode_frame(seq, TYPE_SETPOINT, setpoint_payload(speeds, 0.1))
+            sent[seq] = speeds
+            host.write(frame)
+            time.sleep(0.005)
+        assert link.flipped > 50
+        corrupted_phase = len(emu.executed)
+        link.corrupt.clear()  # the line is clean again: the link must recover
+        for seq in range(400, 500):
+            speeds = rng.uniform(-5, 5, 4).astype(np.float32).astype(float)
+            sent[seq] = speeds
+            host.write(encode_frame(seq, TYPE_SETPOINT, setpoint_payload(speeds, 0.1)))
+            time.sleep(0.005)
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline and not any(s >= 499 for s, _ in emu.executed):
+            time.sleep(0.01)
+        # no command from a corrupted frame: every executed setpoint is one that was sent
+        for seq, speeds in emu.executed:
+            np.testing.assert_array_equal(speeds, sent[seq])
+        assert emu.parser.counts["bad_crc"] + emu.parser.counts["bad_length"] > 0
+        assert 0 < corrupted_phase < 400
+        executed = {s for s, _ in emu.executed}
+        assert sum(1 for s in range(420, 500) if s in executed) >= 75  # recovered
+        # telemetry flows back, parseable
+        host.reset_input_buffer()
+        time.sleep(0.1)
+        frames = FrameParser(kinds=(TYPE_TELEMETRY,)).feed(host.read(host.in_waiting))
+        assert frames
+        speeds, currents, stamp, flags = decode_telemetry_payload(frames[-1].payload, 4)
+        assert stamp > 2.0
+        # the device's own timeout: silence, and it ramps the wheels to rest
+        t_silent = emu.state.t
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline and emu.watchdog.expirations == 0:
+            time.sleep(0.01)
+        assert emu.watchdog.expirations >= 1
+        assert emu.state.t - t_silent < DEVICE_TIMEOUT + 0.5
+    finally:
+        stop.set()
+        thread.join(1)
+        host.close()
+        device.close()
+        link.close()
+
+
+def test_robot_bridge_end_to_end_on_zenoh(robot, tmp_path):
+    import zenoh
+
+    from bridge.codec import Setpoint, decode_state, encode_setpoint
+    from bridge.demo import free_endpoint
+    from bridge.net import Keys, payload_bytes, zenoh_config
+    from bridge.serial_link import RobotBridge
+
+    endpoint = free_endpoint()
+    router = zenoh.open(zenoh_config(listen=[endpoint], mode="router"))
+    session = zenoh.open(zenoh_config([endpoint]))
+    link = CorruptingLink(rate=0.0)
+    host = serial.Serial(link.a_name, timeout=0)
+    device = serial.Serial(link.b_name, timeout=0)
+    emu = FirmwareEmulator(device, robot, "ideal")
+    bridge = RobotBridge(session, host, robot, "r9")
+    stop = threading.Event()
+    threads = [threading.Thread(target=emu.run, args=(stop,), daemon=True),
+               threading.Thread(target=bridge.run, args=(stop,), daemon=True)]
+    for t in threads:
+        t.start()
+    got = threading.Event()
+    states = []
+
+    def on_state(sample):
+        states.append(decode_state(payload_bytes(sample), 4))
+        if len(states) > 5 and abs(states[-1].velocity[0] - 0.3) < 0.02:
+            got.set()
+
+    client = zenoh.open(zenoh_config([endpoint]))
+    sub = client.declare_subscriber(Keys("r9").state, on_state)
+    try:
+        K = robot.kinematic_matrix
+        deadline = time.monotonic() + 10
+        while not got.is_set() and time.monotonic() < deadline:
+            stamp = states[-1].stamp if states else 0.0
+            client.put(Keys("r9").setpoint, encode_setpoint(Setpoint(K @ [0.3, 0, 0], stamp, 0.2)))
+            got.wait(0.02)
+        assert got.is_set()  # setpoints reached the device, telemetry came back as State
+        assert states[-1].pose[0] > 0.0  # odometry integrates the motion
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(1)
+        sub.undeclare()
+        bridge.close()
+        for s in (client, session, router):
+            s.close()
+        host.close()
+        device.close()
+        link.close()

@@ -1,0 +1,214 @@
+"""The system over Zenoh: router, plants, planner and MPCs as real processes on loopback.
+
+One deployment (two robots, r1 and r2) serves the module's tests in order; every wait is on
+an event with a timeout.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+
+import numpy as np
+import pytest
+import zenoh
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from bridge.client import request_plan, track
+from bridge.codec import Setpoint, State, encode_setpoint, encode_state
+from bridge.demo import SHOWCASE
+from bridge.net import Keys, zenoh_config
+from planner import PlanError, check_trajectory, limits_for, parse_request
+
+GOAL_RMS, GOAL_HEADING = 0.01, math.radians(0.5)
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def deployment(free_endpoint, tmp_path_factory):
+    from conftest import start_deployment
+
+    sup = start_deployment(free_endpoint, tmp_path_factory, ids=["r1", "r2"])
+    yield sup
+    codes = sup.stop()
+    assert all(c == 0 for c in codes.values()), codes
+
+
+def stats(session, keys: Keys, role: str) -> dict:
+    for reply in session.get(keys.stats(role), timeout=5.0):
+        return json.loads(reply.ok.payload.to_bytes())
+    raise AssertionError(f"no stats from {role}")
+
+
+@pytest.mark.parametrize("index", [0, 1], ids=["circle_with_rotation", "slalom"])
+def test_demo_scenario_over_zenoh_meets_the_mpc_goals(deployment, client_session, robot, index):
+    title, request = SHOWCASE[index]
+    report = track(client_session, Keys("r1"), request, robot.n_wheels)
+    assert report.ok, report.final
+    assert report.final["rms_position_error"] <= GOAL_RMS
+    assert report.final["max_heading_error"] <= GOAL_HEADING
+
+
+def test_two_robots_at_once_without_cross_talk(deployment, client_session, robot):
+    before = {rid: stats(client_session, Keys(rid), "plant")["accepted"].get("setpoint", 0)
+              for rid in ("r1", "r2")}
+    requests = {"r1": {"task": {"type": "line", "heading_deg": 0, "speed": 0.5,
+                                "duration": 2.0}},
+                "r2": {"task": {"type": "line", "heading_deg": 90, "speed": 0.5,
+                                "duration": 2.0}}}
+    reports, errors = {}, []
+
+    def run(rid):
+        try:
+            reports[rid] = track(client_session, Keys(rid), requests[rid], robot.n_wheels)
+        except Exception as exc:  # reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=run, args=(rid,)) for rid in requests]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=60)
+    assert not errors, errors
+    for rid, report in reports.items():
+        assert report.ok and report.final["rms_position_error"] <= GOAL_RMS, report.final
+    # each robot went its own way: r1 along x, r2 along y
+    d1 = reports["r1"].path[-1, :2] - reports["r1"].trajectory.pose[0, :2]
+    d2 = reports["r2"].path[-1, :2] - reports["r2"].trajectory.pose[0, :2]
+    assert abs(d1[0]) > 0.8 and abs(d1[1]) < 0.05
+    assert abs(d2[1]) > 0.8 and abs(d2[0]) < 0.05
+    # and each plant took its own MPC's setpoints only: about 50 Hz over its own run
+    for rid, report in reports.items():
+        got = stats(client_session, Keys(rid), "plant")["accepted"].get("setpoint", 0)
+        expected = report.trajectory.duration / 0.02
+        assert expected - 5 <= got - before[rid] <= expected + 15
+
+
+def test_fifty_concurrent_plan_requests_from_five_clients(deployment, free_endpoint, robot):
+    sessions = [zenoh.open(zenoh_config([free_endpoint])) for _ in range(5)]
+    rng = np.random.default_rng(0)
+    goals = rng.uniform([-1.5, -1.5, -3], [1.5, 1.5, 3], (50, 3))
+    answers, errors = [None] * 50, []
+
+    def ask(i):
+        session = sessions[i % 5]
+        req = {"task": {"type": "pose", "goal": [float(g) for g in goals[i]]}}
+        try:
+            answers[i] = (parse_request(req), request_plan(session, Keys("r1"), req, 120.0))
+        except Exception as exc:
+            errors.append((i, exc))
+
+    threads = [threading.Thread(target=ask, args=(i,)) for i in range(50)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=180)
+    for s in sessions:
+        s.close()
+    assert not errors, errors[:3]
+    assert all(a is not None for a in answers)
+    for req, traj in answers:  # correct, not only answered
+        assert not check_trajectory(robot, traj, req, limits=limits_for(robot, req, 0.9))
+        np.testing.assert_allclose(traj.pose[-1], req.task.goal, atol=1e-3)
+
+
+bad_bytes = st.one_of(
+    st.binary(max_size=120),
+    st.binary(min_size=1, max_size=4000),  # oversized
+    st.sampled_from([b"", b"\x01", b"\x01\x04"]),
+)
+
+
+def _bad_setpoints():
+    good = encode_setpoint(Setpoint(np.ones(4), 0.0, 0.1))
+    return st.one_of(
+        bad_bytes.filter(lambda b: len(b) != len(good)),
+        st.integers(1, len(good) - 1).map(lambda k: good[:k]),  # truncated
+        st.binary(min_size=1, max_size=64).map(lambda b: good + b),  # oversized
+        st.integers(0, 3).map(lambda i: good[:20 + 4 * i] + b"\x00\x00\xc0\x7f"
+                              + good[24 + 4 * i:]),  # NaN wheel speed
+        st.just(bytes([9]) + good[1:]),  # unknown version
+    )
+
+
+def _bad_json():
+    return st.one_of(
+        st.binary(max_size=200),
+        st.text(max_size=200).map(str.encode),
+        st.sampled_from([b"{", b"[]", b"null", b'{"task": {"type": "pose", "goal": [NaN, 0, 0]}}',
+                         b'{"version": 1, "plan": 3}', b'{"cancel": "yes"}',
+                         json.dumps({"task": {"type": "waypoints",
+                                              "points": [[0.1, 0.1]] * 100000}}).encode()]),
+    )
+
+
+@settings(max_examples=1500, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(setpoint=_bad_setpoints(), state=bad_bytes)
+def test_malformed_streams_are_dropped_and_counted(deployment, client_session, setpoint, state):
+    keys = Keys("r2")
+    client_session.put(keys.setpoint, setpoint)
+    client_session.put(keys.state, state)
+
+
+@settings(max_examples=150, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(payload=_bad_json())
+def test_malformed_queries_get_error_objects(deployment, client_session, payload):
+    keys = Keys("r2")
+    for key in (keys.plan, keys.track):
+        replies = list(client_session.get(key, payload=payload, timeout=30.0))
+        assert len(replies) == 1
+        r = replies[0]
+        if r.ok is not None:  # a payload that happens to be a valid request
+            continue
+        err = json.loads(r.err.payload.to_bytes())["error"]
+        assert err["code"] in ("invalid_request", "infeasible", "solver_failed", "timeout",
+                               "busy")
+        assert isinstance(err["message"], str)
+
+
+def test_after_the_garbage_every_service_still_answers(deployment, client_session, robot):
+    keys = Keys("r2")
+    plant = stats(client_session, keys, "plant")
+    mpc = stats(client_session, keys, "mpc")
+    assert plant["dropped_total"] >= 1500  # every malformed setpoint was counted
+    assert mpc["dropped_total"] >= 1000  # and the malformed states the MPC saw
+    planner = stats(client_session, keys, "planner")
+    assert planner["errors"].get("invalid_request", 0) >= 100
+    request = {"task": {"type": "line", "heading_deg": 30, "speed": 0.5, "duration": 2.0}}
+    report = track(client_session, keys, request, robot.n_wheels)
+    assert report.ok and report.final["rms_position_error"] <= GOAL_RMS
+
+
+def test_bad_track_requests_name_the_field(deployment, client_session):
+    keys = Keys("r1")
+    cases = [
+        ({"version": 1}, "plan"),
+        ({"version": 1, "plan": {"task": {"type": "circle", "radius": -1, "speed": 1,
+                                          "rotate": True}}}, "plan.task.radius"),
+        ({"version": 1, "colour": 1}, "colour"),
+        ({"version": 2, "cancel": True}, "version"),
+    ]
+    for doc, field in cases:
+        (reply,) = list(client_session.get(keys.track, payload=json.dumps(doc).encode(),
+                                           timeout=30.0))
+        err = json.loads(reply.err.payload.to_bytes())["error"]
+        assert err["code"] == "invalid_request" and err.get("field") == field, err
+
+
+def test_a_trajectory_far_from_the_robot_is_refused(deployment, client_session):
+    keys = Keys("r1")
+    traj = request_plan(client_session, keys, {
+        "task": {"type": "pose", "goal": [5.0, 5.0, 0.0]}, "start": {"pose": [4.0, 4.0, 0.0]}})
+    (reply,) = list(client_session.get(keys.track, payload=json.dumps(
+        {"version": 1, "trajectory": traj.to_json()}).encode(), timeout=30.0))
+    err = json.loads(reply.err.payload.to_bytes())["error"]
+    assert err["code"] == "invalid_request" and err["field"] == "trajectory.pose"
+    with pytest.raises(PlanError) as info:
+        request_plan(client_session, keys, {"task": {"type": "pose", "goal": [1, 0, 0]},
+                                             "obstacles": [{"type": "circle",
+                                                            "center": [1, 0], "radius": 0.3}]})
+    assert info.value.code == "infeasible"
