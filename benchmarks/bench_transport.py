@@ -2,7 +2,7 @@
 
 In one run, through one router (all on this machine):
 
-1. a 60 s tracking run (the circle with rotation, 14 laps) by the real processes, traced
+1. a 60 s tracking run (the circle with rotation, 15 laps) by the real processes, traced
    (``OMNIWHEEL_TRACE_DIR``): the latency of each setpoint from the MPC's ``put`` to the
    plant's callback (wall clocks of two processes on one host), and the control periods in
    which no setpoint went out;

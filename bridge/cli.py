@@ -297,14 +297,20 @@ def cmd_experiments_paper(args) -> int:
     return 0
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
-    return value
+def _integer_at_least(minimum: int, what: str):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < minimum:
+            raise argparse.ArgumentTypeError(f"must be a {what} integer, got {text!r}")
+        return value
+    return parse
+
+
+_positive_int = _integer_at_least(1, "positive")
+_seed = _integer_at_least(0, "non-negative")
 
 
 # ----------------------------------------------------------------------------- services
@@ -395,8 +401,6 @@ def cmd_mpc(args) -> int:
 def cmd_robot_bridge(args) -> int:
     import serial
 
-    import zenoh
-
     from bridge.net import install_shutdown, open_session
     from bridge.serial_link import RobotBridge
 
@@ -416,7 +420,6 @@ def cmd_robot_bridge(args) -> int:
         bridge.close()
         port.close()
         session.close()
-    del zenoh
     return 0
 
 
@@ -507,16 +510,6 @@ def cmd_demo(args) -> int:
 
 
 # ----------------------------------------------------------------------------- parser
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text!r}")
-    return value
 
 
 def build_parser() -> argparse.ArgumentParser:

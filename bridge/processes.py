@@ -57,13 +57,12 @@ def run_plant(args, robot) -> int:
     return 0
 
 
-def run_planner(args, robot) -> int:
-    from bridge.planner_node import PlannerNode
-
+def _run_node(args, make, banner: str) -> int:
+    """Open the session, build the node, serve until a signal, close both."""
     stop = install_shutdown()
     session = open_session(args)
-    node = PlannerNode(session, robot, args.id, workers=args.workers, prefix=args.prefix)
-    print(f"omniwheel planner for {args.id} ({args.workers} workers)", flush=True)
+    node = make(session)
+    print(banner, flush=True)
 
     def close():
         node.close()
@@ -71,22 +70,21 @@ def run_planner(args, robot) -> int:
 
     _serve(stop, close)
     return 0
+
+
+def run_planner(args, robot) -> int:
+    from bridge.planner_node import PlannerNode
+
+    return _run_node(args, lambda s: PlannerNode(s, robot, args.id, workers=args.workers,
+                                                 prefix=args.prefix),
+                     f"omniwheel planner for {args.id} ({args.workers} workers)")
 
 
 def run_mpc(args, robot) -> int:
     from bridge.mpc_node import MpcNode
 
-    stop = install_shutdown()
-    session = open_session(args)
-    node = MpcNode(session, robot, args.id, args.prefix)
-    print(f"omniwheel mpc {args.id}", flush=True)
-
-    def close():
-        node.close()
-        session.close()
-
-    _serve(stop, close)
-    return 0
+    return _run_node(args, lambda s: MpcNode(s, robot, args.id, args.prefix),
+                     f"omniwheel mpc {args.id}")
 
 
 def wait_alive(session: zenoh.Session, keys: list[str], timeout: float) -> set[str]:
