@@ -146,26 +146,34 @@ class PlantNode:
 
     def run(self, stop: threading.Event | None = None, duration: float | None = None) -> None:
         """Publish at 100 Hz of simulated time until ``stop`` is set (or ``duration`` s of
-        simulated time have passed). Each PID tick waits for its wall-clock time, so that
-        setpoints arriving during a period act from the next 5 ms tick."""
+        simulated time have passed).
+
+        The simulation runs one PID tick ahead of the wall clock: the state of time t is
+        published as soon as it is computed, and the command for the tick from t is taken
+        at wall time t. A commander that answers within one tick (5 ms) is therefore applied
+        from the very sample it answered, as in the in-process loop; a slower one from the
+        next tick, as firmware would."""
         stop = stop or self._stop
         tick = self.robot.pid.period
         ticks = max(1, int(round(PUBLISH_PERIOD / tick)))
         next_wall = time.monotonic()
         t_end = None if duration is None else self.state.t + duration
+        engaged = False
+        count = 0
         while not stop.is_set() and (t_end is None or self.state.t < t_end - 1e-9):
-            engaged = False
-            for _ in range(ticks):
-                command, off = self.watchdog.command(self.state.t, tick)
-                engaged |= off
-                self.state = self.plant.step(self.state, command, tick)
-                next_wall += tick / self.rate_factor
-                delay = next_wall - time.monotonic()
-                if delay > 0:
-                    stop.wait(delay)
-                elif delay < -0.5:  # far behind (machine suspended): do not catch up
-                    next_wall = time.monotonic()
-            self.publish(engaged)
+            command, off = self.watchdog.command(self.state.t, tick)
+            engaged |= off
+            self.state = self.plant.step(self.state, command, tick)
+            count += 1
+            if count % ticks == 0:
+                self.publish(engaged)
+                engaged = False
+            next_wall += tick / self.rate_factor
+            delay = next_wall - time.monotonic()
+            if delay > 0:
+                stop.wait(delay)
+            elif delay < -0.5:  # far behind (machine suspended): do not catch up
+                next_wall = time.monotonic()
 
     def close(self) -> None:
         self._stop.set()

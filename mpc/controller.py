@@ -61,6 +61,7 @@ class MpcSettings:
     observer_gain : share of each one-period velocity prediction error added to the
         disturbance estimate (0: no offset-free action)
     max_disturbance : bound on the estimate [m/s, m/s, rad/s]
+
     eps_abs, eps_rel, max_iter, time_limit : OSQP (time_limit in s; 0: none)
     """
 
@@ -69,7 +70,7 @@ class MpcSettings:
     position_weight: float = 2e4
     heading_weight: float = 2e4
     velocity_weight: float = 40.0
-    setpoint_weight: float = 0.1
+    setpoint_weight: float = 0.3
     consistency_weight: float = 1.0
     rate_limit: float | None = None
     fallback_s: float = 0.25
@@ -78,7 +79,7 @@ class MpcSettings:
     max_iter: int = 400
     time_limit: float = 0.0
     rho: float = 1.0
-    observer_gain: float = 0.15
+    observer_gain: float = 0.1
     max_disturbance: tuple = (0.3, 0.3, 1.5)
 
     def __post_init__(self):

@@ -79,9 +79,13 @@ class RunResult:
                 "failures": sum(1 for tk in self.ticks if tk.mode != "mpc")}
 
 
-def _record(plant, state, dt, reference_at, setpoint_of, duration, fault, on_tick=None):
+def _record(plant, state, dt, reference_at, setpoint_of, duration, fault, delay: float = 0.0):
+    """Step the plant one control period at a time; a setpoint takes effect ``delay`` s (a
+    multiple of the PID period) after the sample it answers, the previous one holding until
+    then, as over a network to a robot that applies setpoints at its next PID tick."""
     steps = int(round(duration / dt))
     n = plant.n
+    previous = np.zeros(n)
     out_t, out_pose, out_vel, out_ref, out_sp = [], [], [], [], []
     for k in range(steps):
         t = k * dt
@@ -91,7 +95,12 @@ def _record(plant, state, dt, reference_at, setpoint_of, duration, fault, on_tic
                 scale[fault.wheel] = fault.scale
             plant.set_torque_scale(scale)
         sp = setpoint_of(t, state)
-        state = plant.step(state, sp, dt)
+        if delay > 0:
+            state = plant.step(state, previous, delay)
+            state = plant.step(state, sp, dt - delay)
+        else:
+            state = plant.step(state, sp, dt)
+        previous = np.asarray(sp, float)
         t1 = (k + 1) * dt
         out_t.append(t1)
         out_pose.append(state.pose.copy())
@@ -109,7 +118,7 @@ def run_closed_loop(robot: Robot, request, *, seed: int = 0, preset: str = "real
                     planner: Planner | None = None, mpc: Mpc | None = None,
                     settings: MpcSettings | None = None, fault: Fault | None = None,
                     name: str = "", trajectory: Trajectory | None = None,
-                    extra_time: float = 0.0) -> RunResult:
+                    extra_time: float = 0.0, delay: float = 0.0) -> RunResult:
     """Plan ``request`` and track it with the MPC on a plant of ``seed``.
 
     ``extra_time`` runs on past the trajectory's end (the MPC holds its final motion)."""
@@ -134,7 +143,7 @@ def run_closed_loop(robot: Robot, request, *, seed: int = 0, preset: str = "real
         return mpc.reference.states([t])[0][0]
 
     t, pose, vel, ref, sp = _record(plant, state, dt, reference_at, setpoint_of,
-                                    traj.duration + extra_time, fault)
+                                    traj.duration + extra_time, fault, delay)
     return RunResult(name or request.task.type, "closed_loop", seed, t, pose, vel, ref, sp,
                      ticks, traj)
 

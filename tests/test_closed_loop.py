@@ -64,3 +64,12 @@ def test_recovers_from_a_20_percent_torque_loss(robot, planner, mpc):
     after = hit.t >= 2.5
     assert np.max(hit.position_error[after]) < 0.01
     assert hit.mpc_stats()["failures"] == 0
+
+
+def test_tolerates_the_actuation_delay_of_a_real_robot(robot, planner, mpc):
+    """A setpoint applied at the robot's next PID tick, 5 ms after the sample it answers (the
+    delay over a network): the circle with rotation still tracks within 1 cm RMS."""
+    request = parse_request(SCENARIOS["circle_with_rotation"])
+    run = run_closed_loop(robot, request, seed=1, planner=planner, mpc=mpc, delay=0.005)
+    assert run.metrics()["rms_position_error_m"] < 0.01  # measured 2.5-4 mm
+    assert run.mpc_stats()["failures"] == 0

@@ -37,8 +37,10 @@ def deployment(free_endpoint, tmp_path_factory):
 
 
 def stats(session, keys: Keys, role: str) -> dict:
-    for reply in session.get(keys.stats(role), timeout=5.0):
-        return json.loads(reply.ok.payload.to_bytes())
+    for _ in range(3):  # a query is best effort; the counters are not
+        for reply in session.get(keys.stats(role), timeout=3.0):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
     raise AssertionError(f"no stats from {role}")
 
 
