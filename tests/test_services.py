@@ -153,6 +153,8 @@ def test_malformed_streams_are_dropped_and_counted(deployment, client_session, s
     keys = Keys("r2")
     client_session.put(keys.setpoint, setpoint)
     client_session.put(keys.state, state)
+    client_session.put(keys.status, state)  # TrackStatus readers must shrug this off too
+    client_session.put(keys.pose, state)
 
 
 @settings(max_examples=150, deadline=None, derandomize=True,
