@@ -51,6 +51,23 @@ class CodecError(ValueError):
         super().__init__(f"{reason}: {detail}")
 
 
+def _unpack_head(data: bytes, head: struct.Struct, per_wheel: int, wheels: int | None) -> tuple:
+    """The header fields of a message whose header is ``head`` and which carries
+    ``per_wheel`` bytes per wheel; raises :class:`CodecError` on a truncated message, an
+    unknown version, a length that does not match ``n`` or an ``n`` that is not ``wheels``."""
+    if len(data) < head.size:
+        raise CodecError("truncated", f"{len(data)} bytes, the header alone is {head.size}")
+    fields = head.unpack_from(data)
+    version, n = fields[0], fields[1]
+    if version != VERSION:
+        raise CodecError("version", f"unknown version {version}")
+    if len(data) != head.size + per_wheel * n:
+        raise CodecError("length", f"{len(data)} bytes for n = {n}")
+    if wheels is not None and n != wheels:
+        raise CodecError("wheels", f"n = {n}, this robot has {wheels} wheels")
+    return fields
+
+
 @dataclass(frozen=True, eq=False)
 class Setpoint:
     wheel_speed: np.ndarray  # (n,) rad/s
@@ -104,16 +121,7 @@ def encode_setpoint(sp: Setpoint) -> bytes:
 def decode_setpoint(data: bytes, wheels: int | None = None) -> Setpoint:
     """Parse a Setpoint; ``wheels``: the receiver's wheel count (a mismatch is a drop)."""
     data = bytes(data)
-    if len(data) < _SETPOINT_HEAD.size:
-        raise CodecError("truncated", f"{len(data)} bytes, the header alone is "
-                                      f"{_SETPOINT_HEAD.size}")
-    version, n, flags, seq, stamp, ttl = _SETPOINT_HEAD.unpack_from(data)
-    if version != VERSION:
-        raise CodecError("version", f"unknown version {version}")
-    if len(data) != _SETPOINT_HEAD.size + 4 * n:
-        raise CodecError("length", f"{len(data)} bytes for n = {n}")
-    if wheels is not None and n != wheels:
-        raise CodecError("wheels", f"n = {n}, this robot has {wheels} wheels")
+    _, n, flags, seq, stamp, ttl = _unpack_head(data, _SETPOINT_HEAD, 4, wheels)
     speeds = np.frombuffer(data, dtype="<f4", count=n, offset=_SETPOINT_HEAD.size).astype(float)
     if not (math.isfinite(stamp) and math.isfinite(ttl) and np.all(np.isfinite(speeds))):
         raise CodecError("non_finite", "a stamp, ttl or wheel speed is not finite")
@@ -139,15 +147,7 @@ def encode_state(st: State) -> bytes:
 
 def decode_state(data: bytes, wheels: int | None = None) -> State:
     data = bytes(data)
-    if len(data) < _STATE_HEAD.size:
-        raise CodecError("truncated", f"{len(data)} bytes, the header alone is {_STATE_HEAD.size}")
-    version, n, flags, seq, stamp, *rest = _STATE_HEAD.unpack_from(data)
-    if version != VERSION:
-        raise CodecError("version", f"unknown version {version}")
-    if len(data) != _STATE_HEAD.size + 8 * n:
-        raise CodecError("length", f"{len(data)} bytes for n = {n}")
-    if wheels is not None and n != wheels:
-        raise CodecError("wheels", f"n = {n}, this robot has {wheels} wheels")
+    _, n, flags, seq, stamp, *rest = _unpack_head(data, _STATE_HEAD, 8, wheels)
     pose, vel = np.array(rest[:3]), np.array(rest[3:])
     tail = np.frombuffer(data, dtype="<f4", count=2 * n, offset=_STATE_HEAD.size).astype(float)
     speeds, currents = tail[:n], tail[n:]
