@@ -101,7 +101,7 @@ def main() -> None:
     endpoint = free_endpoint()
     sup = Supervisor(endpoint, ids=["r1"])
     sup.start()
-    session = zenoh.open(zenoh_config([endpoint]))
+    session = zenoh.open(zenoh_config([endpoint], mode="client"))
     try:
         laps = max(1, round(args.seconds / (2 * np.pi * 0.65)))
         report = track(session, Keys("r1"), {"task": {"type": "circle", "radius": 0.65,

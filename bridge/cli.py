@@ -465,7 +465,11 @@ def cmd_track(args) -> int:
         err = {"error": {"code": "invalid_request", "message": f"malformed JSON: {exc}"}}
         print(f"omniwheel: error: {json.dumps(err)}", file=sys.stderr)
         return EXIT_USAGE
-    session = open_session(args)
+    try:
+        session = open_session(args, mode="client")
+    except ConnectionError as exc:
+        print(f"omniwheel: error: {exc}", file=sys.stderr)
+        return 1
     try:
         report = track(session, Keys(args.id, args.prefix), request, robot.n_wheels,
                        progress=not args.no_progress)

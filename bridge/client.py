@@ -17,7 +17,7 @@ import numpy as np
 import zenoh
 
 from bridge.codec import CodecError, decode_state
-from bridge.net import Keys, payload_bytes
+from bridge.net import Keys, first_reply, payload_bytes
 from planner import PlanError, Trajectory
 
 __all__ = ["RunReport", "latest_state", "request_plan", "track"]
@@ -75,11 +75,14 @@ def latest_state(session: zenoh.Session, keys: Keys, wheels: int, timeout: float
 
 
 def request_plan(session, keys: Keys, request: dict, timeout: float = 30.0) -> Trajectory:
-    for reply in session.get(keys.plan, payload=json.dumps(request).encode(), timeout=timeout):
-        if reply.ok is not None:
-            return Trajectory.from_json(reply.ok.payload.to_bytes())
-        raise _error(reply)
-    raise PlanError("timeout", f"no planner answered on {keys.plan} within {timeout} s")
+    """Ask the planner on ``keys.plan`` for ``request`` (a PlanRequest object); raises
+    :class:`planner.PlanError` with the planner's code, or ``timeout`` when none answered."""
+    reply = first_reply(session, keys.plan, json.dumps(request).encode(), timeout)
+    if reply is None:
+        raise PlanError("timeout", f"no planner answered on {keys.plan} within {timeout} s")
+    if reply.ok is not None:
+        return Trajectory.from_json(reply.ok.payload.to_bytes())
+    raise _error(reply)
 
 
 def track(session: zenoh.Session, keys: Keys, request: dict, wheels: int,

@@ -52,7 +52,7 @@ def run_demo(robot, out: str = "demo.png", endpoint: str | None = None, progress
     import zenoh
 
     from bridge.client import track
-    from bridge.net import Keys, zenoh_config
+    from bridge.net import Keys, open_client, zenoh_config
     from bridge.processes import Supervisor
 
     endpoint = endpoint or free_endpoint()
@@ -64,7 +64,7 @@ def run_demo(robot, out: str = "demo.png", endpoint: str | None = None, progress
     print(f"up in {time.monotonic() - t_begin:.1f} s", flush=True)
     reports = []
     try:
-        session = zenoh.open(zenoh_config([endpoint]))
+        session = open_client(zenoh_config([endpoint], mode="client"))
         try:
             keys = Keys("r1")
             for title, request in SHOWCASE:

@@ -29,6 +29,7 @@ import uuid
 import numpy as np
 import zenoh
 
+from bridge.client import request_plan
 from bridge.codec import SETPOINT_STOP, CodecError, DropCounter, Setpoint, decode_state, \
     encode_setpoint
 from bridge.net import Keys, Trace, payload_bytes, publisher, reply_error, reply_json
@@ -212,17 +213,12 @@ class MpcNode:
         except PlanError as err:
             err.field = f"plan.{err.field}" if err.field else "plan"
             raise
-        replies = self.session.get(self.keys.plan, payload=json.dumps(plan).encode(),
-                                   timeout=self.plan_timeout)
-        for reply in replies:
-            if reply.ok is not None:
-                return Trajectory.from_json(reply.ok.payload.to_bytes())
-            err = json.loads(reply.err.payload.to_bytes()).get("error", {})
-            field = err.get("field")
-            raise PlanError(err.get("code", "solver_failed"), err.get("message", "planner error"),
-                            f"plan.{field}" if field else None)
-        raise PlanError("timeout", f"no planner answered on {self.keys.plan} within "
-                                   f"{self.plan_timeout} s")
+        try:
+            return request_plan(self.session, self.keys, plan, self.plan_timeout)
+        except PlanError as err:
+            if err.field:  # the planner names a field of the PlanRequest: here it is in "plan"
+                err.field = f"plan.{err.field}"
+            raise
 
     def _current_state(self):
         with self._lock:

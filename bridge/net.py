@@ -1,9 +1,18 @@
 """Zenoh plumbing shared by every process: configuration, key space, shutdown.
 
 Every process takes ``--connect ENDPOINT`` and ``--listen ENDPOINT`` (repeatable) and
-``--zenoh-config FILE.json5``. Without them it runs in peer mode, connects to the router at
+``--zenoh-config FILE.json5``. Without them it connects to the router at
 ``tcp/127.0.0.1:7447`` (``omniwheel router``), with multicast scouting off. A config file is
 taken as it is, with ``--connect``/``--listen`` added on top.
+
+The services (plant, planner, MPC, robot bridge) run in **peer** mode: the router introduces
+them and they then talk directly, one hop. Short-lived tools (``omniwheel track``, the demo's
+client, the supervisor's readiness check) run in **client** mode, every message through the
+router. The reason: a router does not forward between two peers, it expects them to connect to
+each other, and a peer session that asks right after it opened has not met the other peers yet:
+measured, half of such queries (104 of 200) reached no queryable and ended without a reply. A
+client has no such window (0 of 200). :func:`first_reply` retries a query that no queryable
+matched, so that a service's own requests (the MPC's plan requests) survive that window too.
 """
 
 from __future__ import annotations
@@ -11,13 +20,14 @@ from __future__ import annotations
 import json
 import signal
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
 
-__all__ = ["DEFAULT_ENDPOINT", "Keys", "add_zenoh_arguments", "install_shutdown",
-           "open_session", "publisher", "zenoh_config", "ROLES"]
+__all__ = ["DEFAULT_ENDPOINT", "Keys", "add_zenoh_arguments", "first_reply", "install_shutdown",
+           "open_client", "open_session", "publisher", "zenoh_config", "ROLES"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_PREFIX = "omniwheel"
@@ -64,7 +74,23 @@ def zenoh_config(connect=(), listen=(), config_file: str | None = None,
 
 
 def open_session(args, mode: str = "peer") -> zenoh.Session:
-    return zenoh.open(zenoh_config(args.connect, args.listen, args.zenoh_config, mode))
+    conf = zenoh_config(args.connect, args.listen, args.zenoh_config, mode)
+    return open_client(conf) if mode == "client" else zenoh.open(conf)
+
+
+def open_client(conf: zenoh.Config, wait: float = 0.0) -> zenoh.Session:
+    """Open a client-mode session. A client needs its router at once (a peer keeps trying in
+    the background): retried for ``wait`` seconds, then ConnectionError naming the endpoints."""
+    deadline = time.monotonic() + wait
+    while True:
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError as exc:
+            if time.monotonic() >= deadline:
+                raise ConnectionError(f"no zenoh router at {conf.get_json('connect/endpoints')}"
+                                      f" ({str(exc).split('!')[0]}): is `omniwheel up` (or "
+                                      f"`omniwheel router`) running?") from None
+            time.sleep(0.1)
 
 
 @dataclass(frozen=True)
@@ -100,6 +126,27 @@ class Keys:
     def robot_of(key: str, prefix: str = DEFAULT_PREFIX) -> str:
         parts = str(key).split("/")
         return parts[1] if len(parts) > 2 and parts[0] == prefix else ""
+
+
+def first_reply(session: zenoh.Session, key: str, payload: bytes | None = None,
+                timeout: float = 30.0, retry_after=(0.05, 0.1, 0.2, 0.4)):
+    """The first reply to a get on ``key``, or None when none came within ``timeout``.
+
+    A get that no queryable matched ends at once without a reply (a peer that has not met the
+    other peers yet, a service still starting): it is asked again after each pause of
+    ``retry_after`` while time is left. Only for idempotent queries: a query that reached a
+    queryable which did not answer in time is not repeated."""
+    deadline = time.monotonic() + timeout
+    for pause in (*retry_after, None):
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return None
+        for reply in session.get(key, payload=payload, timeout=left):
+            return reply
+        if pause is None or time.monotonic() + pause >= deadline:
+            return None
+        time.sleep(pause)
+    return None
 
 
 def publisher(session: zenoh.Session, key: str, realtime: bool = False):

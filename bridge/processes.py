@@ -17,7 +17,8 @@ import time
 
 import zenoh
 
-from bridge.net import DEFAULT_ENDPOINT, Keys, install_shutdown, open_session, zenoh_config
+from bridge.net import DEFAULT_ENDPOINT, Keys, install_shutdown, open_client, open_session, \
+    zenoh_config
 
 __all__ = ["Supervisor", "run_mpc", "run_plant", "run_planner", "run_router", "wait_alive"]
 
@@ -147,6 +148,16 @@ class Supervisor:
         return proc
 
     def start(self, timeout: float = 60.0) -> None:
+        """Spawn every process and wait until each is alive; on any failure (a child that
+        exits, no router, the timeout, Ctrl-C) stop whatever was started, then raise."""
+        try:
+            self._spawn_all()
+            self._wait_up(timeout)
+        except BaseException:
+            self.stop()
+            raise
+
+    def _spawn_all(self) -> None:
         if self.router:
             self.spawn("router", ["router", "--listen", self.endpoint, "--prefix", self.prefix])
         common = self._common()
@@ -157,13 +168,15 @@ class Supervisor:
                                         str(self.rate_factor), *common])
             if self.mpc:
                 self.spawn(f"mpc-{rid}", ["mpc", "--id", rid, *common])
+
+    def _wait_up(self, timeout: float) -> None:
         keys = []
         for rid in self.ids:
             k = Keys(rid, self.prefix)
             keys += [k.alive("plant")] + ([k.alive("mpc")] if self.mpc else [])
-        session = zenoh.open(zenoh_config([self.endpoint]))
+        deadline = time.monotonic() + timeout
+        session = open_client(zenoh_config([self.endpoint], mode="client"), wait=timeout)
         try:
-            deadline = time.monotonic() + timeout
             missing = set(keys)
             while missing and time.monotonic() < deadline:
                 self._check_children()
@@ -172,7 +185,6 @@ class Supervisor:
         finally:
             session.close()
         if missing or not planner_up:
-            self.stop()
             raise RuntimeError(f"processes did not come up within {timeout} s: "
                                f"{sorted(missing) or ['planner']}")
 

@@ -98,6 +98,6 @@ def client_session(free_endpoint):
 
     from bridge.net import zenoh_config
 
-    session = zenoh.open(zenoh_config([free_endpoint]))
+    session = zenoh.open(zenoh_config([free_endpoint], mode="client"))
     yield session
     session.close()

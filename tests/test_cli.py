@@ -138,6 +138,17 @@ def test_service_commands_refuse_bad_arguments_in_one_line(args, words):
     _one_line_error(run(*args), *words)
 
 
+def test_track_without_a_router_says_so_in_one_line():
+    from bridge.demo import free_endpoint
+
+    endpoint = free_endpoint()  # nothing listens there
+    proc = run("track", '{"task": {"type": "pose", "goal": [1, 0, 0]}}', "--connect", endpoint)
+    assert proc.returncode == 1
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert "no zenoh router" in lines[0] and endpoint in lines[0]
+
+
 @pytest.mark.slow
 def test_up_then_track_then_ctrl_c(tmp_path):
     """The CLI end to end: `omniwheel up`, `omniwheel track`, SIGINT stops everything."""

@@ -30,7 +30,7 @@ def deployment(tmp_path_factory):
 
     endpoint = free_endpoint()
     sup = start_deployment(endpoint, tmp_path_factory, ids=["r1"])
-    session = zenoh.open(zenoh_config([endpoint]))
+    session = zenoh.open(zenoh_config([endpoint], mode="client"))
     yield sup, session, endpoint
     session.close()
     sup.stop()
@@ -139,7 +139,7 @@ def test_a_run_completes_with_20_percent_of_the_setpoints_lost(tmp_path_factory,
 
     endpoint = free_endpoint()
     sup = start_deployment(endpoint, tmp_path_factory, ids=["r1"], mpc=False)
-    session = zenoh.open(zenoh_config([endpoint]))
+    session = zenoh.open(zenoh_config([endpoint], mode="client"))
     relay = LossyRelay(session, "r1", outer="omniwheel", inner="lossy", drop=0.2, seed=3)
     try:
         sup.spawn("mpc-lossy", ["mpc", "--id", "r1", "--prefix", "lossy", "--connect", endpoint])
@@ -178,3 +178,17 @@ def test_sigterm_stops_every_process_within_a_second_wheels_to_rest_first(deploy
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=5.0) == 0, name
         assert time.monotonic() - start < 1.0, name
+
+
+def test_a_failed_start_leaves_no_process_behind(tmp_path):
+    """A child that dies at start-up (here: a robot file that does not exist) makes start()
+    raise, and the router and every other child it had started are stopped."""
+    from bridge.demo import free_endpoint
+    from bridge.processes import Supervisor
+
+    sup = Supervisor(free_endpoint(), robot_file=str(tmp_path / "missing.toml"),
+                     log_dir=str(tmp_path))
+    with pytest.raises(RuntimeError, match="exited with status"):
+        sup.start(timeout=60)
+    assert "router" in sup.children
+    assert all(proc.poll() is not None for proc in sup.children.values())

@@ -200,7 +200,7 @@ def test_robot_bridge_end_to_end_on_zenoh(robot, tmp_path):
         if len(states) > 5 and abs(states[-1].velocity[0] - 0.3) < 0.02:
             got.set()
 
-    client = zenoh.open(zenoh_config([endpoint]))
+    client = zenoh.open(zenoh_config([endpoint], mode="client"))
     sub = client.declare_subscriber(Keys("r9").state, on_state)
     try:
         K = robot.kinematic_matrix

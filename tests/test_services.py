@@ -37,10 +37,9 @@ def deployment(free_endpoint, tmp_path_factory):
 
 
 def stats(session, keys: Keys, role: str) -> dict:
-    for _ in range(3):  # a query is best effort; the counters are not
-        for reply in session.get(keys.stats(role), timeout=3.0):
-            if reply.ok is not None:
-                return json.loads(reply.ok.payload.to_bytes())
+    for reply in session.get(keys.stats(role), timeout=3.0):
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_bytes())
     raise AssertionError(f"no stats from {role}")
 
 
@@ -88,8 +87,9 @@ def test_two_robots_at_once_without_cross_talk(deployment, client_session, robot
         assert expected - 5 <= got - before[rid] <= expected + 15
 
 
-def test_fifty_concurrent_plan_requests_from_five_clients(deployment, free_endpoint, robot):
-    sessions = [zenoh.open(zenoh_config([free_endpoint])) for _ in range(5)]
+def test_fifty_concurrent_plan_requests_from_five_clients(deployment, client_session, free_endpoint,
+                                                          robot):
+    sessions = [zenoh.open(zenoh_config([free_endpoint], mode="client")) for _ in range(5)]
     rng = np.random.default_rng(0)
     goals = rng.uniform([-1.5, -1.5, -3], [1.5, 1.5, 3], (50, 3))
     answers, errors = [None] * 50, []
@@ -109,7 +109,7 @@ def test_fifty_concurrent_plan_requests_from_five_clients(deployment, free_endpo
         t.join(timeout=180)
     for s in sessions:
         s.close()
-    assert not errors, errors[:3]
+    assert not errors, (len(errors), errors[:3], stats(client_session, Keys("r1"), "planner"))
     assert all(a is not None for a in answers)
     for req, traj in answers:  # correct, not only answered
         assert not check_trajectory(robot, traj, req, limits=limits_for(robot, req, 0.9))
@@ -144,6 +144,33 @@ def _bad_json():
                          json.dumps({"task": {"type": "waypoints",
                                               "points": [[0.1, 0.1]] * 100000}}).encode()]),
     )
+
+
+
+def test_a_client_asking_right_after_it_opened_is_answered(deployment, free_endpoint):
+    """Client mode goes through the router: no window in which a query reaches nobody."""
+    missed = 0
+    for _ in range(30):
+        session = zenoh.open(zenoh_config([free_endpoint], mode="client"))
+        try:
+            replies = list(session.get(Keys("r1").stats("planner"), timeout=3.0))
+            missed += not any(r.ok is not None for r in replies)
+        finally:
+            session.close()
+    assert missed == 0
+
+
+def test_a_peer_asking_right_after_it_opened_gets_its_plan(deployment, free_endpoint):
+    """A fresh peer has not met the planner yet (the router does not forward between
+    peers); request_plan asks again when its query reached no queryable."""
+    for i in range(10):
+        session = zenoh.open(zenoh_config([free_endpoint], mode="peer"))
+        try:
+            traj = request_plan(session, Keys("r1"),
+                                {"task": {"type": "pose", "goal": [0.2 + 0.05 * i, 0.0, 0.0]}})
+        finally:
+            session.close()
+        assert abs(traj.pose[-1, 0] - (0.2 + 0.05 * i)) < 1e-3
 
 
 @settings(max_examples=1500, deadline=None, derandomize=True,
