@@ -241,7 +241,7 @@ def _plan_text(traj, request, robot, limits) -> str:
 
 
 def cmd_plan(args) -> int:
-    from planner import Planner, PlanError, limits_for, parse_request
+    from planner import Planner, PlanError, parse_request
 
     robot = _load_robot(args.robot)
     try:
@@ -259,13 +259,12 @@ def cmd_plan(args) -> int:
         from planner.plots import plot_trajectory
 
         plot_trajectory(robot, traj, args.plot, request,
-                        limits_for(robot, request, planner.options.supply_fraction))
+                        planner.limits(request))
     if args.json:
         json.dump(traj.to_json(), sys.stdout, allow_nan=False)
         sys.stdout.write("\n")
     else:
-        print(_plan_text(traj, request, robot, limits_for(robot, request,
-                                                          planner.options.supply_fraction)))
+        print(_plan_text(traj, request, robot, planner.limits(request)))
     return 0
 
 
@@ -471,7 +470,7 @@ def cmd_track(args) -> int:
         print(f"omniwheel: error: {exc}", file=sys.stderr)
         return 1
     try:
-        report = track(session, Keys(args.id, args.prefix), request, robot.n_wheels,
+        report = track(session, Keys(args.id, args.prefix), request, robot.n_wheels, robot=robot,
                        progress=not args.no_progress)
     except PlanError as err:
         print(f"omniwheel: error: {json.dumps(err.to_json())}", file=sys.stderr)

@@ -9,6 +9,7 @@ path from its State stream.
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -18,9 +19,15 @@ import zenoh
 
 from bridge.codec import CodecError, decode_state
 from bridge.net import Keys, first_reply, payload_bytes
+from mpc.tracking import RunState, StateGate
 from planner import PlanError, Trajectory
 
-__all__ = ["RunReport", "latest_state", "request_plan", "track"]
+_FINAL = {s.value for s in RunState if s.final}
+_STATES = {s.value for s in RunState}
+_NUMBERS = ("t", "position_error", "heading_error", "rms_position_error", "max_heading_error")
+STATUS_SILENCE = 1.0  # s without a status: ask the MPC for the run's outcome
+
+__all__ = ["RunReport", "latest_state", "request_plan", "run_outcome", "track", "valid_status"]
 
 
 @dataclass
@@ -32,9 +39,33 @@ class RunReport:
     path: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # poses
     t0: float = 0.0  # robot clock at the start of the plan
 
+    dropped: dict = field(default_factory=dict)  # malformed or implausible messages, by reason
+
     @property
     def ok(self) -> bool:
         return self.final.get("state") == "done"
+
+
+def valid_status(doc) -> str | None:
+    """None if ``doc`` is a well-formed TrackStatus, else what is wrong with it."""
+    if not isinstance(doc, dict):
+        return "not an object"
+    if not isinstance(doc.get("run"), str):
+        return "run"
+    if doc.get("state") not in _STATES:
+        return "state"
+    for name in _NUMBERS:
+        if name in doc:
+            v = doc[name]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                return name
+    if doc["state"] in _FINAL and not all(
+            isinstance(doc.get(k), (int, float)) for k in ("rms_position_error",
+                                                          "max_heading_error")):
+        return "final metrics"
+    if "reason" in doc and not isinstance(doc["reason"], str):
+        return "reason"
+    return None
 
 
 def _error(reply) -> PlanError:
@@ -85,10 +116,26 @@ def request_plan(session, keys: Keys, request: dict, timeout: float = 30.0) -> T
     raise _error(reply)
 
 
+def run_outcome(session: zenoh.Session, keys: Keys, run: str, timeout: float = 1.0):
+    """The final TrackStatus of ``run`` as the MPC keeps it (its stats queryable), or None."""
+    try:
+        reply = first_reply(session, keys.stats("mpc"), None, timeout, retry_after=())
+        if reply is None or reply.ok is None:
+            return None
+        doc = json.loads(reply.ok.payload.to_bytes()).get("runs", {}).get(run)
+    except (ValueError, AttributeError, TypeError, zenoh.ZError):
+        return None
+    return doc if valid_status(doc) is None and doc.get("state") in _FINAL else None
+
+
 def track(session: zenoh.Session, keys: Keys, request: dict, wheels: int,
-          progress: bool = False, timeout_factor: float = 3.0, on_start=None) -> RunReport:
+          progress: bool = False, timeout_factor: float = 3.0, on_start=None,
+          robot=None, tolerances: dict | None = None) -> RunReport:
     """Plan ``request`` from the robot's current state and track it; block until the run ends.
 
+    Status messages that are malformed are dropped and counted, never trusted; a final status
+    missed (a router restart, say) is asked of the MPC. With ``robot``, robot states are
+    passed through :class:`mpc.tracking.StateGate` before they enter the recorded path.
     Raises :class:`planner.PlanError` with PROTOCOL.md's codes (``timeout`` when a service
     does not answer)."""
     request = dict(request)
@@ -100,27 +147,45 @@ def track(session: zenoh.Session, keys: Keys, request: dict, wheels: int,
     finals, lock = [], threading.Lock()
     path_t, path = [], []
     done = threading.Event()
-    run_box = {"id": None, "last": None}
+    run_box = {"id": None, "last": None, "heard": time.monotonic()}
+    dropped: dict = {}
+    gate = StateGate.for_robot(robot) if robot is not None else None
+
+    def drop(reason):
+        with lock:
+            dropped[reason] = dropped.get(reason, 0) + 1
 
     def on_status(sample):
         try:
             doc = json.loads(payload_bytes(sample))
-        except (ValueError, UnicodeDecodeError):
+        except (ValueError, UnicodeDecodeError, RecursionError):
+            drop("status:malformed")
             return
-        if not isinstance(doc, dict) or doc.get("run") != run_box["id"]:
+        problem = valid_status(doc)
+        if problem is not None:
+            drop(f"status:{problem}")
+            return
+        if doc["run"] != run_box["id"]:
             return
         with lock:
             run_box["last"] = doc
-            if doc.get("state") in ("done", "aborted"):
+            run_box["heard"] = time.monotonic()
+            if doc["state"] in _FINAL and not finals:
                 finals.append(doc)
                 done.set()
 
     def on_state(sample):
         try:
             st = decode_state(payload_bytes(sample), wheels)
-        except CodecError:
+        except CodecError as err:
+            drop(f"state:{err.reason}")
             return
         with lock:
+            if gate is not None:
+                reason = gate.offer(time.monotonic(), st.stamp, st.pose)
+                if reason is not None:
+                    dropped[f"state:{reason}"] = dropped.get(f"state:{reason}", 0) + 1
+                    return
             path_t.append(st.stamp)
             path.append(st.pose.copy())
 
@@ -129,11 +194,18 @@ def track(session: zenoh.Session, keys: Keys, request: dict, wheels: int,
     bar = None
     try:
         reply = None
-        for r in session.get(keys.track, payload=json.dumps(
-                {"version": 1, "trajectory": traj.to_json()}).encode(), timeout=30.0):
+        body = {"version": 1, "trajectory": traj.to_json()}
+        if tolerances is not None:
+            body["tolerances"] = tolerances
+        for r in session.get(keys.track, payload=json.dumps(body).encode(), timeout=30.0):
             if r.err is not None:
                 raise _error(r)
-            reply = json.loads(r.ok.payload.to_bytes())
+            try:
+                reply = json.loads(r.ok.payload.to_bytes())
+                if not isinstance(reply, dict) or not isinstance(reply.get("run"), str):
+                    raise ValueError
+            except (ValueError, UnicodeDecodeError):
+                raise PlanError("solver_failed", "unreadable TrackReply from the MPC") from None
             break
         if reply is None:
             raise PlanError("timeout", f"no MPC answered on {keys.track}")
@@ -147,14 +219,28 @@ def track(session: zenoh.Session, keys: Keys, request: dict, wheels: int,
             bar = tqdm(total=round(traj.duration, 2), desc=f"run {reply['run']}", unit="s",
                        bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s [{elapsed}]")
         deadline = time.monotonic() + 10.0 + timeout_factor * traj.duration
+        asked = 0.0
         while not done.wait(0.1):
             if bar is not None and run_box["last"] is not None:
                 bar.n = min(round(float(run_box["last"].get("t", 0.0)), 2), bar.total)
                 bar.refresh()
-            if time.monotonic() > deadline:
-                raise PlanError("timeout", f"run {reply['run']} did not finish in time")
+            now = time.monotonic()
+            if now - run_box["heard"] > STATUS_SILENCE and now - asked > STATUS_SILENCE:
+                asked = now  # statuses stopped (router restart, MPC gone): ask for the outcome
+                outcome = run_outcome(session, keys, reply["run"])
+                if outcome is not None:
+                    with lock:
+                        if not finals:
+                            finals.append(outcome)
+                    done.set()
+                    break
+            if now > deadline:
+                silent = now - run_box["heard"]
+                raise PlanError("timeout", f"run {reply['run']} did not finish in time" + (
+                    f": no status for {silent:.1f} s and the MPC did not answer (router lost, "
+                    "or the MPC is gone)" if silent > STATUS_SILENCE else ""))
         if bar is not None:
-            bar.n = bar.total if finals[0].get("state") == "done" else bar.n
+            bar.n = bar.total if finals[0]["state"] == "done" else bar.n
             bar.refresh()
     finally:
         if bar is not None:
@@ -163,4 +249,4 @@ def track(session: zenoh.Session, keys: Keys, request: dict, wheels: int,
         state_sub.undeclare()
     with lock:
         return RunReport(run_box["id"], traj, finals[0], np.array(path_t),
-                         np.array(path).reshape(-1, 3), t_start)
+                         np.array(path).reshape(-1, 3), t_start, dict(dropped))

@@ -1,9 +1,15 @@
-"""The binary streams of PROTOCOL.md (version 1): little-endian, packed, no padding.
+"""The binary streams of docs/protocol.md: little-endian, packed, no padding.
 
-Setpoint (commander -> robot)::
+Setpoint (commander -> robot), version 1 (PROTOCOL.md, accepted exactly as defined there)::
 
     u8 version | u8 n | u16 flags | u32 seq | f64 stamp | f32 ttl | n x f32 wheel_speed
     flags bit 0: stop now
+
+Setpoint version 2 (this project's extension): version 1's fields, then a short sequence of
+future wheel speeds at a fixed step, which the robot plays out by its own clock::
+
+    u8 version=2 | u8 n | u16 flags | u32 seq | f64 stamp | f32 ttl | f32 step | u8 k |
+    n x f32 wheel_speed | k x n x f32 sequence (row j: the speeds from arrival + (j+1) step)
 
 State (robot -> everyone)::
 
@@ -28,17 +34,21 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
-    "VERSION", "SETPOINT_STOP", "STATE_EXPIRED", "STATE_SATURATED",
+    "VERSION", "SETPOINT_SEQUENCE_VERSION", "SETPOINT_STOP", "STATE_EXPIRED", "STATE_SATURATED",
     "CodecError", "DropCounter", "Setpoint", "State",
     "decode_setpoint", "decode_state", "encode_setpoint", "encode_state",
 ]
 
 VERSION = 1
+SETPOINT_SEQUENCE_VERSION = 2
+MAX_SEQUENCE = 50  # rows of a version 2 setpoint
+MAX_STEP = 1.0  # s
 SETPOINT_STOP = 1 << 0
 STATE_EXPIRED = 1 << 0
 STATE_SATURATED = 1 << 1
 
 _SETPOINT_HEAD = struct.Struct("<BBHIdf")  # 20 bytes
+_SETPOINT2_HEAD = struct.Struct("<BBHIdffB")  # 25 bytes
 _STATE_HEAD = struct.Struct("<BBHId6d")  # 16 + 48 bytes
 MAX_WHEELS = 255
 
@@ -51,16 +61,22 @@ class CodecError(ValueError):
         super().__init__(f"{reason}: {detail}")
 
 
-def _unpack_head(data: bytes, head: struct.Struct, per_wheel: int, wheels: int | None) -> tuple:
+def _unpack_head(data: bytes, head: struct.Struct, per_wheel: int, wheels: int | None,
+                 version: int = VERSION) -> tuple:
     """The header fields of a message whose header is ``head`` and which carries
     ``per_wheel`` bytes per wheel; raises :class:`CodecError` on a truncated message, an
     unknown version, a length that does not match ``n`` or an ``n`` that is not ``wheels``."""
     if len(data) < head.size:
         raise CodecError("truncated", f"{len(data)} bytes, the header alone is {head.size}")
     fields = head.unpack_from(data)
-    version, n = fields[0], fields[1]
-    if version != VERSION:
-        raise CodecError("version", f"unknown version {version}")
+    n = fields[1]
+    if fields[0] != version:
+        raise CodecError("version", f"unknown version {fields[0]}")
+    if head is _SETPOINT2_HEAD:
+        k = fields[-1]
+        if k > MAX_SEQUENCE:
+            raise CodecError("sequence", f"{k} sequence rows, at most {MAX_SEQUENCE}")
+        per_wheel *= 1 + k
     if len(data) != head.size + per_wheel * n:
         raise CodecError("length", f"{len(data)} bytes for n = {n}")
     if wheels is not None and n != wheels:
@@ -70,11 +86,19 @@ def _unpack_head(data: bytes, head: struct.Struct, per_wheel: int, wheels: int |
 
 @dataclass(frozen=True, eq=False)
 class Setpoint:
-    wheel_speed: np.ndarray  # (n,) rad/s
-    stamp: float  # s, sender's (the robot's) clock
-    ttl: float  # s
+    """A setpoint; with a ``sequence`` it goes out as version 2.
+
+    wheel_speed : (n,) rad/s, from arrival; stamp : s, the sender's estimate of the robot's
+    clock when the setpoint applies; ttl : s (the robot clamps it); sequence : (k, n) rad/s,
+    row j from arrival + (j + 1) step, or None; step : s between rows."""
+
+    wheel_speed: np.ndarray
+    stamp: float
+    ttl: float
     seq: int = 0
     flags: int = 0
+    sequence: np.ndarray | None = None
+    step: float = 0.0
 
     @property
     def stop(self) -> bool:
@@ -108,26 +132,49 @@ def _check_u(value: int, bits: int, name: str) -> int:
 
 
 def encode_setpoint(sp: Setpoint) -> bytes:
+    """Version 1 without a sequence (exactly PROTOCOL.md's layout), version 2 with one."""
     speeds = np.asarray(sp.wheel_speed, dtype="<f4").reshape(-1)
     if not 1 <= speeds.size <= MAX_WHEELS:
         raise ValueError(f"a setpoint carries 1..{MAX_WHEELS} wheels, got {speeds.size}")
     if not (np.all(np.isfinite(speeds)) and math.isfinite(sp.stamp) and math.isfinite(sp.ttl)):
         raise ValueError("setpoint values must be finite")
-    head = _SETPOINT_HEAD.pack(VERSION, speeds.size, _check_u(sp.flags, 16, "flags"),
-                               _check_u(sp.seq, 32, "seq"), float(sp.stamp), float(sp.ttl))
-    return head + speeds.tobytes()
+    fields = (speeds.size, _check_u(sp.flags, 16, "flags"), _check_u(sp.seq, 32, "seq"),
+              float(sp.stamp), float(sp.ttl))
+    if sp.sequence is None or len(sp.sequence) == 0:
+        return _SETPOINT_HEAD.pack(VERSION, *fields) + speeds.tobytes()
+    rows = np.asarray(sp.sequence, dtype="<f4").reshape(-1, speeds.size)
+    if len(rows) > MAX_SEQUENCE:
+        raise ValueError(f"a setpoint sequence has at most {MAX_SEQUENCE} rows, got {len(rows)}")
+    if not (np.all(np.isfinite(rows)) and 0 < sp.step <= MAX_STEP):
+        raise ValueError(f"sequence values must be finite and step in (0, {MAX_STEP}] s")
+    head = _SETPOINT2_HEAD.pack(SETPOINT_SEQUENCE_VERSION, *fields, float(sp.step), len(rows))
+    return head + speeds.tobytes() + rows.tobytes()
 
 
 def decode_setpoint(data: bytes, wheels: int | None = None) -> Setpoint:
-    """Parse a Setpoint; ``wheels``: the receiver's wheel count (a mismatch is a drop)."""
+    """Parse a Setpoint of version 1 or 2; ``wheels``: the receiver's wheel count (a mismatch
+    is a drop)."""
     data = bytes(data)
-    _, n, flags, seq, stamp, ttl = _unpack_head(data, _SETPOINT_HEAD, 4, wheels)
-    speeds = np.frombuffer(data, dtype="<f4", count=n, offset=_SETPOINT_HEAD.size).astype(float)
+    if data[:1] == bytes([SETPOINT_SEQUENCE_VERSION]):
+        _, n, flags, seq, stamp, ttl, step, k = _unpack_head(
+            data, _SETPOINT2_HEAD, 4, wheels, SETPOINT_SEQUENCE_VERSION)
+        body = np.frombuffer(data, dtype="<f4", count=n * (1 + k),
+                             offset=_SETPOINT2_HEAD.size).astype(float)
+        speeds, rows = body[:n], body[n:].reshape(k, n)
+        if not (math.isfinite(step) and np.all(np.isfinite(rows))):
+            raise CodecError("non_finite", "a sequence step or speed is not finite")
+        if k and not 0 < step <= MAX_STEP:
+            raise CodecError("step", f"sequence step {step} s outside (0, {MAX_STEP}]")
+    else:
+        _, n, flags, seq, stamp, ttl = _unpack_head(data, _SETPOINT_HEAD, 4, wheels)
+        speeds = np.frombuffer(data, dtype="<f4", count=n,
+                               offset=_SETPOINT_HEAD.size).astype(float)
+        rows, step = None, 0.0
     if not (math.isfinite(stamp) and math.isfinite(ttl) and np.all(np.isfinite(speeds))):
         raise CodecError("non_finite", "a stamp, ttl or wheel speed is not finite")
     if ttl < 0:
         raise CodecError("ttl", f"negative ttl {ttl}")
-    return Setpoint(speeds, stamp, ttl, seq, flags)
+    return Setpoint(speeds, stamp, ttl, seq, flags, rows, step)
 
 
 def encode_state(st: State) -> bytes:

@@ -16,6 +16,8 @@ import time
 
 import numpy as np
 
+from planner import PlanError
+
 __all__ = ["SHOWCASE", "free_endpoint", "run_demo"]
 
 SHOWCASE = [
@@ -68,7 +70,14 @@ def run_demo(robot, out: str = "demo.png", endpoint: str | None = None, progress
         try:
             keys = Keys("r1")
             for title, request in SHOWCASE:
-                report = track(session, keys, request, robot.n_wheels, progress=progress)
+                try:
+                    report = track(session, keys, request, robot.n_wheels, progress=progress,
+                                   robot=robot)
+                except PlanError as err:  # one failed manoeuvre: say so, go on with the next
+                    results.append({"name": title, "state": "failed",
+                                    "reason": f"{err.code}: {err.message}"})
+                    print(f"{title}: failed ({err.code}: {err.message})", flush=True)
+                    continue
                 reports.append((title, request, report))
                 f = report.final
                 row = {"name": title, "state": f.get("state"), "reason": f.get("reason", ""),

@@ -4,15 +4,22 @@
   by the planner service (``<prefix>/<id>/plan``; a missing ``start`` is the robot's current
   state), ``{"trajectory": PlanReply}`` is tracked as given (its start must be within 0.1 m
   and 0.2 rad of the robot), ``{"cancel": true}`` stops the run. Replies TrackReply, with
-  the extension ``t0``: the robot-clock time the run starts at.
-- runs one MPC tick on the state sample due at the MPC's period (50 Hz: every second
-  sample of the plant's 100 Hz), stamps the setpoint with that sample's stamp (the robot's
-  clock) and a ttl of 0.1 s, and publishes it (congestion control drop, express, real-time
-  priority);
-- publishes TrackStatus on ``<prefix>/<id>/status`` at 10 Hz while tracking and a final one
-  (``done`` or ``aborted``, with ``rms_position_error`` and ``max_heading_error``);
+  the extension ``t0``: the robot-clock time the run starts at. Cancel is answered in the
+  query's own callback, never behind other work. A request while a run is active or being
+  prepared gets ``busy`` unless it says ``"preempt": true``. Preparation is capped
+  (``MAX_REQUEST_BYTES``, ``MAX_DURATION``, ``PREPARE_TIMEOUT``) and runs on a worker
+  thread that takes the controller's lock only between ticks.
+- runs one MPC tick on the believed state sample due at the MPC's period (50 Hz: every
+  second sample of the plant's 100 Hz; :class:`mpc.tracking.StateGate` drops implausible
+  ones), and publishes a version 2 setpoint: the MPC's predicted wheel speeds for the next
+  0.2 s, shifted by the measured delay between the state's stamp and the time the setpoint
+  reaches the robot, stamped with that time in the robot's clock;
+- publishes TrackStatus on ``<prefix>/<id>/status`` at 10 Hz while tracking and a final one:
+  ``done`` within the request's tolerances (default 1 cm RMS, 0.5 deg), ``degraded``
+  outside them, ``aborted`` with the cause (MPC late, plant silent, solver failure, no
+  progress, cancelled, preempted, shutdown);
 - commands rest ("stop now" setpoints) on cancel, on losing the plant (its liveliness token
-  gone, or no state for 0.3 s), on solver failure past the MPC's fallback tolerance, when the
+  gone, or no believed state for 0.3 s), on solver failure past the MPC's fallbacks, when the
   robot makes no progress (0.3 m behind the reference), and at shutdown.
 """
 
@@ -21,8 +28,8 @@ from __future__ import annotations
 import json
 import logging
 import math
-import queue
 import threading
+from collections import deque
 import time
 import uuid
 
@@ -34,6 +41,7 @@ from bridge.codec import SETPOINT_STOP, CodecError, DropCounter, Setpoint, decod
     encode_setpoint
 from bridge.net import Keys, Trace, payload_bytes, publisher, reply_error, reply_json
 from mpc.controller import Mpc, MpcSettings
+from mpc.tracking import RunState, StateGate, TrackRun, parse_tolerances
 from plant.robot import Robot
 from planner import PlanError, Trajectory, parse_request
 
@@ -41,44 +49,45 @@ __all__ = ["MpcNode"]
 
 log = logging.getLogger(__name__)
 
-SETPOINT_TTL = 0.1  # s
-STATE_TIMEOUT = 0.3  # s of wall time without a state sample: the plant is lost
+SINGLE_TTL = 0.1  # s, of a setpoint without a sequence (fallback modes, rest)
+SEQUENCE_ROWS = 10  # future rows per setpoint: 0.2 s at the MPC's period
+STATE_TIMEOUT = 0.3  # s of wall time without a believed state: the plant is silent
+LOOP_LATE = 0.3  # s without a pass of the control loop: the MPC itself was late
 NO_PROGRESS = 0.3  # m behind the reference: abort
 START_TOLERANCE = (0.1, 0.2)  # m, rad between a given trajectory's start and the robot
-
-
-class _Run:
-    def __init__(self, run_id: str, trajectory: Trajectory, t0: float):
-        self.id = run_id
-        self.trajectory = trajectory
-        self.t0 = t0
-        self.next_tick = t0
-        self.next_status = t0
-        self.errors: list[float] = []
-        self.heading: list[float] = []
-
+MAX_REQUEST_BYTES = 4 << 20  # a TrackRequest's payload
+MAX_DURATION = 120.0  # s of trajectory one run may last
+PREPARE_TIMEOUT = 5.0  # s of wall time a track request's preparation may take
+FINISHED_KEPT = 32  # final statuses the stats queryable answers with
 
 class MpcNode:
     def __init__(self, session: zenoh.Session, robot: Robot, robot_id: str = "r1",
                  prefix: str = "omniwheel", settings: MpcSettings | None = None,
-                 plan_timeout: float = 30.0):
+                 plan_timeout: float = 30.0, clock_rate: float = 1.0):
         self.session = session
         self.robot = robot
         self.keys = Keys(robot_id, prefix)
         self.mpc = Mpc(robot, settings)
         self.dt = self.mpc.settings.dt
         self.plan_timeout = plan_timeout
+        self.clock_rate = clock_rate
         self.counter = DropCounter()
+        self.gate = StateGate.for_robot(robot, clock_rate)
         self._lock = threading.Lock()
         self._new_state = threading.Condition(self._lock)
-        self._latest = None  # (State, wall time)
+        self._latest = None  # (State, wall time) of the latest believed state
+        self._offsets: deque = deque(maxlen=200)  # wall - stamp / rate of believed states
         self._consumed_seq = None
-        self._run: _Run | None = None
+        self._run: TrackRun | None = None
+        self._preparing = False
         self._plant_alive = False
         self._stop = threading.Event()
         self._seq = 0
-        self._requests: queue.Queue = queue.Queue(maxsize=32)
-        self.finished: list[dict] = []
+        self._pending = None  # (query, doc) for the worker
+        self._work = threading.Condition()
+        self.finished: deque = deque(maxlen=FINISHED_KEPT)
+        self.late_ticks = 0
+        self.delays: deque = deque(maxlen=5000)  # s, measured state-to-setpoint delay
         self.trace = Trace(f"mpc-{robot_id}")
         self._sp_pub = publisher(session, self.keys.setpoint, realtime=True)
         self._status_pub = publisher(session, self.keys.status)
@@ -98,6 +107,7 @@ class MpcNode:
     # ------------------------------------------------------------------ inputs
 
     def _on_state(self, sample) -> None:
+        wall = time.monotonic()
         try:
             st = decode_state(payload_bytes(sample), self.robot.n_wheels)
         except CodecError as err:
@@ -106,9 +116,14 @@ class MpcNode:
         except Exception:
             self.counter.drop("state", "unreadable")
             return
-        self.counter.accept("state")
         with self._new_state:
-            self._latest = (st, time.monotonic())
+            reason = self.gate.offer(wall, st.stamp, st.pose)
+            if reason is not None:
+                self.counter.drop("state", reason)
+                return
+            self.counter.accept("state")
+            self._latest = (st, wall)
+            self._offsets.append(wall - st.stamp / self.clock_rate)
             self._new_state.notify()
 
     def _on_liveliness(self, sample) -> None:
@@ -123,60 +138,98 @@ class MpcNode:
     def _on_stats(self, query) -> None:
         with self._lock:
             run = self._run.id if self._run else None
-        reply_json(query, self.keys.stats("mpc"), {"role": "mpc", "run": run,
-                                                   "finished": len(self.finished),
-                                                   **self.counter.snapshot()})
+            delays = np.array(self.delays) if self.delays else np.zeros(1)
+        reply_json(query, self.keys.stats("mpc"), {
+            "role": "mpc", "run": run, "finished": len(self.finished),
+            "runs": {doc["run"]: doc for doc in list(self.finished)},
+            "late_ticks": self.late_ticks, "state_gate": dict(self.gate.counts),
+            "delay_median": float(np.median(delays)), "delay_max": float(np.max(delays)),
+            **self.counter.snapshot()})
 
     def _on_track(self, query) -> None:
+        """Answer at once what needs no work (malformed, cancel, busy); hand the rest to the
+        worker."""
         try:
-            self._requests.put_nowait(query)
-        except queue.Full:
-            reply_error(query, "busy", "too many track requests queued")
-            query.drop()
+            doc = self._read_request(payload_bytes(query))
+            if doc.get("cancel") is True:
+                run = self._abort("cancelled")
+                reply_json(query, self.keys.track, {"version": 1, "run": run, "accepted": True,
+                                                    "cancelled": True})
+                return
+            with self._work:
+                with self._lock:
+                    active = self._run is not None
+                if (self._preparing or self._pending is not None
+                        or (active and doc.get("preempt") is not True)):
+                    raise PlanError("busy", "a run is active or being prepared; cancel it, or "
+                                            "send the request with \"preempt\": true")
+                self._preparing = True
+                self._pending = (query, doc)
+                self._work.notify()
+                return  # the worker replies
+        except PlanError as err:
+            reply_error(query, err.code, err.message, err.field)
+        except Exception as exc:  # never let a request take the service down
+            log.exception("track request failed")
+            reply_error(query, "solver_failed", f"internal error: {exc}")
+        query.drop()
 
-    # ------------------------------------------------------------------ requests
-
-    def _request_loop(self) -> None:
-        while not self._stop.is_set():
-            try:
-                query = self._requests.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            try:
-                self._serve_track(query)
-            except PlanError as err:
-                reply_error(query, err.code, err.message, err.field)
-            except Exception as exc:
-                log.exception("track request failed")
-                reply_error(query, "solver_failed", f"internal error: {exc}")
-            finally:
-                try:
-                    query.drop()
-                except Exception:
-                    pass
-
-    def _serve_track(self, query) -> None:
-        data = payload_bytes(query)
+    @staticmethod
+    def _read_request(data: bytes) -> dict:
+        if len(data) > MAX_REQUEST_BYTES:
+            raise PlanError("invalid_request", f"a TrackRequest is at most {MAX_REQUEST_BYTES} "
+                                               f"bytes, got {len(data)}")
         try:
             doc = json.loads(data.decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
             raise PlanError("invalid_request", f"malformed JSON: {exc}") from None
         if not isinstance(doc, dict):
             raise PlanError("invalid_request", "a TrackRequest is a JSON object")
-        unknown = set(doc) - {"version", "plan", "trajectory", "cancel"}
+        unknown = set(doc) - {"version", "plan", "trajectory", "cancel", "preempt", "tolerances"}
         if unknown:
             raise PlanError("invalid_request", "unknown field", sorted(unknown)[0])
         if doc.get("version", 1) != 1:
             raise PlanError("invalid_request", f"unsupported version {doc.get('version')!r}",
                             "version")
-        if doc.get("cancel") is True:
-            run = self._abort("cancelled")
-            reply_json(query, self.keys.track, {"version": 1, "run": run, "accepted": True,
-                                                "cancelled": True})
-            return
+        for flag in ("cancel", "preempt"):
+            if flag in doc and not isinstance(doc[flag], bool):
+                raise PlanError("invalid_request", f"{flag} must be true or false", flag)
+        return doc
+
+    # ------------------------------------------------------------------ requests
+
+    def _request_loop(self) -> None:
+        while not self._stop.is_set():
+            with self._work:
+                if self._pending is None:
+                    self._work.wait(timeout=0.2)
+                    continue
+                query, doc = self._pending
+                self._pending = None
+            try:
+                self._serve_track(query, doc)
+            except PlanError as err:
+                reply_error(query, err.code, err.message, err.field)
+            except Exception as exc:
+                log.exception("track request failed")
+                reply_error(query, "solver_failed", f"internal error: {exc}")
+            finally:
+                with self._work:
+                    self._preparing = False
+                try:
+                    query.drop()
+                except Exception:
+                    pass
+
+    def _serve_track(self, query, doc: dict) -> None:
         if ("plan" in doc) == ("trajectory" in doc):
             raise PlanError("invalid_request", "a TrackRequest holds exactly one of plan, "
                                                "trajectory or cancel", "plan")
+        try:
+            tolerances = parse_tolerances(doc.get("tolerances"))
+        except ValueError as exc:
+            field = str(exc).split(":")[0]
+            raise PlanError("invalid_request", str(exc), field) from None
         state = self._current_state()
         if state is None:
             raise PlanError("infeasible", "no state from the robot: is the plant running?")
@@ -196,8 +249,17 @@ class MpcNode:
                 raise PlanError("invalid_request", f"the trajectory starts {gap:.3f} m and "
                                                    f"{turn:.3f} rad from the robot",
                                 "trajectory.pose")
+        if not traj.duration <= MAX_DURATION:
+            raise PlanError("invalid_request", f"the trajectory lasts {traj.duration:.1f} s; a "
+                                               f"run lasts at most {MAX_DURATION:g} s",
+                            "trajectory.t")
+        try:  # the heavy part, between ticks of a running run
+            prepared = self.mpc.prepare(traj, self._lock,
+                                        time.monotonic() + PREPARE_TIMEOUT)
+        except TimeoutError as exc:
+            raise PlanError("timeout", str(exc)) from None
         run_id = uuid.uuid4().hex[:12]
-        t0 = self._start(run_id, traj, state)
+        t0 = self._start(run_id, traj, prepared, tolerances)
         reply_json(query, self.keys.track, {"version": 1, "run": run_id, "accepted": True,
                                             "duration": traj.duration, "t0": t0})
 
@@ -224,88 +286,126 @@ class MpcNode:
         with self._lock:
             return None if self._latest is None else self._latest[0]
 
-    def _start(self, run_id: str, traj: Trajectory, state) -> None:
+    def _start(self, run_id: str, traj: Trajectory, prepared, tolerances) -> float:
         with self._lock:
             previous = self._run
         if previous is not None:
-            self._abort(f"replaced by run {run_id}")
-        # the heavy part (Riccati costs along the trajectory) before the clock starts
-        self.mpc.set_trajectory(traj, 0.0)
+            self._abort(f"preempted by run {run_id}", rest=False)
         with self._lock:
-            latest = self._latest[0] if self._latest is not None else state
+            latest = self._latest[0]
             t0 = latest.stamp + self.dt
-            lim = self.robot.limits.wheel_speed
+            lim = self.mpc.wheel_limit
+            self.mpc.install(prepared, t0)
             self.mpc.reset(last_sent=np.clip(latest.wheel_speed, -lim, lim))
-            self.mpc.retime(t0)
-            self._run = _Run(run_id, traj, t0)
+            self._run = TrackRun(run_id, traj.duration, t0, tolerances)
+            self._loop_wall = time.monotonic()
         return t0
 
     # ------------------------------------------------------------------ control
 
     def _control_loop(self) -> None:
+        self._loop_wall = time.monotonic()
         while not self._stop.is_set():
             with self._new_state:
                 self._new_state.wait(timeout=0.05)
                 latest = self._latest
                 run = self._run
+            now = time.monotonic()
+            gap, self._loop_wall = now - self._loop_wall, now
             if run is None or latest is None:
                 continue
             state, wall = latest
-            if not self._plant_alive:
-                self._abort("lost the plant: its liveliness token is gone")
+            if gap > LOOP_LATE:
+                self._abort(f"MPC late: its control loop did not run for {gap:.2f} s (the "
+                            "machine is overloaded or the process was stopped)")
                 continue
-            if time.monotonic() - wall > STATE_TIMEOUT:
-                self._abort(f"lost the plant: no state for {STATE_TIMEOUT} s")
+            if not self._plant_alive:
+                self._abort("plant silent: its liveliness token is gone")
+                continue
+            if now - wall > STATE_TIMEOUT:
+                dropped = sum(v for k, v in self.gate.counts.items() if k != "accepted")
+                self._abort(f"plant silent: no believed state for {now - wall:.2f} s"
+                            + (f" ({dropped} implausible states dropped)" if dropped else ""))
                 continue
             if state.seq == self._consumed_seq or state.stamp < run.next_tick - 1e-6:
                 continue
             self._consumed_seq = state.seq
             self._tick(run, state)
 
-    def _tick(self, run: _Run, state) -> None:
+    def _tick(self, run: TrackRun, state) -> None:
         with self._lock:
             if self._run is not run:
                 return
             tick = self.mpc.tick(state.stamp, state.pose, state.velocity)
             ref_pose, _ = self.mpc.reference.states([state.stamp])
-        run.next_tick += self.dt * math.floor((state.stamp - run.next_tick) / self.dt + 1.0 + 1e-9)
-        self._send(tick.setpoints, state.stamp)
+            plan = self.mpc._accepted["r"] if tick.mode == "mpc" else None
+        due = run.next_tick
+        missed = math.floor((state.stamp - due) / self.dt + 1e-9)
+        if missed > 0:
+            self.late_ticks += missed
+        run.next_tick = due + self.dt * (missed + 1)
+        self._send_plan(tick.setpoints, plan, state.stamp)
         err = float(np.hypot(*(state.pose[:2] - ref_pose[0, :2])))
         head = float(abs(math.remainder(state.pose[2] - ref_pose[0, 2], 2 * math.pi)))
+        run.record(state.stamp, err, head)
         t_run = state.stamp - run.t0
-        if t_run >= 0:
-            run.errors.append(err)
-            run.heading.append(head)
         if tick.mode == "rest":
             self._abort(f"MPC: {tick.reason}")
             return
         if err > NO_PROGRESS:
             self._abort(f"no progress: {err:.3f} m behind the reference")
             return
-        if t_run >= run.trajectory.duration - 1e-9:
-            self._finish(run, "done", "")
+        if run.complete(state.stamp):
+            verdict, reason = run.verdict()
+            self._finish(run, verdict, reason)
             return
-        if state.stamp >= run.next_status - 1e-9:
-            run.next_status += 0.1
-            self._status(run, "tracking", t_run, err, head)
+        if run.status_due(state.stamp):
+            self._status(run, RunState.TRACKING, t_run, err, head)
 
-    def _send(self, speeds, stamp: float, flags: int = 0) -> None:
-        sp = Setpoint(np.asarray(speeds, float), stamp, SETPOINT_TTL, self._seq, flags)
+    def _delay(self, stamp: float) -> float:
+        """The robot-clock time from ``stamp`` until a setpoint sent now arrives: the wall
+        clock now against the smallest recent wall-minus-stamp offset (the fastest delivery
+        seen), in [0, 0.2] s."""
+        with self._lock:
+            offset = min(self._offsets) if self._offsets else None
+        if offset is None:
+            return 0.0
+        d = (time.monotonic() - offset) * self.clock_rate - stamp
+        return min(max(d, 0.0), 0.2)
+
+    def _send_plan(self, speeds, plan, stamp: float) -> None:
+        """Send this tick's setpoint; with the MPC's plan (N, n) as a sequence, shifted by the
+        measured delay so that each row applies when the robot reaches its time."""
+        if plan is None:
+            self._send(speeds, stamp, SINGLE_TTL)
+            return
+        d = self._delay(stamp)
+        self.delays.append(d)
+        idx = np.minimum(np.floor((d + self.dt * np.arange(SEQUENCE_ROWS + 1)) / self.dt
+                                  + 1e-9).astype(int), len(plan) - 1)
+        rows = np.clip(plan[idx], -self.mpc.wheel_limit, self.mpc.wheel_limit)
+        self._send(rows[0], stamp + d, (SEQUENCE_ROWS + 1) * self.dt, sequence=rows[1:])
+
+    def _send(self, speeds, stamp: float, ttl: float, flags: int = 0, sequence=None) -> None:
+        sp = Setpoint(np.asarray(speeds, float), stamp, ttl, self._seq, flags, sequence,
+                      self.dt if sequence is not None else 0.0)
         self._seq = (self._seq + 1) & 0xFFFFFFFF
         data = encode_setpoint(sp)
         self.trace(sp.seq, stamp)
         self._sp_pub.put(data)
 
-    def _status(self, run: _Run, state: str, t: float, err: float, head: float,
+    def _status(self, run: TrackRun, state: RunState, t: float, err: float, head: float,
                 reason: str = "", final: bool = False) -> None:
-        doc = {"version": 1, "run": run.id, "state": state, "t": float(t),
+        doc = {"version": 1, "run": run.id, "state": state.value, "t": float(t),
                "position_error": float(err), "heading_error": float(head)}
         if reason:
             doc["reason"] = reason
         if final:
-            e = np.array(run.errors or [err])
-            doc["rms_position_error"] = float(np.sqrt(np.mean(e**2)))
-            doc["max_heading_error"] = float(max(run.heading or [head]))
+            m = run.metrics()
+            doc["rms_position_error"] = m["rms_position_error"] if run.errors else float(err)
+            doc["max_heading_error"] = m["max_heading_error"] if run.errors else float(head)
+            doc["tolerances"] = {"rms_position_error": run.tolerances.rms_position_error,
+                                 "max_heading_error": run.tolerances.max_heading_error}
         self._status_pub.put(json.dumps(doc).encode())
         if final:
             self.finished.append(doc)
@@ -314,28 +414,30 @@ class MpcNode:
         state = self._current_state()
         stamp = state.stamp if state is not None else 0.0
         for _ in range(3):  # best effort: the stream drops under congestion
-            self._send(np.zeros(self.robot.n_wheels), stamp, SETPOINT_STOP)
+            self._send(np.zeros(self.robot.n_wheels), stamp, SINGLE_TTL, SETPOINT_STOP)
 
-    def _finish(self, run: _Run, state: str, reason: str) -> None:
+    def _finish(self, run: TrackRun, state: RunState, reason: str, rest: bool = True) -> None:
         with self._lock:
             if self._run is not run:
                 return
             self._run = None
             self.mpc.stop()
-        self._rest()
+        if rest:
+            self._rest()
         err = run.errors[-1] if run.errors else 0.0
         head = run.heading[-1] if run.heading else 0.0
         latest = self._current_state()
         t = (latest.stamp - run.t0) if latest is not None else 0.0
         self._status(run, state, t, err, head, reason, final=True)
 
-    def _abort(self, reason: str) -> str | None:
+    def _abort(self, reason: str, rest: bool = True) -> str | None:
         with self._lock:
             run = self._run
         if run is None:
-            self._rest()
+            if rest:
+                self._rest()
             return None
-        self._finish(run, "aborted", reason)
+        self._finish(run, RunState.ABORTED, reason, rest)
         return run.id
 
     def close(self) -> None:
@@ -344,6 +446,8 @@ class MpcNode:
         self._stop.set()
         with self._new_state:
             self._new_state.notify_all()
+        with self._work:
+            self._work.notify_all()
         self._control.join(timeout=0.5)
         self.trace.write()
         for entity in (self._token, self._track_q, self._stats_q, self._live_sub,

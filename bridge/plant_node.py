@@ -2,11 +2,13 @@
 
 Subscribes to ``<prefix>/<id>/setpoint``, publishes ``<prefix>/<id>/state`` at 100 Hz of
 simulated time (``rate_factor`` times the wall clock), holds the liveliness token
-``<prefix>/<id>/alive/plant``, and runs the watchdog: a setpoint older than its ttl (its stamp
-against the plant's clock, the clock it publishes in State) or flagged "stop now" brings the
-wheels to rest at the torque-limited wheel deceleration (``Model.wheel_acceleration_limit``
-at 90 % of the stall torque), never by a step. Malformed setpoints are dropped and counted;
-the counters answer on ``<prefix>/<id>/stats/plant``.
+``<prefix>/<id>/alive/plant``, and runs the watchdog (:mod:`plant.watchdog`) on its own clock,
+the one it publishes in State: a setpoint is held from its arrival for its ttl clamped to the
+robot file's ``limits.setpoint_ttl`` (or plays out its sequence), a stamp further than
+``limits.clock_skew`` from the plant's clock is dropped, and an expired hold or "stop now"
+brings the wheels to rest at the torque-limited wheel deceleration
+(``Model.wheel_acceleration_limit`` at 90 % of the stall torque), never by a step. Malformed
+setpoints are dropped and counted; the counters answer on ``<prefix>/<id>/stats/plant``.
 """
 
 from __future__ import annotations
@@ -24,56 +26,21 @@ from bridge.net import Keys, Trace, payload_bytes, publisher, reply_json
 from plant.model import Model
 from plant.robot import Robot
 from plant.simulator import Plant
+from plant.watchdog import Watchdog, WatchdogLimits
 
-__all__ = ["PlantNode", "Watchdog"]
+__all__ = ["PlantNode", "make_watchdog"]
 
 log = logging.getLogger(__name__)
 
 PUBLISH_PERIOD = 0.01  # s of simulated time (100 Hz)
 
 
-class Watchdog:
-    """The plant's setpoint holder: the latest valid setpoint, held at most its ttl.
-
-    ``command(t, dt)`` returns the wheel speeds to apply over the next ``dt`` at plant time
-    ``t`` and whether the watchdog is engaged (ramping to rest)."""
-
-    def __init__(self, n: int, wheel_limit: float, decel: float):
-        self.n = n
-        self.wheel_limit = wheel_limit
-        self.decel = decel  # rad/s^2
-        self._lock = threading.Lock()
-        self._latest = None
-        self._last_seq = None
-        self._command = np.zeros(n)
-        self.expirations = 0
-        self._engaged = True
-
-    def offer(self, sp) -> bool:
-        """Take ``sp`` if it is newer than the held one (per-sender seq, latest value)."""
-        with self._lock:
-            if self._latest is not None and sp.stamp < self._latest.stamp:
-                return False
-            self._latest = sp
-            return True
-
-    def command(self, t: float, dt: float):
-        with self._lock:
-            sp = self._latest
-            fresh = (sp is not None and not sp.stop and t - sp.stamp <= sp.ttl
-                     and t - sp.stamp > -1.0)
-            if fresh:
-                target = np.clip(sp.wheel_speed, -self.wheel_limit, self.wheel_limit)
-                self._command = target
-                engaged = False
-            else:
-                step = self.decel * dt
-                self._command = self._command - np.clip(self._command, -step, step)
-                engaged = True
-            if engaged and not self._engaged:
-                self.expirations += 1
-            self._engaged = engaged
-            return self._command.copy(), engaged
+def make_watchdog(robot: Robot) -> Watchdog:
+    """The robot's watchdog: its wheel speed clamp, ttl clamp and skew bound from the robot
+    file, the ramp at 90 % of the stall torque."""
+    decel = Model(robot).wheel_acceleration_limit(0.9 * robot.stall_wheel_torque)
+    return Watchdog(robot.n_wheels, robot.limits.wheel_speed, decel,
+                    WatchdogLimits(robot.limits.setpoint_ttl, robot.limits.clock_skew))
 
 
 class PlantNode:
@@ -90,8 +57,7 @@ class PlantNode:
         self.rate_factor = rate_factor
         self.plant = Plant(robot, preset, seed=seed)
         self.state = self.plant.initial_state(pose)
-        decel = Model(robot).wheel_acceleration_limit(0.9 * robot.stall_wheel_torque)
-        self.watchdog = Watchdog(robot.n_wheels, robot.limits.wheel_speed, decel)
+        self.watchdog = make_watchdog(robot)
         self.counter = DropCounter()
         self.trace = Trace(f"plant-{robot_id}")
         self.seq = 0
@@ -112,14 +78,18 @@ class PlantNode:
             self.counter.drop("setpoint", "unreadable")
             return
         self.trace(sp.seq, sp.stamp)
-        if self.watchdog.offer(sp):
+        reason = self.watchdog.offer(self.state.t, sp.wheel_speed, sp.ttl, stamp=sp.stamp,
+                                     seq=sp.seq, stop=sp.stop, sequence=sp.sequence,
+                                     step=sp.step)
+        if reason is None:
             self.counter.accept("setpoint")
         else:
-            self.counter.drop("setpoint", "stale")
+            self.counter.drop("setpoint", reason)
 
     def _on_stats(self, query) -> None:
         doc = {"role": "plant", "id": self.keys.robot_id, "t": self.state.t,
                "published": self.published, "watchdog_expirations": self.watchdog.expirations,
+               "seq_jumps": self.watchdog.counts["seq_jump"],
                **self.counter.snapshot()}
         reply_json(query, self.keys.stats("plant"), doc)
 

@@ -9,16 +9,23 @@ Types:
 
 * ``0x01`` setpoint (host -> robot): ``flags u16 | ttl_ms u16 | n u8 | n x f32`` wheel speeds
   [rad/s]; flags bit 0: stop now.
+* ``0x03`` setpoint sequence (host -> robot): ``flags u16 | ttl_ms u16 | n u8 | step_ms u16 |
+  k u8 | (1 + k) x n x f32``: the speeds from arrival, then ``k`` rows, row j from arrival +
+  (j + 1) step (version 2 of the Setpoint message, as many rows as fit in a frame).
 * ``0x02`` telemetry (robot -> host): ``flags u16 | stamp f64 | n u8 | n x f32`` measured
   wheel speeds [rad/s] ``| n x f32`` motor currents [A]; flags as State's (bit 0: the
   device's own timeout engaged, bit 1: saturated).
 
 Reception (:class:`FrameParser`): scan for 0xA5, read the length, wait for the whole frame,
 check the CRC; the device then also requires the payload to be exactly a setpoint for its
-wheel count, with finite speeds, and the sequence number to move forward (modulo 2^16). A bad CRC, a length out of range or an unknown type drops the start byte only
-and the scan resumes one byte later, so a corrupted frame never executes and a good frame
-after it is found again; every outcome is counted. The device stops its wheels (ramping at
-its torque limit) when no valid setpoint arrived for its own timeout, whatever the host does.
+wheel count, with finite speeds. A bad CRC, a length out of range or an unknown type drops
+the start byte only and the scan resumes one byte later, so a corrupted frame never executes
+and a good frame after it is found again; every outcome is counted. The device runs the
+receiver's watchdog (:mod:`plant.watchdog`) on its own clock: a setpoint is held from its
+arrival for its ttl clamped to the device timeout, a sequence is played out by the device's
+clock, and the wheels ramp to rest at its torque limit when nothing valid arrived in time,
+whatever the host does. The frame seq is not a lock: a jumped seq is counted and the frames
+after it are executed (an exact repeat of the held frame is dropped).
 """
 
 from __future__ import annotations
@@ -32,14 +39,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["FirmwareEmulator", "FrameParser", "RobotBridge", "TYPE_SETPOINT",
-           "TYPE_TELEMETRY", "crc16", "encode_frame", "setpoint_payload", "telemetry_payload"]
+__all__ = ["FirmwareEmulator", "FrameParser", "RobotBridge", "TYPE_SEQUENCE", "TYPE_SETPOINT",
+           "TYPE_TELEMETRY", "sequence_payload", "crc16", "encode_frame", "setpoint_payload", "telemetry_payload"]
 
 log = logging.getLogger(__name__)
 
 START = 0xA5
 TYPE_SETPOINT = 0x01
 TYPE_TELEMETRY = 0x02
+TYPE_SEQUENCE = 0x03
 MAX_LEN = 200  # len byte: type + payload
 DEVICE_TIMEOUT = 0.2  # s without a valid setpoint: the device ramps its wheels to rest
 
@@ -67,6 +75,18 @@ def setpoint_payload(speeds, ttl: float, flags: int = 0) -> bytes:
     return struct.pack("<HHB", flags, ttl_ms, speeds.size) + speeds.tobytes()
 
 
+def sequence_payload(speeds, rows, step: float, ttl: float, flags: int = 0) -> bytes:
+    """A 0x03 payload: the speeds from arrival, then as many ``rows`` (k, n) as fit a frame."""
+    speeds = np.asarray(speeds, dtype="<f4").reshape(-1)
+    rows = np.asarray(rows, dtype="<f4").reshape(-1, speeds.size)
+    fit = (MAX_LEN - 1 - 8) // (4 * speeds.size) - 1
+    rows = rows[:max(0, min(fit, 255))]
+    ttl_ms = int(min(max(ttl, 0.0), 65.535) * 1000)
+    step_ms = int(round(min(max(step, 0.001), 65.535) * 1000))
+    return (struct.pack("<HHBHB", flags, ttl_ms, speeds.size, step_ms, len(rows))
+            + speeds.tobytes() + rows.tobytes())
+
+
 def telemetry_payload(speeds, currents, stamp: float, flags: int = 0) -> bytes:
     speeds = np.asarray(speeds, dtype="<f4")
     currents = np.asarray(currents, dtype="<f4")
@@ -78,6 +98,21 @@ class Frame:
     seq: int
     kind: int
     payload: bytes
+
+
+def decode_sequence_payload(payload: bytes, wheels: int):
+    """(speeds, ttl [s], flags, rows (k, n), step [s]) or ValueError."""
+    if len(payload) < 8:
+        raise ValueError("short sequence")
+    flags, ttl_ms, n, step_ms, k = struct.unpack_from("<HHBHB", payload)
+    if n != wheels or len(payload) != 8 + 4 * n * (1 + k):
+        raise ValueError("wheel count")
+    if step_ms == 0:
+        raise ValueError("zero step")
+    body = np.frombuffer(payload, dtype="<f4", count=n * (1 + k), offset=8).astype(float)
+    if not np.all(np.isfinite(body)):
+        raise ValueError("non-finite")
+    return body[:n], ttl_ms / 1000.0, flags, body[n:].reshape(k, n), step_ms / 1000.0
 
 
 def decode_setpoint_payload(payload: bytes, wheels: int):
@@ -184,9 +219,10 @@ class FirmwareEmulator:
 
     def __init__(self, port, robot, preset: str = "realistic", seed: int = 0,
                  rate_factor: float = 1.0):
-        from bridge.plant_node import PUBLISH_PERIOD, Watchdog
+        from bridge.plant_node import PUBLISH_PERIOD
         from plant.model import Model
         from plant.simulator import Plant
+        from plant.watchdog import Watchdog, WatchdogLimits
 
         self.port = port
         self.robot = robot
@@ -196,33 +232,35 @@ class FirmwareEmulator:
         self.period = PUBLISH_PERIOD
         self.rate_factor = rate_factor
         decel = Model(robot).wheel_acceleration_limit(0.9 * robot.stall_wheel_torque)
-        self.watchdog = Watchdog(self.n, robot.limits.wheel_speed, decel)
-        self.parser = FrameParser(kinds=(TYPE_SETPOINT,))
+        timeout = min(DEVICE_TIMEOUT, robot.limits.setpoint_ttl)
+        self.watchdog = Watchdog(self.n, robot.limits.wheel_speed, decel,
+                                 WatchdogLimits(ttl_max=timeout, skew=robot.limits.clock_skew))
+        self.parser = FrameParser(kinds=(TYPE_SETPOINT, TYPE_SEQUENCE))
         self.counts: Counter = Counter()
         self.executed: list[tuple[int, np.ndarray]] = []
         self._seq = 0
-        self._last_rx_seq = None
 
     def _read(self) -> None:
         waiting = self.port.in_waiting
         if not waiting:
             return
         for frame in self.parser.feed(self.port.read(waiting)):
+            rows, step = None, 0.0
             try:
-                speeds, ttl, flags = decode_setpoint_payload(frame.payload, self.n)
+                if frame.kind == TYPE_SEQUENCE:
+                    speeds, ttl, flags, rows, step = decode_sequence_payload(frame.payload,
+                                                                             self.n)
+                else:
+                    speeds, ttl, flags = decode_setpoint_payload(frame.payload, self.n)
             except ValueError:
                 self.counts["bad_setpoint"] += 1
                 continue
-            if self._last_rx_seq is not None and not 0 < (frame.seq - self._last_rx_seq) % 65536 \
-                    < 32768:
-                self.counts["old_seq"] += 1  # a replayed or garbage frame
+            # the device judges age by its own clock at arrival: the frame carries no stamp
+            reason = self.watchdog.offer(self.state.t, speeds, ttl, seq=frame.seq,
+                                         stop=bool(flags & 1), sequence=rows, step=step)
+            if reason is not None:
+                self.counts[reason] += 1
                 continue
-            self._last_rx_seq = frame.seq
-            from bridge.codec import Setpoint
-
-            # the device judges age by its own clock at arrival: ttl, capped by its timeout
-            sp = Setpoint(speeds, self.state.t, min(ttl, DEVICE_TIMEOUT), frame.seq, flags)
-            self.watchdog.offer(sp)
             self.executed.append((frame.seq, speeds.copy()))
             self.counts["setpoints"] += 1
 
@@ -290,8 +328,16 @@ class RobotBridge:
         except CodecError as err:
             self.counter.drop("setpoint", err.reason)
             return
+        # the device has no stamp to judge: the bridge drops what its clock (the latest
+        # telemetry stamp, the device's) says is too old or too far ahead, before it moves
+        # a wheel; the device still clamps the ttl and times out on its own
+        last, skew = self._last_stamp, self.robot.limits.clock_skew
+        if not sp.stop and (last is None or abs(sp.stamp - last) > skew):
+            self.counter.drop("setpoint", "no_clock" if last is None else
+                              ("future" if sp.stamp > last else "stale"))
+            return
         self.counter.accept("setpoint")
-        self.send(sp.wheel_speed, sp.ttl, sp.flags)
+        self.send(sp.wheel_speed, sp.ttl, sp.flags, sp.sequence, sp.step)
 
     def _on_pose(self, sample) -> None:
         from bridge.net import payload_bytes
@@ -307,8 +353,13 @@ class RobotBridge:
         self.counter.accept("pose")
         self._external = pose.copy()
 
-    def send(self, speeds, ttl: float, flags: int = 0) -> None:
-        frame = encode_frame(self._seq_out, TYPE_SETPOINT, setpoint_payload(speeds, ttl, flags))
+    def send(self, speeds, ttl: float, flags: int = 0, sequence=None, step: float = 0.0) -> None:
+        if sequence is not None and len(sequence):
+            frame = encode_frame(self._seq_out, TYPE_SEQUENCE,
+                                 sequence_payload(speeds, sequence, step, ttl, flags))
+        else:
+            frame = encode_frame(self._seq_out, TYPE_SETPOINT,
+                                 setpoint_payload(speeds, ttl, flags))
         self._seq_out += 1
         with self._write_lock:
             self.port.write(frame)

@@ -9,8 +9,9 @@ Each tick (50 Hz by default), from the measured pose and body velocity:
 3. **solve**: OSQP, warm-started from the previous solution shifted by one period;
 4. **gate**: a setpoint goes out only from a solved (or "solved inaccurate") solution whose
    values are finite and inside the limits. Otherwise the shifted previous solution is
-   followed for at most ``fallback_s`` (0.25 s), then the wheels are brought to rest at the
-   rate limit; the tick says why.
+   followed for at most ``fallback_s`` (0.25 s), then the plan's own feedforward for at most
+   ``feedforward_s`` (0.5 s), then the wheels are brought to rest at the torque-limited rate;
+   the tick says why. A failure before the run's first solution brings them to rest at once.
 
 Decision variables: the deviations of the states ``dx_1..dx_N`` and of the setpoints
 ``dr_0..dr_N-1`` from the reference and its feedforward. The setpoint feedforward is the
@@ -45,6 +46,7 @@ from planner.trajectory import Trajectory
 
 __all__ = ["Mpc", "MpcSettings", "MpcTick"]
 
+TERMINAL_EVERY = 5  # periods between the precomputed terminal costs (0.1 s at 50 Hz)
 _ACCEPTED = {osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE}
 
 
@@ -56,8 +58,15 @@ class MpcSettings:
     position_weight [1/m^2], heading_weight [1/rad^2], velocity_weight [1/(m/s)^2]
     setpoint_weight [1/(rad/s)^2] on the deviation from the feedforward
     consistency_weight [1/(rad/s)^2] on setpoints no body motion explains
-    rate_limit : rad/s per period; None: from the torque envelope (docs/mpc.md)
+    rate_limit : rad/s per period on the setpoints in the QP; None: none (the PIDs and
+        motors limit the wheels' acceleration themselves; measured: a rate constraint from the
+        torque envelope cost time-optimal plans 3x their RMS error, docs/mpc.md)
+    speed_fraction : share of the robot's wheel speed limit the setpoints may use: strictly
+        inside the plant's clamp (1) and strictly outside the planner's share
     fallback_s : how long the shifted previous solution may be followed
+    feedforward_s : how long after that the plan's feedforward alone may be followed (only
+        in a run that has had a solution: a failure on the first tick brings the wheels to
+        rest)
     observer_gain : share of each one-period velocity prediction error added to the
         disturbance estimate (0: no offset-free action)
     max_disturbance : bound on the estimate [m/s, m/s, rad/s]
@@ -67,24 +76,28 @@ class MpcSettings:
 
     horizon: int = 25
     dt: float = 0.02
-    position_weight: float = 2e4
-    heading_weight: float = 2e4
+    position_weight: float = 4e4
+    heading_weight: float = 1e5
     velocity_weight: float = 40.0
     setpoint_weight: float = 0.3
     consistency_weight: float = 1.0
     rate_limit: float | None = None
+    speed_fraction: float = 0.97
     fallback_s: float = 0.25
+    feedforward_s: float = 0.5
     eps_abs: float = 5e-4
     eps_rel: float = 5e-4
     max_iter: int = 400
     time_limit: float = 0.0
     rho: float = 1.0
-    observer_gain: float = 0.1
+    observer_gain: float = 0.2
     max_disturbance: tuple = (0.3, 0.3, 1.5)
 
     def __post_init__(self):
         if not (isinstance(self.horizon, int) and self.horizon >= 2):
             raise ValueError(f"horizon must be an integer >= 2, got {self.horizon!r}")
+        if not 0 < self.speed_fraction <= 1:
+            raise ValueError(f"speed_fraction must be in (0, 1], got {self.speed_fraction!r}")
         for name in ("dt", "position_weight", "heading_weight", "fallback_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -97,7 +110,7 @@ class MpcTick:
 
     t: float
     setpoints: np.ndarray
-    mode: str  # "mpc" | "fallback" | "rest" | "idle"
+    mode: str  # "mpc" | "fallback" | "feedforward" | "rest" | "idle"
     status: str  # OSQP status text
     reason: str = ""
     iterations: int = 0
@@ -127,8 +140,9 @@ class Mpc:
         K = robot.kinematic_matrix
         self.K = K
         self.null = np.eye(self.n) - K @ np.linalg.pinv(K)  # setpoints no motion explains
-        self.wheel_limit = robot.limits.wheel_speed
-        self.rate_limit = s.rate_limit if s.rate_limit is not None else self._envelope_rate()
+        self.wheel_limit = s.speed_fraction * robot.limits.wheel_speed
+        self.stop_rate = self._envelope_rate()  # ramps to rest and out of a fallback
+        self.rate_limit = s.rate_limit if s.rate_limit is not None else math.inf
         self.Q = np.diag([s.position_weight, s.position_weight, s.heading_weight,
                           s.velocity_weight, s.velocity_weight, s.velocity_weight, 0, 0, 0])
         self.R = s.setpoint_weight * np.eye(self.n) + s.consistency_weight * self.null
@@ -142,6 +156,7 @@ class Mpc:
         self._xi_prev: np.ndarray | None = None
         self._phi_prev: float | None = None
         self._accepted: dict | None = None  # last accepted absolute plan
+        self._solved = False  # a solution since the trajectory was set
         self.last_qp: dict | None = None
 
     def qp_matrices(self) -> tuple[sp.csc_matrix, sp.csc_matrix]:
@@ -268,14 +283,53 @@ class Mpc:
     def set_trajectory(self, trajectory: Trajectory, t0: float = 0.0) -> None:
         """Track ``trajectory`` starting at absolute time ``t0``. Precomputes the terminal
         costs (Riccati) along it."""
-        self.reference = Reference(trajectory, t0)
+        self.install(self.prepare(trajectory), t0)
+
+    def prepare(self, trajectory: Trajectory, lock=None, deadline: float | None = None):
+        """The heavy part of :meth:`set_trajectory`, without touching the running trajectory:
+        the reference and the terminal costs (one discrete Riccati equation every
+        ``TERMINAL_EVERY`` periods, linear in the duration). ``lock`` (a context manager) is
+        held only around each use of the shared linearisation buffers, so that a running
+        control loop ticks in between; past ``deadline`` (``time.monotonic()``) it raises
+        TimeoutError."""
+        reference = Reference(trajectory, 0.0)
         dt, N = self.settings.dt, self.N
-        count = int(math.ceil(self.reference.duration / dt)) + 2
-        times = t0 + (np.arange(count + 1) + N - 1) * dt  # last stage of each tick's horizon
-        x_ref, r_ref = self._reference_inputs(times)
-        F, A, B = self._linearise(x_ref[:-1], r_ref)
-        self._terminal = [self._riccati(A[k], B[k]) for k in range(count)]
+        count = int(math.ceil(reference.duration / dt)) + 2
+        knots = np.arange(0, count, TERMINAL_EVERY)
+        times = (knots[:, None] + N - 1 + np.array([0, 1])) * dt  # each knot's last stage
+        terminal = []
+        for s in range(0, len(knots), N):  # a chunk of knots per buffer use
+            rows = slice(s, min(s + N, len(knots)))
+            x_ref, r_ref = self._knot_inputs(reference, times[rows])
+            with (lock if lock is not None else _NoLock()):
+                _, A, B = self._linearise(x_ref, r_ref)
+            for k in range(len(A)):
+                if deadline is not None and time.monotonic() > deadline:
+                    raise TimeoutError(f"preparing the trajectory took longer than allowed "
+                                       f"({len(terminal)} of {len(knots)} terminal costs)")
+                terminal.append(self._riccati(A[k], B[k]))
+        return reference, terminal
+
+    def _knot_inputs(self, reference: Reference, times: np.ndarray):
+        """Reference state and feedforward at each row's first time, the row being (t, t +
+        dt): the inputs of the linearisation at the knots (disturbance-free)."""
+        dt = self.settings.dt
+        t = times[:, 0]
+        pose, xi = reference.states(np.r_[t - dt, t, t + dt])
+        m = len(t)
+        xi_prev, xi_now, xi_next = xi[:m], xi[m:2 * m], xi[2 * m:]
+        x_ref = np.hstack([pose[m:2 * m], xi_now, xi_prev])
+        u = self.response.feedforward(xi_next, xi_now, xi_prev)
+        return x_ref, u @ self.K.T
+
+    def install(self, prepared, t0: float) -> None:
+        """Make a :meth:`prepare`d trajectory the one tracked, starting at time ``t0``."""
+        reference, terminal = prepared
+        reference.t0 = float(t0)
+        self.reference = reference
+        self._terminal = terminal
         self._accepted = None
+        self._solved = False
 
     def retime(self, t0: float) -> None:
         """Move the trajectory's start to absolute time ``t0`` (cheap: the precomputed terminal
@@ -285,6 +339,7 @@ class Mpc:
             raise RuntimeError("no trajectory set")
         self.reference.t0 = float(t0)
         self._accepted = None
+        self._solved = False
 
     def _riccati(self, A, B) -> np.ndarray:
         try:
@@ -378,7 +433,7 @@ class Mpc:
         rhs[0] += A[0, :6, :] @ dx0  # pose, xi and xi- of now are known
         rhs[1] += A[1, :6, 6:9] @ dx0[3:6]  # xi- of the next stage is xi of now
         k = int(round((t - self.reference.t0) / dt))
-        terminal = self._terminal[min(max(k, 0), len(self._terminal) - 1)]
+        terminal = self._terminal[min(max(k, 0) // TERMINAL_EVERY, len(self._terminal) - 1)]
         lim, rate = self.wheel_limit, self.rate_limit
         last = np.clip(self._last_sent, -lim, lim)  # feasibility: the start is inside
         lo_r = (-lim - r_ref).ravel()
@@ -431,6 +486,7 @@ class Mpc:
             return self._failure(t, f"OSQP: {status}", status, t_start,
                                  result.info.iter, timings)
         dxs = z[:6 * N].reshape(N, 6)
+        self._solved = True
         self._accepted = {"t": t, "r": r_abs, "x": x_ref[1:, :6] + dxs, "z": z, "y": result.y}
         self._last_sent = r_abs[0].copy()
         # the velocity rows of the model are linear: its prediction from the measured state
@@ -472,13 +528,22 @@ class Mpc:
             return MpcTick(t, r, "fallback", status,
                            f"{reason}; following the previous solution ({age:.3f} s old)",
                            iterations, timings)
+        if self._solved and self.reference is not None \
+                and age <= self.settings.fallback_s + self.settings.feedforward_s + 1e-9:
+            r_ff = self._reference_inputs(np.array([t, t + self.settings.dt]))[1][0]
+            r = np.clip(r_ff, -self.wheel_limit, self.wheel_limit)
+            self._last_sent = r.copy()
+            timings["total"] = time.perf_counter() - t_start
+            return MpcTick(t, r, "feedforward", status,
+                           f"{reason}; following the plan's feedforward ({age:.3f} s since "
+                           "the last solution)", iterations, timings)
         tick = self._rest(t, f"{reason}; no valid solution for {age:.3f} s: bringing the "
                              "wheels to rest", t_start)
         tick.status, tick.iterations = status, iterations
         return tick
 
     def _rest(self, t, reason, t_start) -> MpcTick:
-        step = np.clip(-self._last_sent, -self.rate_limit, self.rate_limit)
+        step = np.clip(-self._last_sent, -self.stop_rate, self.stop_rate)
         self._last_sent = self._last_sent + step
         return MpcTick(t, self._last_sent.copy(), "rest" if self.reference is not None
                        else "idle", "", reason,
@@ -499,6 +564,14 @@ class Mpc:
         self._predicted = None
         self.solver.warm_start(x=np.zeros(self.nz), y=np.zeros(self.m))
         self.solver.update_settings(rho=self.settings.rho)  # undo the adaptation
+
+
+class _NoLock:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
 
 
 def _pattern(rows, cols, m, n):

@@ -20,6 +20,7 @@ import numpy as np
 from scipy.optimize import linprog
 
 from plant.model import Model
+from plant.motor import MotorParameters, drive_envelope
 from plant.robot import Robot
 from planner import guess as guesslib
 from planner.checker import check_trajectory
@@ -49,18 +50,25 @@ class PlannerOptions:
     """How the planner solves (not what: that is the request).
 
     supply_fraction : share of the supply voltage a plan may use for its torque-speed
-        envelope; the rest is headroom for the wheel PIDs and the MPC (default 0.9)
+        envelope (friction included); the rest is the tracking reserve in torque, headroom
+        for the wheel PIDs and the MPC (default 0.95, chosen by measurement: docs/planner.md)
+    speed_fraction : share of the robot's wheel speed limit a plan may use; the rest is the
+        tracking reserve in speed. It must stay below the MPC's share
+        (``mpc.controller.MpcSettings.speed_fraction``), which stays below the plant's 1
     tol : IPOPT's convergence tolerance
     max_iter : IPOPT iteration limit
     """
 
-    supply_fraction: float = 0.9
+    supply_fraction: float = 0.95
+    speed_fraction: float = 0.9
     tol: float = 1e-6
     max_iter: int = 1000
 
     def __post_init__(self):
         if not 0 < self.supply_fraction <= 1:
             raise ValueError(f"supply_fraction must be in (0, 1], got {self.supply_fraction}")
+        if not 0 < self.speed_fraction <= 1:
+            raise ValueError(f"speed_fraction must be in (0, 1], got {self.speed_fraction}")
 
 
 @dataclass(frozen=True)
@@ -81,8 +89,13 @@ class EffectiveLimits:
 
 
 def limits_for(robot: Robot, request: PlanRequest | None = None,
-               supply_fraction: float = 1.0) -> EffectiveLimits:
-    """The limits a trajectory for ``request`` must keep (``supply_fraction`` 1: physical)."""
+               supply_fraction: float = 1.0, speed_fraction: float = 1.0) -> EffectiveLimits:
+    """The limits a trajectory for ``request`` must keep (both fractions 1: physical).
+
+    The torque-speed envelope is the net torque at the wheel: the motor's at a duty within
+    ``+-supply_fraction`` minus the robot's gearbox friction (``plant.motor.drive_envelope``),
+    so that a plan's torques are ones the motors can really give against the friction the
+    plant has. The wheel speed limit is ``speed_fraction`` of the robot's."""
     req = request.limits if request is not None else None
 
     def tighter(own, asked):
@@ -90,12 +103,14 @@ def limits_for(robot: Robot, request: PlanRequest | None = None,
             return own
         return asked if own is None else min(own, asked)
 
-    stall = robot.stall_wheel_torque
+    rz = robot.realism
+    bound, slope = drive_envelope(MotorParameters.from_motor(robot.motor), rz.friction_coulomb,
+                                  rz.friction_viscous, rz.friction_smoothing, supply_fraction)
     return EffectiveLimits(
-        wheel_speed=tighter(robot.limits.wheel_speed, req and req.wheel_speed),
+        wheel_speed=tighter(speed_fraction * robot.limits.wheel_speed, req and req.wheel_speed),
         wheel_torque=tighter(robot.wheel_torque_limit, req and req.wheel_torque),
-        envelope_torque=supply_fraction * stall,
-        envelope_slope=stall / robot.no_load_wheel_speed,
+        envelope_torque=bound,
+        envelope_slope=slope,
         body_speed=tighter(robot.limits.body_speed, req and req.body_speed),
         body_acceleration=tighter(robot.limits.body_acceleration, req and req.body_acceleration),
     )
@@ -153,6 +168,11 @@ class Planner:
 
     # ------------------------------------------------------------------ public
 
+    def limits(self, request: PlanRequest | None = None) -> EffectiveLimits:
+        """The limits this planner's plans keep: the physical ones less the tracking reserve."""
+        return limits_for(self.robot, request, self.options.supply_fraction,
+                          self.options.speed_fraction)
+
     def plan(self, request, warm: bool = False) -> Trajectory:
         """Plan ``request`` (PlanRequest, dict or JSON). ``warm``: start from the previous
         solution of the same problem shape (replanning)."""
@@ -160,7 +180,7 @@ class Planner:
         if not isinstance(request, PlanRequest):
             request = parse_request(request)
         validate_against_robot(request, self.robot)
-        limits = limits_for(self.robot, request, self.options.supply_fraction)
+        limits = self.limits(request)
         setup = self._setup(request, limits)
         problem, build_time = self._problem(setup.shape)
         backoff = dict(_INITIAL_BACKOFF)
@@ -193,8 +213,7 @@ class Planner:
         durations [s]."""
         if not isinstance(request, PlanRequest):
             request = parse_request(request)
-        setup = self._setup(request, limits_for(self.robot, request,
-                                                self.options.supply_fraction))
+        setup = self._setup(request, self.limits(request))
         return setup.guess_X, setup.durations_guess
 
     # ------------------------------------------------------------------ structure

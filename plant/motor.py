@@ -24,6 +24,7 @@ from plant.robot import Motor
 __all__ = [
     "MotorParameters",
     "current_rate",
+    "drive_envelope",
     "friction_torque",
     "motor_torque",
     "no_load_wheel_speed",
@@ -105,6 +106,33 @@ def torque_envelope(p: MotorParameters, wheel_speed):
         motor_torque(p, steady_state_current(p, -1.0, wheel_speed)),
         motor_torque(p, steady_state_current(p, 1.0, wheel_speed)),
     )
+
+
+def drive_envelope(p: MotorParameters, coulomb, viscous, smoothing,
+                   supply_fraction: float = 1.0) -> tuple[float, float]:
+    """The band the net wheel torque (motor torque minus gearbox friction) keeps at a duty
+    within ``+-supply_fraction``: ``|tau + slope psi_dot| <= bound`` at every wheel speed.
+
+    The motor part of the steady torque is affine in the speed (``torque_envelope``); the
+    friction is bounded by its Coulomb part plus its viscous part, ``|c tanh| <= c``, so the
+    band is exact far from rest and conservative by at most ``c (1 - tanh)`` near it. Both
+    coefficients are read off ``steady_state_current``, ``motor_torque`` and
+    ``friction_torque`` by evaluation, never retyped.
+
+    Returns
+    -------
+    bound : N m; slope : N m s/rad
+    """
+    def motor_at(speed):
+        return float(np.max(motor_torque(p, steady_state_current(p, supply_fraction, speed))))
+
+    stall = motor_at(0.0)
+    back_emf = stall - motor_at(1.0)  # N m per rad/s
+    far = 1e3 * smoothing  # tanh saturated: friction affine from here on
+    f1 = float(np.max(friction_torque(far, coulomb, viscous, smoothing)))
+    f2 = float(np.max(friction_torque(2 * far, coulomb, viscous, smoothing)))
+    viscous_slope = (f2 - f1) / far
+    return stall - (f1 - viscous_slope * far), back_emf + viscous_slope
 
 
 def stall_wheel_torque(motor: Motor) -> float:

@@ -205,6 +205,10 @@ class Limits:
     wheel_torque: float | None = field(default=None, metadata=_spec(_positive, "N m"))
     body_speed: float | None = field(default=None, metadata=_spec(_positive, "m/s"))
     body_acceleration: float | None = field(default=None, metadata=_spec(_positive, "m/s^2"))
+    setpoint_ttl: float = field(default=0.5, metadata=_spec(_positive, "s: longest hold of one "
+                                                                         "setpoint (ttl clamp)"))
+    clock_skew: float = field(default=0.25, metadata=_spec(_positive, "s: largest accepted "
+                                                                        "setpoint stamp skew"))
 
 
 @dataclass(frozen=True)

@@ -64,9 +64,7 @@ def planner(robot):
 @pytest.fixture(scope="session")
 def plan_limits(robot, planner):
     """The limits the planner keeps for a request without limits of its own."""
-    from planner import limits_for
-
-    return lambda request=None: limits_for(robot, request, planner.options.supply_fraction)
+    return planner.limits
 
 
 # ----------------------------------------------------------------------------- services

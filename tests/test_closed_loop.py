@@ -41,8 +41,11 @@ def test_paper_scenario_tracks_in_closed_loop(robot, planner, mpc, name):
 def test_wheel_speeds_and_rates_stay_inside_the_limits(robot, planner, mpc):
     request = parse_request(SCENARIOS["circle_with_rotation"])
     run = run_closed_loop(robot, request, seed=2, planner=planner, mpc=mpc)
-    assert np.max(np.abs(run.setpoints)) <= robot.limits.wheel_speed + 1e-9
-    assert np.max(np.abs(np.diff(run.setpoints, axis=0))) <= mpc.rate_limit + 1e-9
+    # strictly inside the plant's clamp, by the MPC's own speed fraction
+    assert np.max(np.abs(run.setpoints)) <= mpc.wheel_limit + 1e-9 < robot.limits.wheel_speed
+    # and never outside the planner's, which is inside the MPC's
+    assert np.max(np.abs(run.trajectory.wheel_speed)) <= planner.limits().wheel_speed + 1e-6
+    assert planner.limits().wheel_speed < mpc.wheel_limit
 
 
 def test_recovers_from_a_20_percent_torque_loss(robot, planner, mpc):

@@ -13,6 +13,7 @@ import zenoh
 
 from bridge.client import latest_state, request_plan, track
 from bridge.codec import decode_state
+from bridge.mpc_node import SEQUENCE_ROWS
 from bridge.net import Keys, payload_bytes, zenoh_config
 from bridge.processes import wait_alive
 from bridge.relay import LossyRelay
@@ -94,7 +95,9 @@ def test_kill_9_the_mpc_and_the_wheels_rest_within_ttl_plus_ramp(deployment, rob
         killed = log.states[-1]
     decel = Model(robot).wheel_acceleration_limit(0.9 * robot.stall_wheel_torque)
     ramp = np.max(np.abs(robot.kinematic_matrix @ killed.velocity)) / decel
-    ttl = 0.1
+    # the last setpoint's sequence plays out (0.22 s, the MPC's hold), then the watchdog
+    ttl = (SEQUENCE_ROWS + 1) * 0.02
+    assert ttl <= robot.limits.setpoint_ttl
     expired = log.wait(lambda s: s.stamp > killed.stamp and s.expired, 5.0)
     assert expired is not None and expired.stamp - killed.stamp <= ttl + 0.03
     rest = log.wait(lambda s: s.stamp > killed.stamp and at_rest(s), 10.0)
@@ -127,7 +130,7 @@ def test_kill_the_plant_and_the_mpc_aborts_and_says_so(deployment, robot):
     sub.undeclare()
     final = finals[0]
     assert final["run"] == run["run"] and final["state"] == "aborted"
-    assert "lost the plant" in final["reason"]
+    assert "plant silent" in final["reason"]
     assert time.monotonic() - killed_at < 2.0
     assert "rms_position_error" in final and "max_heading_error" in final
 

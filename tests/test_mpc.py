@@ -47,7 +47,7 @@ def test_first_move_equals_lqr_without_active_constraints(robot, response):
     P = scipy.linalg.solve_discrete_are(A, B, mpc.Q, mpc.R)
     K = np.linalg.solve(mpc.R + B.T @ P @ B, B.T @ P @ A)
     lqr = -K @ np.r_[x0, x0[3:]]  # xi- = xi at the first tick
-    assert np.max(np.abs(lqr)) < 0.5 * mpc.rate_limit  # really no active constraint
+    assert np.max(np.abs(lqr)) < 0.5 * mpc.wheel_limit  # really no active constraint
     np.testing.assert_allclose(tick.setpoints, lqr, rtol=1e-4, atol=1e-7)
 
 
@@ -67,8 +67,9 @@ def _dense_reference(P_upper, q, A, l, u):
     {"type": "circle", "radius": 0.65, "speed": 1.0, "rotate": True},
 ])
 def test_osqp_agrees_with_a_dense_solve(robot, response, planner, task):
-    """Horizon 6, from rest: the rate limit is active on the first moves."""
-    settings = MpcSettings(horizon=6, eps_abs=1e-9, eps_rel=1e-9, max_iter=50000)
+    """Horizon 6, from rest, with a setpoint rate constraint: it is active on the first moves."""
+    settings = MpcSettings(horizon=6, eps_abs=1e-9, eps_rel=1e-9, max_iter=50000,
+                           rate_limit=1.69)
     mpc = Mpc(robot, settings, response)
     traj = planner.plan({"task": task})
     mpc.set_trajectory(traj, 0.0)
@@ -140,25 +141,40 @@ def test_gating_on_max_iter_falls_back_then_stops(robot, response, planner):
     bad = _run_ticks(mpc, traj, 0.4, 25)
     fallback = [t for t in bad if t.mode == "fallback"]
     rest = [t for t in bad if t.mode == "rest"]
+    feedforward = [t for t in bad if t.mode == "feedforward"]
     assert len(fallback) == 12  # 0.02 .. 0.24 s after the last good solution (at 0.38 s)
     assert "maximum iterations" in fallback[0].reason and "previous solution" in fallback[0].reason
-    np.testing.assert_allclose(fallback[1].setpoints, plan[2], atol=mpc.rate_limit)
-    assert rest and "bringing the wheels to rest" in rest[0].reason
-    assert rest[0].t == pytest.approx(0.38 + 0.26) and "0.260 s" in rest[0].reason
-    # at rest mode the setpoints fall to zero at the rate limit, never faster
-    sent = np.array([good[-1].setpoints] + [t.setpoints for t in bad])
-    assert np.all(np.abs(np.diff(sent, axis=0)) <= mpc.rate_limit + 1e-9)
+    np.testing.assert_allclose(fallback[1].setpoints, plan[2], atol=1e-12)
+    # then the plan's feedforward, up to 0.75 s after the last good solution
+    assert len(feedforward) == 13 and "feedforward" in feedforward[0].reason
+    ff = mpc._reference_inputs(np.array([feedforward[0].t, feedforward[0].t + 0.02]))[1][0]
+    np.testing.assert_allclose(feedforward[0].setpoints, ff, atol=1e-12)
     more = _run_ticks(mpc, traj, 0.9, 30)
+    rest = [t for t in more if t.mode == "rest"]
+    assert rest and "bringing the wheels to rest" in rest[0].reason
+    assert rest[0].t == pytest.approx(0.38 + 0.76) and "0.760 s" in rest[0].reason
+    # at rest mode the setpoints fall to zero at the torque-limited rate, never faster
+    sent = np.array([more[more.index(rest[0]) - 1].setpoints] + [t.setpoints for t in rest])
+    assert np.all(np.abs(np.diff(sent, axis=0)) <= mpc.stop_rate + 1e-9)
     np.testing.assert_allclose(more[-1].setpoints, 0.0, atol=1e-12)
     mpc.update_solver_settings(max_iter=400)
-    assert _run_ticks(mpc, traj, 1.5, 1)[0].mode == "mpc"  # and it recovers
+    assert _run_ticks(mpc, traj, 2.1, 1)[0].mode == "mpc"  # and it recovers
+
+
+def test_a_failure_on_the_first_tick_brings_the_wheels_to_rest(robot, response, planner):
+    mpc, traj = _line_mpc(robot, response, planner)
+    mpc.update_solver_settings(max_iter=1)
+    ticks = _run_ticks(mpc, traj, 0.0, 3)
+    assert [t.mode for t in ticks] == ["rest"] * 3  # no solution yet: no feedforward either
+    assert all(np.all(t.setpoints == 0.0) for t in ticks)
+    mpc.update_solver_settings(max_iter=400)
 
 
 def test_gating_on_an_infeasible_bound(robot, response, planner):
     mpc, traj = _line_mpc(robot, response, planner)
     _run_ticks(mpc, traj, 0.0, 5)
     mpc.rate_limit = -1.0  # lower above upper: no QP can be solved
-    ticks = _run_ticks(mpc, traj, 0.1, 20)
+    ticks = _run_ticks(mpc, traj, 0.1, 50)
     assert ticks[0].mode == "fallback" and "lower bound above upper" in ticks[0].reason
     assert ticks[-1].mode == "rest"
     assert all(np.all(np.isfinite(t.setpoints)) for t in ticks)

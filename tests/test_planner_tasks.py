@@ -34,8 +34,9 @@ def test_paper_lines_hold_heading_and_line(planner, plan_limits, n):
     along_speed = np.cos(traj.pose[:, 2] - th) * traj.velocity[:, 0]  # heading stays 0
     assert np.max(np.abs(np.degrees(traj.pose[:, 2]))) < 0.05  # orientation held
     assert np.max(np.abs(across)) < 2e-3  # on the line (m)
-    # from rest the wheels reach the nominal speed within a quarter of a second
-    late = traj.t > 0.25
+    # from rest the wheels reach the nominal speed within 0.3 s (0.25 s before the envelope
+    # counted the gearbox friction against the motor: 0.045 N m of the 0.66 N m the plan may use)
+    late = traj.t > 0.3
     speed = np.hypot(traj.velocity[late, 0], traj.velocity[late, 1])
     np.testing.assert_allclose(speed, 0.5, atol=5e-3)
     assert traj.duration == pytest.approx(2.0)

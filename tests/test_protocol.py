@@ -55,7 +55,8 @@ def test_state_layout_byte_by_byte():
     (lambda b: b[:-1], "length"),
     (lambda b: b + b"\0", "length"),
     (lambda b: b[:10], "truncated"),
-    (lambda b: bytes([2]) + b[1:], "version"),
+    (lambda b: bytes([3]) + b[1:], "version"),
+    (lambda b: bytes([2]) + b[1:], "length"),  # read as version 2: no room for its rows
     (lambda b: b[:8] + struct.pack("<d", float("nan")) + b[16:], "non_finite"),
     (lambda b: b[:16] + struct.pack("<f", float("inf")) + b[20:], "non_finite"),
     (lambda b: b[:20] + struct.pack("<f", float("nan")) + b[24:], "non_finite"),

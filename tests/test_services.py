@@ -20,7 +20,7 @@ from bridge.client import request_plan, track
 from bridge.codec import Setpoint, State, encode_setpoint, encode_state
 from bridge.demo import SHOWCASE
 from bridge.net import Keys, zenoh_config
-from planner import PlanError, check_trajectory, limits_for, parse_request
+from planner import PlanError, check_trajectory, parse_request
 
 GOAL_RMS, GOAL_HEADING = 0.01, math.radians(0.5)
 pytestmark = pytest.mark.slow
@@ -88,7 +88,7 @@ def test_two_robots_at_once_without_cross_talk(deployment, client_session, robot
 
 
 def test_fifty_concurrent_plan_requests_from_five_clients(deployment, client_session, free_endpoint,
-                                                          robot):
+                                                          robot, plan_limits):
     sessions = [zenoh.open(zenoh_config([free_endpoint], mode="client")) for _ in range(5)]
     rng = np.random.default_rng(0)
     goals = rng.uniform([-1.5, -1.5, -3], [1.5, 1.5, 3], (50, 3))
@@ -112,7 +112,7 @@ def test_fifty_concurrent_plan_requests_from_five_clients(deployment, client_ses
     assert not errors, (len(errors), errors[:3], stats(client_session, Keys("r1"), "planner"))
     assert all(a is not None for a in answers)
     for req, traj in answers:  # correct, not only answered
-        assert not check_trajectory(robot, traj, req, limits=limits_for(robot, req, 0.9))
+        assert not check_trajectory(robot, traj, req, limits=plan_limits(req))
         np.testing.assert_allclose(traj.pose[-1], req.task.goal, atol=1e-3)
 
 

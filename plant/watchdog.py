@@ -1,0 +1,164 @@
+"""The receiver's setpoint watchdog: what a robot does with the wheel speeds it is sent.
+
+Pure logic with the clock passed in, shared by the plant process (``bridge.plant_node``) and
+the serial firmware emulator (``bridge.serial_link``), and the contract a real robot's
+firmware implements (docs/serial.md). The rules:
+
+- **The receiver's clock rules.** A setpoint is held from its *arrival* (the receiver's own
+  clock), for its ttl clamped to ``ttl_max`` (the robot file's ``limits.setpoint_ttl``,
+  default 0.5 s). Nothing the message claims about time extends that.
+- A setpoint that carries a stamp (the sender's estimate of the receiver's clock) is dropped
+  and counted when the stamp is more than ``skew`` (``limits.clock_skew``, default 0.25 s)
+  ahead of or behind the receiver's clock at arrival. A dropped message changes nothing.
+- The latest accepted setpoint replaces the held one, whatever its seq: a jumped seq is
+  counted (``seq_jump``), never a reason to ignore the messages after it; an exact repeat of
+  the held message (same seq and stamp) is dropped as ``duplicate``.
+- A setpoint may carry a **sequence**: the wheel speeds for now and for ``k`` further steps of
+  ``step`` seconds. Row ``j`` applies from ``arrival + j step``; past the last row (or the
+  clamped ttl, whichever is first) the wheels ramp to rest. A late next setpoint therefore
+  finds the wheels still following the plan instead of holding a stale speed.
+- "Stop now", an expired hold and no setpoint at all ramp the wheels to rest at ``decel``
+  (rad/s^2, the torque-limited deceleration), never by a step.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Watchdog", "WatchdogLimits"]
+
+
+@dataclass(frozen=True)
+class WatchdogLimits:
+    """ttl_max : s, longest hold of one setpoint; skew : s, largest accepted difference between
+    a setpoint's stamp and the receiver's clock at arrival."""
+
+    ttl_max: float = 0.5
+    skew: float = 0.25
+
+    def __post_init__(self):
+        for name in ("ttl_max", "skew"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be positive and finite, got {value!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class _Hold:
+    rows: np.ndarray  # (k + 1, n) rad/s
+    step: float  # s between rows
+    arrival: float  # s, receiver clock
+    until: float  # s, receiver clock
+    seq: int | None
+    stamp: float | None
+
+
+class Watchdog:
+    """The setpoint holder of one robot.
+
+    Parameters
+    ----------
+    n : wheels; wheel_limit : rad/s, the clamp on every commanded speed
+    decel : rad/s^2, the ramp to rest; limits : :class:`WatchdogLimits`
+
+    ``offer(now, ...)`` at each arrival, ``command(now, dt)`` at each control tick; both are
+    thread-safe. ``counts`` holds the drop and event counters by reason.
+    """
+
+    def __init__(self, n: int, wheel_limit: float, decel: float,
+                 limits: WatchdogLimits | None = None):
+        if not (decel > 0 and math.isfinite(decel)):
+            raise ValueError(f"decel must be positive, got {decel!r}")
+        self.n = n
+        self.wheel_limit = float(wheel_limit)
+        self.decel = float(decel)
+        self.limits = limits or WatchdogLimits()
+        self._lock = threading.Lock()
+        self._hold: _Hold | None = None
+        self._command = np.zeros(n)
+        self._engaged = True
+        self.expirations = 0
+        self.counts: Counter = Counter()
+
+    def offer(self, now: float, wheel_speed, ttl: float, *, stamp: float | None = None,
+              seq: int | None = None, stop: bool = False, sequence=None,
+              step: float = 0.0) -> str | None:
+        """Take a setpoint that arrived at ``now`` (receiver clock, s). Returns None when taken,
+        else the reason it was dropped (counted in ``counts``).
+
+        wheel_speed : (n,) rad/s for now; ttl : s as sent (clamped here);
+        stamp : s, the sender's stamp in the receiver's clock, or None where the link has
+        none; sequence : (k, n) rad/s for the ``k`` steps of ``step`` s after the first."""
+        rows = np.asarray(wheel_speed, float).reshape(1, -1)
+        if sequence is not None and len(sequence):
+            rows = np.vstack([rows, np.asarray(sequence, float).reshape(-1, rows.shape[1])])
+        reason = self._check(now, rows, ttl, stamp, step)
+        with self._lock:
+            if reason is None and self._hold is not None and seq is not None \
+                    and seq == self._hold.seq and stamp == self._hold.stamp:
+                reason = "duplicate"
+            if reason is not None:
+                self.counts[reason] += 1
+                return reason
+            if seq is not None and self._hold is not None and self._hold.seq is not None \
+                    and seq != (self._hold.seq + 1) & 0xFFFFFFFF:
+                self.counts["seq_jump"] += 1
+            if stop:
+                self.counts["stop"] += 1
+                self._hold = None
+                return None
+            until = now + min(ttl, self.limits.ttl_max)
+            if len(rows) > 1:
+                until = min(until, now + len(rows) * step)
+            self._hold = _Hold(rows, step, now, until, seq, stamp)
+            self.counts["accepted"] += 1
+            return None
+
+    def _check(self, now, rows, ttl, stamp, step) -> str | None:
+        if rows.shape[1] != self.n:
+            return "wheels"
+        if not (np.all(np.isfinite(rows)) and math.isfinite(ttl) and math.isfinite(now)):
+            return "non_finite"
+        if ttl < 0:
+            return "ttl"
+        if len(rows) > 1 and not (math.isfinite(step) and step > 0):
+            return "step"
+        if stamp is not None:
+            if not math.isfinite(stamp):
+                return "non_finite"
+            if stamp - now > self.limits.skew:
+                return "future"
+            if now - stamp > self.limits.skew:
+                return "stale"
+        return None
+
+    def command(self, now: float, dt: float) -> tuple[np.ndarray, bool]:
+        """The wheel speeds to apply over the next ``dt`` from ``now`` (receiver clock), and
+        whether the watchdog is engaged (ramping to rest)."""
+        with self._lock:
+            hold = self._hold
+            if hold is not None and hold.arrival - 1e-9 <= now < hold.until:
+                j = 0 if len(hold.rows) == 1 else min(int((now - hold.arrival) / hold.step
+                                                          + 1e-9), len(hold.rows) - 1)
+                self._command = np.clip(hold.rows[j], -self.wheel_limit, self.wheel_limit)
+                engaged = False
+            else:
+                if hold is not None and now >= hold.until:
+                    self._hold = None
+                step = self.decel * dt
+                self._command = self._command - np.clip(self._command, -step, step)
+                engaged = True
+            if engaged and not self._engaged:
+                self.expirations += 1
+            self._engaged = engaged
+            return self._command.copy(), engaged
+
+    @property
+    def engaged(self) -> bool:
+        with self._lock:
+            return self._engaged
