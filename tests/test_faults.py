@@ -149,7 +149,7 @@ def test_a_run_completes_with_20_percent_of_the_setpoints_lost(tmp_path_factory,
         assert not wait_alive(session, [Keys("r1", "lossy").alive("mpc")], 60.0)
         line = {"task": {"type": "line", "heading_deg": 45, "speed": 0.5, "duration": 2.0}}
         report = track(session, Keys("r1", "lossy"), line, robot.n_wheels)
-        assert report.ok, report.final
+        assert report.ok, (report.final["state"], report.final.get("reason"))
         lost = relay.dropped / (relay.dropped + relay.forwarded)
         assert 0.12 < lost < 0.28
         assert report.final["rms_position_error"] <= 0.01  # measured: 2-4 mm

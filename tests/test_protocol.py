@@ -32,6 +32,49 @@ def test_setpoint_layout_byte_by_byte():
     assert back.ttl == pytest.approx(0.1)
 
 
+def test_setpoint_version_2_layout_byte_by_byte():
+    rows = np.array([[1.0, 2.0, 3.0, 4.0], [5.0, 6.0, 7.0, 8.0]])
+    sp = Setpoint(np.array([1.5, -2.25, 3.0, -0.5]), stamp=12.5, ttl=0.22, seq=7, flags=0,
+                  sequence=rows, step=0.02)
+    data = encode_setpoint(sp)
+    expected = (bytes([2, 4]) + (0).to_bytes(2, "little") + (7).to_bytes(4, "little")
+                + struct.pack("<d", 12.5) + struct.pack("<f", 0.22) + struct.pack("<f", 0.02)
+                + bytes([2]) + struct.pack("<4f", 1.5, -2.25, 3.0, -0.5)
+                + struct.pack("<8f", *rows.ravel()))
+    assert data == expected and len(data) == 25 + 4 * 4 * 3
+    back = decode_setpoint(data, wheels=4)
+    np.testing.assert_array_equal(back.sequence, rows)
+    assert back.step == pytest.approx(0.02) and back.seq == 7 and not back.stop
+    # without a sequence the encoder writes version 1, exactly PROTOCOL.md's layout
+    assert encode_setpoint(Setpoint(sp.wheel_speed, 12.5, 0.22, 7))[0] == 1
+
+
+@pytest.mark.parametrize("mutate, reason", [
+    (lambda b: b[:24] + bytes([3]) + b[25:], "length"),  # k says 3 rows, 2 are there
+    (lambda b: b[:24] + bytes([51]) + b[25:], "sequence"),  # more rows than allowed
+    (lambda b: b[:20] + struct.pack("<f", 0.0) + b[24:], "step"),
+    (lambda b: b[:20] + struct.pack("<f", float("nan")) + b[24:], "non_finite"),
+    (lambda b: b[:-4] + struct.pack("<f", float("inf")), "non_finite"),
+    (lambda b: b[:1] + bytes([3]) + b[2:], "length"),
+])
+def test_bad_version_2_setpoints_are_dropped_with_a_reason(mutate, reason):
+    good = encode_setpoint(Setpoint(np.ones(4), 1.0, 0.2, sequence=np.ones((2, 4)), step=0.02))
+    with pytest.raises(CodecError) as info:
+        decode_setpoint(mutate(good), wheels=4)
+    assert info.value.reason == reason
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(1, 8), st.integers(1, 50), st.floats(1e-3, 1.0),
+       st.floats(-1e3, 1e3, width=32), st.integers(0, 2**32 - 1))
+def test_version_2_round_trip(n, k, step, value, seq):
+    rows = np.full((k, n), value)
+    sp = Setpoint(np.full(n, value), 3.0, 0.2, seq, 0, rows, step)
+    back = decode_setpoint(encode_setpoint(sp), wheels=n)
+    np.testing.assert_array_equal(back.sequence, rows.astype(np.float32))
+    assert back.seq == seq and back.step == pytest.approx(step, rel=1e-6)
+
+
 def test_state_layout_byte_by_byte():
     st_ = State(pose=np.array([1.0, -2.0, 0.5]), velocity=np.array([0.25, 0.0, -1.0]),
                 wheel_speed=np.array([1.0, 2.0, 3.0, 4.0]),

@@ -222,3 +222,79 @@ def test_robot_bridge_end_to_end_on_zenoh(robot, tmp_path):
         host.close()
         device.close()
         link.close()
+
+
+class MemoryPort:
+    """A serial port in memory: what the test writes, the device reads."""
+
+    def __init__(self):
+        self.rx = bytearray()
+        self.tx = bytearray()
+
+    @property
+    def in_waiting(self):
+        return len(self.rx)
+
+    def read(self, size):
+        data = bytes(self.rx[:size])
+        del self.rx[:size]
+        return data
+
+    def write(self, data):
+        self.tx += data
+
+
+def _device(robot):
+    port = MemoryPort()
+    return port, FirmwareEmulator(port, robot, "ideal")
+
+
+def test_a_jumped_frame_seq_locks_out_no_valid_frame(robot):
+    """Attack replayed: one CRC-valid frame with seq + 30000 used to make the next 100 valid
+    frames be ignored."""
+    port, emu = _device(robot)
+    port.rx += encode_frame(1, TYPE_SETPOINT, setpoint_payload(np.ones(4), 0.1))
+    emu.step()
+    port.rx += encode_frame(30001, TYPE_SETPOINT, setpoint_payload(np.full(4, 2.0), 0.1))
+    emu.step()
+    for seq in range(2, 102):
+        port.rx += encode_frame(seq, TYPE_SETPOINT, setpoint_payload(np.full(4, 3.0), 0.1))
+        emu.step()
+    assert len(emu.executed) == 102
+    assert emu.watchdog.counts["seq_jump"] >= 1
+    # an exact repeat of the held frame is not executed twice
+    port.rx += encode_frame(101, TYPE_SETPOINT, setpoint_payload(np.full(4, 3.0), 0.1))
+    emu.step()
+    assert len(emu.executed) == 102 and emu.counts["duplicate"] == 1
+
+
+def test_the_device_clamps_the_ttl_to_its_timeout(robot):
+    port, emu = _device(robot)
+    port.rx += encode_frame(1, TYPE_SETPOINT, setpoint_payload(np.full(4, 5.0), 65.0))
+    t0 = emu.state.t
+    while emu.watchdog.expirations == 0 and emu.state.t - t0 < 2.0:
+        emu.step()
+    assert emu.state.t - t0 <= DEVICE_TIMEOUT + 0.011
+
+
+def test_a_sequence_frame_plays_out_by_the_device_clock(robot):
+    from bridge.serial_link import TYPE_SEQUENCE, decode_sequence_payload, sequence_payload
+
+    rows = np.array([[2.0] * 4, [3.0] * 4, [4.0] * 4])
+    payload = sequence_payload(np.ones(4), rows, 0.02, 1.0)
+    speeds, ttl, flags, back, step = decode_sequence_payload(payload, 4)
+    np.testing.assert_array_equal(back, rows)
+    assert step == pytest.approx(0.02) and ttl == pytest.approx(1.0)
+    # more rows than a frame holds are cut to what fits
+    long = sequence_payload(np.ones(4), np.ones((40, 4)), 0.02, 1.0)
+    assert len(long) + 1 <= 200 and decode_sequence_payload(long, 4)[3].shape == (10, 4)
+    port, emu = _device(robot)
+    port.rx += encode_frame(1, TYPE_SEQUENCE, payload)
+    commanded = []
+    for _ in range(9):
+        emu._read()
+        commanded.append(emu.watchdog.command(emu.state.t, 0.01))
+        emu.state = emu.plant.step(emu.state, commanded[-1][0], 0.01)
+    got = [float(c[0][0]) for c in commanded]
+    assert got[:8] == [1.0, 1.0, 2.0, 2.0, 3.0, 3.0, 4.0, 4.0]
+    assert commanded[8][1]  # after the last row: ramping to rest
