@@ -583,7 +583,10 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--baud", type=int, default=115200)
     pn = service("planner", "the PlanRequest service", cmd_planner, default_id="*")
     pn.add_argument("--workers", type=_positive_int, default=2)
-    service("mpc", "the tracking service (TrackRequest) of one robot", cmd_mpc)
+    mp = service("mpc", "the tracking service (TrackRequest) of one robot", cmd_mpc)
+    mp.add_argument("--rate-factor", type=_rate_factor, default=1.0,
+                    help="the robot's clock seconds per wall second: the plant's --rate-factor "
+                         "(default 1; the state gate judges stamps by it)")
     rb = sub.add_parser("robot-bridge", help="a real robot on Zenoh")
     rb_sub = rb.add_subparsers(dest="bridge_kind", required=True, parser_class=_Parser)
     ser = rb_sub.add_parser("serial", help="over a serial link (frame format: docs/serial.md)")

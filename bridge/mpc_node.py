@@ -88,6 +88,8 @@ class MpcNode:
         self.finished: deque = deque(maxlen=FINISHED_KEPT)
         self.late_ticks = 0
         self.delays: deque = deque(maxlen=5000)  # s, measured state-to-setpoint delay
+        self.send_gaps: deque = deque(maxlen=5000)  # s of wall time between a run's setpoints
+        self._last_send = None
         self.trace = Trace(f"mpc-{robot_id}")
         self._sp_pub = publisher(session, self.keys.setpoint, realtime=True)
         self._status_pub = publisher(session, self.keys.status)
@@ -139,11 +141,13 @@ class MpcNode:
         with self._lock:
             run = self._run.id if self._run else None
             delays = np.array(self.delays) if self.delays else np.zeros(1)
+            gaps = np.array(self.send_gaps) if self.send_gaps else np.zeros(1)
         reply_json(query, self.keys.stats("mpc"), {
             "role": "mpc", "run": run, "finished": len(self.finished),
             "runs": {doc["run"]: doc for doc in list(self.finished)},
             "late_ticks": self.late_ticks, "state_gate": dict(self.gate.counts),
             "delay_median": float(np.median(delays)), "delay_max": float(np.max(delays)),
+            "send_gap_p99": float(np.percentile(gaps, 99)), "send_gap_max": float(np.max(gaps)),
             **self.counter.snapshot()})
 
     def _on_track(self, query) -> None:
@@ -298,6 +302,7 @@ class MpcNode:
             self.mpc.install(prepared, t0)
             self.mpc.reset(last_sent=np.clip(latest.wheel_speed, -lim, lim))
             self._run = TrackRun(run_id, traj.duration, t0, tolerances)
+            self._last_send = None
             self._loop_wall = time.monotonic()
         return t0
 
@@ -381,6 +386,10 @@ class MpcNode:
             return
         d = self._delay(stamp)
         self.delays.append(d)
+        now = time.monotonic()
+        if self._last_send is not None:
+            self.send_gaps.append(now - self._last_send)
+        self._last_send = now
         idx = np.minimum(np.floor((d + self.dt * np.arange(SEQUENCE_ROWS + 1)) / self.dt
                                   + 1e-9).astype(int), len(plan) - 1)
         rows = np.clip(plan[idx], -self.mpc.wheel_limit, self.mpc.wheel_limit)

@@ -84,7 +84,8 @@ def run_planner(args, robot) -> int:
 def run_mpc(args, robot) -> int:
     from bridge.mpc_node import MpcNode
 
-    return _run_node(args, lambda s: MpcNode(s, robot, args.id, args.prefix),
+    return _run_node(args, lambda s: MpcNode(s, robot, args.id, args.prefix,
+                                             clock_rate=args.rate_factor),
                      f"omniwheel mpc {args.id}")
 
 
@@ -167,7 +168,8 @@ class Supervisor:
                                         "--seed", str(seed), "--rate-factor",
                                         str(self.rate_factor), *common])
             if self.mpc:
-                self.spawn(f"mpc-{rid}", ["mpc", "--id", rid, *common])
+                self.spawn(f"mpc-{rid}", ["mpc", "--id", rid, "--rate-factor",
+                                          str(self.rate_factor), *common])
 
     def _wait_up(self, timeout: float) -> None:
         keys = []

@@ -427,11 +427,18 @@ class Planner:
                       body_acceleration=limits.body_acceleration is not None,
                       rotate=rotate, path_constrained=path_constrained)
         lb, ub = np.full(6, -np.inf), np.full(6, np.inf)
+        if path_constrained or isinstance(task, LineTask):  # every objective completes the
+            lb[:3] = ub[:3] = [*end_xy, end_phi]  # length; a circle its laps ("winding")
         if path_constrained:
-            lb[:3] = ub[:3] = [*end_xy, end_phi]
             lb[3:] = ub[3:] = 0.0
-            if isinstance(task, CircleTask):
-                params["winding"] = 2 * math.pi * task.laps
+        if isinstance(task, CircleTask):
+            params["winding"] = 2 * math.pi * task.laps
+        if request.objective == "track":
+            # from rest the robot falls behind the nominal motion by speed / (2 a) while it
+            # accelerates: the plan gets that much longer, so that it still completes the
+            # length (a line) or closes its laps (a circle) at the nominal speed
+            nominal_T += speed / (2 * self._cautious_accel(limits)) * (
+                1.0 - min(1.0, float(np.hypot(*start[3:5])) / speed))
         fixed = None if request.objective == "time" else np.array([nominal_T])
         durations = np.array([nominal_T if fixed is None else fixed[0]])
         if request.objective == "time":
@@ -579,9 +586,9 @@ class Planner:
             nlp.set_p(a, name, value)
         if shape.path_constrained:
             nlp.set_g(a, "on_path", 0.0, 0.0)
-            if shape.kind == "circle":
-                nlp.set_g(a, "turn", 0.0, np.inf)
-                nlp.set_g(a, "winding", setup.params["winding"], setup.params["winding"])
+        if shape.kind == "circle":
+            nlp.set_g(a, "turn", 0.0, np.inf)
+            nlp.set_g(a, "winding", setup.params["winding"], setup.params["winding"])
         # initial guess
         previous = self._last.get(shape) if warm else None
         if previous is not None:

@@ -184,14 +184,20 @@ class Problem:
             objective = copper + REGULARISATION * reg
         else:
             objective = self._tracking(b, X, H, N, shape) + TRACK_WEIGHTS["torque"] * reg
-        if shape.path_constrained:
-            self._path_constraints(b, X, N, shape)
+        self._path_constraints(b, X, N, shape)
         self.nlp: Nlp = b.build(objective, solver, options)
 
     # ------------------------------------------------------------------ paths
 
     def _path_errors(self, b: NlpBuilder, shape: Shape):
-        """Path geometry parameters and the function (cross, heading, speed errors) of a node."""
+        """Path geometry parameters and the function (cross, heading, speed errors) of a node
+        (declared once per problem, shared by the tracking cost and the path constraints)."""
+        if getattr(self, "_path_cache", None) is not None:
+            return self._path_cache
+        self._path_cache = self._declare_path(b, shape)
+        return self._path_cache
+
+    def _declare_path(self, b: NlpBuilder, shape: Shape):
         x = ca.SX.sym("x", 6)
         px, heading = x[0:2], x[2]
         c, s = ca.cos(x[2]), ca.sin(x[2])
@@ -235,9 +241,14 @@ class Problem:
         return ca.sum2(0.5 * H * (stage[:, :-1] + stage[:, 1:]))  # trapezoidal rule
 
     def _path_constraints(self, b, X, N, shape):
+        """On the path (time and energy objectives), and for a circle, whatever the
+        objective, progress: each interval turns forward, the laps add up."""
+        if shape.kind not in ("line", "circle"):
+            return
         errors, geometry = self._path_errors(b, shape)
-        e = errors.map(N + 1)(X, ca.repmat(geometry, 1, N + 1))
-        b.constrain("on_path", e[0:2, :])
+        if shape.path_constrained:
+            e = errors.map(N + 1)(X, ca.repmat(geometry, 1, N + 1))
+            b.constrain("on_path", e[0:2, :])
         if shape.kind == "circle":
             # progress around the centre: each interval turns by a non-negative angle
             c0, sense = geometry[0:2], geometry[4]
