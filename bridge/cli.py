@@ -233,6 +233,11 @@ def _plan_text(traj, request, robot, limits) -> str:
                  f"{env.max() / limits.envelope_torque:.1%}")
     x, y, phi = traj.pose[-1]
     lines.append(f"  end pose ({x:.4f} m, {y:.4f} m, {phi:.4f} rad)")
+    timing = traj.extra.get("timing")
+    if timing:
+        stop = "ends moving" if timing["stop"] is None else f"stop {timing['stop']:.3f} s"
+        lines.append(f"  start from rest {timing['start']:.3f} s to {timing['speed']:g} m/s, "
+                     f"{stop}; nominal duration {timing['nominal_duration']:.3f} s")
     reach = robot.body.footprint_radius
     for i, o in enumerate(request.obstacles):
         gap = np.min(np.hypot(traj.pose[:, 0] - o.center[0], traj.pose[:, 1] - o.center[1]))

@@ -88,6 +88,8 @@ class MpcNode:
         self.finished: deque = deque(maxlen=FINISHED_KEPT)
         self.late_ticks = 0
         self.delays: deque = deque(maxlen=5000)  # s, measured state-to-setpoint delay
+        self._computes: deque = deque([0.0015], maxlen=50)  # s of robot time per tick
+        self._compute = 0.0015
         self.send_gaps: deque = deque(maxlen=5000)  # s of wall time between a run's setpoints
         self._last_send = None
         self.trace = Trace(f"mpc-{robot_id}")
@@ -338,18 +340,23 @@ class MpcNode:
             self._tick(run, state)
 
     def _tick(self, run: TrackRun, state) -> None:
+        # predicted delay until the setpoint reaches the robot: the transport and queueing
+        # so far, plus this tick's own compute time (the median of the last ones)
+        ahead = min(self._delay(state.stamp) + self._compute, 0.9 * self.dt)
         with self._lock:
             if self._run is not run:
                 return
-            tick = self.mpc.tick(state.stamp, state.pose, state.velocity)
+            tick = self.mpc.tick(state.stamp, state.pose, state.velocity, ahead)
             ref_pose, _ = self.mpc.reference.states([state.stamp])
             plan = self.mpc._accepted["r"] if tick.mode == "mpc" else None
+        self._computes.append(tick.timings.get("total", 0.0) * self.clock_rate)
+        self._compute = float(np.median(self._computes))
         due = run.next_tick
         missed = math.floor((state.stamp - due) / self.dt + 1e-9)
         if missed > 0:
             self.late_ticks += missed
         run.next_tick = due + self.dt * (missed + 1)
-        self._send_plan(tick.setpoints, plan, state.stamp)
+        self._send_plan(tick.setpoints, plan, tick.t, state.stamp)
         err = float(np.hypot(*(state.pose[:2] - ref_pose[0, :2])))
         head = float(abs(math.remainder(state.pose[2] - ref_pose[0, 2], 2 * math.pi)))
         run.record(state.stamp, err, head)
@@ -378,14 +385,16 @@ class MpcNode:
         d = (time.monotonic() - offset) * self.clock_rate - stamp
         return min(max(d, 0.0), 0.2)
 
-    def _send_plan(self, speeds, plan, stamp: float) -> None:
-        """Send this tick's setpoint; with the MPC's plan (N, n) as a sequence, shifted by the
-        measured delay so that each row applies when the robot reaches its time."""
+    def _send_plan(self, speeds, plan, t_plan: float, stamp: float) -> None:
+        """Send this tick's setpoint; with the MPC's plan (N, n from robot time ``t_plan``) as
+        a sequence, shifted by what the measured delay since the state's ``stamp`` exceeds
+        the predicted one, so that each row applies when the robot reaches its time."""
         if plan is None:
             self._send(speeds, stamp, SINGLE_TTL)
             return
-        d = self._delay(stamp)
-        self.delays.append(d)
+        delay = self._delay(stamp)
+        self.delays.append(delay)
+        d = max(0.0, stamp + delay - t_plan)
         now = time.monotonic()
         if self._last_send is not None:
             self.send_gaps.append(now - self._last_send)
@@ -393,7 +402,7 @@ class MpcNode:
         idx = np.minimum(np.floor((d + self.dt * np.arange(SEQUENCE_ROWS + 1)) / self.dt
                                   + 1e-9).astype(int), len(plan) - 1)
         rows = np.clip(plan[idx], -self.mpc.wheel_limit, self.mpc.wheel_limit)
-        self._send(rows[0], stamp + d, (SEQUENCE_ROWS + 1) * self.dt, sequence=rows[1:])
+        self._send(rows[0], stamp + delay, (SEQUENCE_ROWS + 1) * self.dt, sequence=rows[1:])
 
     def _send(self, speeds, stamp: float, ttl: float, flags: int = 0, sequence=None) -> None:
         sp = Setpoint(np.asarray(speeds, float), stamp, ttl, self._seq, flags, sequence,

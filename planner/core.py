@@ -116,6 +116,22 @@ def limits_for(robot: Robot, request: PlanRequest | None = None,
     )
 
 
+def _path_timing(request: PlanRequest, traj: Trajectory, setup: "_Setup") -> dict:
+    """How long a line or circle plan takes to start from rest to its (planned) speed and to
+    stop from it, against the task's nominal duration: the PlanReply extension ``timing``.
+    ``stop`` is null where the plan ends moving (the ``track`` objective)."""
+    geometry = setup.params.get("line", setup.params.get("circle"))
+    speed = float(geometry[5] if "line" in setup.params else geometry[3])
+    v = np.hypot(traj.velocity[:, 0], traj.velocity[:, 1])
+    at_speed = np.flatnonzero(v >= 0.98 * speed)
+    start = float(traj.t[at_speed[0]] - traj.t[0]) if at_speed.size else traj.duration
+    stop = None
+    if request.objective != "track":
+        stop = float(traj.t[-1] - traj.t[at_speed[-1]]) if at_speed.size else traj.duration
+    return {"start": start, "stop": stop, "speed": speed,
+            "nominal_duration": float(nominal_duration(request.task))}
+
+
 def _ipopt_options(opts: PlannerOptions, shape: Shape) -> dict:
     """IPOPT settings, measured on the benchmark problems (BENCHMARKS.md): the monotone
     barrier update takes a third fewer iterations than the adaptive default, from mu = 1e-2
@@ -202,8 +218,11 @@ class Planner:
         stats = SolverStats(**{**stats.__dict__, "build_time": build_time,
                                "iterations": iterations, "solve_time": solve_time,
                                "wall_time": time.perf_counter() - t_wall})
+        extra = {}
+        if isinstance(request.task, (LineTask, CircleTask)):
+            extra["timing"] = _path_timing(request, traj, setup)
         return Trajectory(traj.t, traj.pose, traj.velocity, traj.wheel_speed, traj.wheel_torque,
-                          setup.status, tuple(setup.notes), stats, traj.control)
+                          setup.status, tuple(setup.notes), stats, traj.control, extra)
 
     def cached_shapes(self) -> list[Shape]:
         return list(self._problems)
@@ -434,13 +453,17 @@ class Planner:
         if isinstance(task, CircleTask):
             params["winding"] = 2 * math.pi * task.laps
         if request.objective == "track":
-            # from rest the robot falls behind the nominal motion by speed / (2 a) while it
-            # accelerates: the plan gets that much longer, so that it still completes the
-            # length (a line) or closes its laps (a circle) at the nominal speed
-            nominal_T += speed / (2 * self._cautious_accel(limits)) * (
+            # the duration is free: from rest the robot falls behind the nominal motion while
+            # it accelerates, and the plan takes what it needs to still complete the length
+            # (a line) or close its laps (a circle) at the nominal speed. Guess: the lag of
+            # a start at the planner's cautious acceleration, speed / (2 a).
+            lag = speed / (2 * self._cautious_accel(limits)) * (
                 1.0 - min(1.0, float(np.hypot(*start[3:5])) / speed))
-        fixed = None if request.objective == "time" else np.array([nominal_T])
-        durations = np.array([nominal_T if fixed is None else fixed[0]])
+            durations = np.array([nominal_T + lag])
+            fixed = None
+        else:
+            fixed = None if request.objective == "time" else np.array([nominal_T])
+            durations = np.array([nominal_T if fixed is None else fixed[0]])
         if request.objective == "time":
             durations = durations * 1.3
         X = self._path_guess(task, shape, start, params, speed, durations[0], path_constrained)
@@ -450,7 +473,7 @@ class Planner:
         N = shape.total_intervals
         t = np.linspace(0, T, N + 1)
         if rest_to_rest:
-            L = speed * T / 1.3 if shape.free_time else speed * T
+            L = speed * T / 1.3 if shape.objective == "time" else speed * T
             s = guesslib.trapezoid(L, 1.5 * L / T, 4 * L / T**2, t)
             s_dot = np.gradient(s, t)
         else:

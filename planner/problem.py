@@ -66,7 +66,10 @@ class Shape:
 
     @property
     def free_time(self) -> bool:
-        return self.objective == "time"
+        """Minimum time; and a line or circle followed (``track``), whose duration is what it
+        takes to cover the whole length from rest at the nominal speed."""
+        return self.objective == "time" or (self.objective == "track"
+                                             and self.kind in ("line", "circle"))
 
     @property
     def phases(self) -> int:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import subprocess
 import sys
@@ -94,8 +95,11 @@ PLAN = '{"task": {"type": "line", "heading_deg": 90, "speed": 0.5, "duration": 1
 def test_plan_inline_json(capsys):
     assert main(["plan", PLAN, "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
-    assert doc["status"] == "optimal" and doc["duration"] == pytest.approx(1.0)
-    assert len(doc["t"]) == 101 and len(doc["wheel_speed"][0]) == 4
+    assert doc["status"] == "optimal" and doc["timing"]["nominal_duration"] == 1.0
+    # the whole 0.5 m, plus the time the start from rest costs
+    assert 1.0 < doc["duration"] < 1.3 and doc["pose"][-1][:2] == pytest.approx([0, 0.5], abs=1e-6)
+    assert len(doc["t"]) == math.ceil(doc["duration"] / 0.01 - 1e-9) + 1  # dt, then the end
+    assert len(doc["wheel_speed"][0]) == 4
 
 
 def test_plan_from_file_and_stdin_with_plot(tmp_path):
@@ -104,7 +108,8 @@ def test_plan_from_file_and_stdin_with_plot(tmp_path):
     plot = tmp_path / "plan.png"
     proc = run("plan", str(path), "--plot", str(plot))
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.startswith("optimal: line task, duration 1.000 s")
+    assert proc.stdout.startswith("optimal: line task, duration 1.07")  # 0.5 m, from rest
+    assert "end pose (0.0000 m, 0.5000 m" in proc.stdout and "nominal duration 1.000 s" in proc.stdout
     assert plot.stat().st_size > 10_000
     proc = run("plan", "-", "--json", input=PLAN)
     assert proc.returncode == 0 and json.loads(proc.stdout)["status"] == "optimal"

@@ -39,7 +39,14 @@ def test_paper_lines_hold_heading_and_line(planner, plan_limits, n):
     late = traj.t > 0.3
     speed = np.hypot(traj.velocity[late, 0], traj.velocity[late, 1])
     np.testing.assert_allclose(speed, 0.5, atol=5e-3)
-    assert traj.duration == pytest.approx(2.0)
+    # it completes the nominal 1 m, taking what the start from rest costs on top of 2 s
+    along = traj.pose[:, 0] * math.cos(th) + traj.pose[:, 1] * math.sin(th)
+    assert along[-1] == pytest.approx(1.0, abs=1e-6)
+    timing = traj.extra["timing"]
+    assert timing["nominal_duration"] == 2.0 and timing["stop"] is None
+    assert 0.1 < timing["start"] < 0.3
+    # the lag of an acceleration to 0.5 m/s is about half the time it takes
+    assert traj.duration - 2.0 == pytest.approx(timing["start"] / 2, abs=0.04)
     del along_speed
 
 
@@ -51,7 +58,11 @@ def test_circle_without_rotation_holds_heading(planner, plan_limits):
     centre = np.array([0.0, 0.65])
     r = np.hypot(traj.pose[:, 0] - centre[0], traj.pose[:, 1] - centre[1])
     assert np.max(np.abs(r - 0.65)) < 5e-3
-    assert traj.duration == pytest.approx(2 * math.pi * 0.65 / 0.5)
+    # it closes its lap, taking what the start from rest costs on top of the nominal
+    np.testing.assert_allclose(traj.pose[-1], [0.0, 0.0, 0.0], atol=1e-3)
+    nominal = 2 * math.pi * 0.65 / 0.5
+    assert traj.extra["timing"]["nominal_duration"] == pytest.approx(nominal)
+    assert nominal < traj.duration < nominal + traj.extra["timing"]["start"]
 
 
 def test_paper_circle_with_rotation_is_feasible(planner, plan_limits, record_property):
