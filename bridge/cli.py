@@ -330,6 +330,20 @@ def _robot_id(text: str) -> str:
     return text
 
 
+def _niceness(text: str):
+    if text == "off":
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--nice takes an integer -20..19 or 'off', got "
+                                         f"{text!r}") from None
+    if not -20 <= value <= 19:
+        raise argparse.ArgumentTypeError(f"--nice takes an integer -20..19 or 'off', got "
+                                         f"{value}")
+    return value
+
+
 def _rate_factor(text: str) -> float:
     try:
         value = float(text)
@@ -371,7 +385,10 @@ def _firmware(args, robot) -> int:
     import serial
 
     from bridge.net import install_shutdown
+    from bridge.processes import raise_priority
     from bridge.serial_link import FirmwareEmulator
+
+    raise_priority(args.nice)
 
     try:
         port = serial.Serial(args.serial, baudrate=args.baud, timeout=0)
@@ -406,7 +423,10 @@ def cmd_robot_bridge(args) -> int:
     import serial
 
     from bridge.net import install_shutdown, open_session
+    from bridge.processes import raise_priority
     from bridge.serial_link import RobotBridge
+
+    raise_priority(args.nice)
 
     robot = _load_robot(args.robot)
     try:
@@ -588,7 +608,15 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--baud", type=int, default=115200)
     pn = service("planner", "the PlanRequest service", cmd_planner, default_id="*")
     pn.add_argument("--workers", type=_positive_int, default=2)
+    def nice_option(p):
+        p.add_argument("--nice", type=_niceness, default=-10, metavar="N",
+                       help="niceness of this control process (default -10: ahead of other "
+                            "work on a busy machine; needs root or CAP_SYS_NICE, else a "
+                            "warning; 'off' leaves it)")
+
+    nice_option(pl)
     mp = service("mpc", "the tracking service (TrackRequest) of one robot", cmd_mpc)
+    nice_option(mp)
     mp.add_argument("--rate-factor", type=_rate_factor, default=1.0,
                     help="the robot's clock seconds per wall second: the plant's --rate-factor "
                          "(default 1; the state gate judges stamps by it)")
@@ -601,6 +629,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="pose from wheel odometry, or from <prefix>/<id>/pose (mocap)")
     ser.add_argument("--robot", metavar="FILE", help="robot TOML file (default: the paper's)")
     ser.add_argument("--id", type=_robot_id, default="r1")
+    nice_option(ser)
     add_zenoh_arguments(ser)
     ser.set_defaults(func=cmd_robot_bridge)
     up = sub.add_parser("up", help="router, plant, planner and MPC as child processes")

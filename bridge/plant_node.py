@@ -90,6 +90,7 @@ class PlantNode:
         doc = {"role": "plant", "id": self.keys.robot_id, "t": self.state.t,
                "published": self.published, "watchdog_expirations": self.watchdog.expirations,
                "seq_jumps": self.watchdog.counts["seq_jump"],
+               "setpoint_age": self.watchdog.age(),
                **self.counter.snapshot()}
         reply_json(query, self.keys.stats("plant"), doc)
 

@@ -20,7 +20,8 @@ import zenoh
 from bridge.net import DEFAULT_ENDPOINT, Keys, install_shutdown, open_client, open_session, \
     zenoh_config
 
-__all__ = ["Supervisor", "run_mpc", "run_plant", "run_planner", "run_router", "wait_alive"]
+__all__ = ["CONTROL_NICE", "Supervisor", "raise_priority", "run_mpc", "run_plant", "run_planner",
+           "run_router", "wait_alive"]
 
 log = logging.getLogger(__name__)
 
@@ -42,9 +43,30 @@ def run_router(args) -> int:
     return 0
 
 
+CONTROL_NICE = -10  # the control processes' niceness (plant, MPC, robot bridge, firmware)
+
+
+def raise_priority(nice: int | None = CONTROL_NICE) -> bool:
+    """Run this process at ``nice`` (lower is more urgent), as a robot computer runs its
+    control loops: on a busy machine the CPU goes to them first. Needs the privilege to
+    lower a niceness (root, or CAP_SYS_NICE); without it, one warning line and the process
+    goes on at its normal priority. None: leave it."""
+    if nice is None:
+        return False
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+        return True
+    except (PermissionError, OSError) as exc:
+        print(f"omniwheel: warning: cannot set niceness {nice} ({exc.strerror}): the control "
+              "loop runs at normal priority and may be late on a busy machine",
+              file=sys.stderr, flush=True)
+        return False
+
+
 def run_plant(args, robot) -> int:
     from bridge.plant_node import PlantNode
 
+    raise_priority(args.nice)
     stop = install_shutdown()
     session = open_session(args)
     node = PlantNode(session, robot, args.id, args.preset, args.seed, args.rate_factor,
@@ -84,6 +106,7 @@ def run_planner(args, robot) -> int:
 def run_mpc(args, robot) -> int:
     from bridge.mpc_node import MpcNode
 
+    raise_priority(args.nice)
     return _run_node(args, lambda s: MpcNode(s, robot, args.id, args.prefix,
                                              clock_rate=args.rate_factor),
                      f"omniwheel mpc {args.id}")

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 import threading
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -84,6 +84,7 @@ class Watchdog:
         self._engaged = True
         self.expirations = 0
         self.counts: Counter = Counter()
+        self.ages: deque = deque(maxlen=200)  # s, arrival minus stamp of accepted setpoints
 
     def offer(self, now: float, wheel_speed, ttl: float, *, stamp: float | None = None,
               seq: int | None = None, stop: bool = False, sequence=None,
@@ -112,6 +113,8 @@ class Watchdog:
                 self.counts["stop"] += 1
                 self._hold = None
                 return None
+            if stamp is not None:
+                self.ages.append(now - stamp)
             until = now + min(ttl, self.limits.ttl_max)
             if len(rows) > 1:
                 until = min(until, now + len(rows) * step)
@@ -157,6 +160,16 @@ class Watchdog:
                 self.expirations += 1
             self._engaged = engaged
             return self._command.copy(), engaged
+
+    def age(self) -> dict:
+        """How late setpoints arrive on this clock: median and 90th percentile of arrival
+        minus stamp over the last 200 stamped ones [s] (None before any). A commander that
+        stamps with the State it answered learns from it the delay its setpoints meet."""
+        with self._lock:
+            ages = np.array(self.ages)
+        if ages.size == 0:
+            return {"median": None, "p90": None}
+        return {"median": float(np.median(ages)), "p90": float(np.percentile(ages, 90))}
 
     @property
     def engaged(self) -> bool:

@@ -148,7 +148,9 @@ def test_a_run_completes_with_20_percent_of_the_setpoints_lost(tmp_path_factory,
         sup.spawn("mpc-lossy", ["mpc", "--id", "r1", "--prefix", "lossy", "--connect", endpoint])
         assert not wait_alive(session, [Keys("r1", "lossy").alive("mpc")], 60.0)
         line = {"task": {"type": "line", "heading_deg": 45, "speed": 0.5, "duration": 2.0}}
-        report = track(session, Keys("r1", "lossy"), line, robot.n_wheels)
+        # about loss: the accuracy claim is the RMS error; the heading is held to 1 deg
+        report = track(session, Keys("r1", "lossy"), line, robot.n_wheels,
+                       tolerances={"rms_position_error": 0.01, "max_heading_error_deg": 1.0})
         assert report.ok, (report.final["state"], report.final.get("reason"))
         lost = relay.dropped / (relay.dropped + relay.forwarded)
         assert 0.12 < lost < 0.28

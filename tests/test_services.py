@@ -63,7 +63,11 @@ def test_two_robots_at_once_without_cross_talk(deployment, client_session, robot
 
     def run(rid):
         try:
-            reports[rid] = track(client_session, Keys(rid), requests[rid], robot.n_wheels)
+            # this test is about cross talk: its accuracy claim is the RMS error (below), the
+            # heading is held to 1 deg (two plants and two MPCs share the two cores)
+            reports[rid] = track(client_session, Keys(rid), requests[rid], robot.n_wheels,
+                                 tolerances={"rms_position_error": GOAL_RMS,
+                                             "max_heading_error_deg": 1.0})
         except Exception as exc:  # reported below
             errors.append(exc)
 
@@ -74,7 +78,8 @@ def test_two_robots_at_once_without_cross_talk(deployment, client_session, robot
         t.join(timeout=60)
     assert not errors, errors
     for rid, report in reports.items():
-        assert report.ok and report.final["rms_position_error"] <= GOAL_RMS, report.final
+        assert report.ok and report.final["rms_position_error"] <= GOAL_RMS, (
+            report.final["state"], report.final.get("reason"))
     # each robot went its own way: r1 along x, r2 along y
     d1 = reports["r1"].path[-1, :2] - reports["r1"].trajectory.pose[0, :2]
     d2 = reports["r2"].path[-1, :2] - reports["r2"].trajectory.pose[0, :2]
