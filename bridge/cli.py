@@ -330,6 +330,16 @@ def _robot_id(text: str) -> str:
     return text
 
 
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
 def _niceness(text: str):
     if text == "off":
         return None
@@ -496,7 +506,9 @@ def cmd_track(args) -> int:
         return 1
     try:
         report = track(session, Keys(args.id, args.prefix), request, robot.n_wheels, robot=robot,
-                       progress=not args.no_progress)
+                       progress=not args.no_progress,
+                       tolerances={"rms_position_error": args.rms_tolerance,
+                                   "max_heading_error_deg": args.heading_tolerance_deg})
     except PlanError as err:
         print(f"omniwheel: error: {json.dumps(err.to_json())}", file=sys.stderr)
         return EXIT_USAGE
@@ -647,6 +659,12 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--plot", metavar="FILE.png", help="plot the plan and the robot's path")
     tr.add_argument("--no-progress", action="store_true")
     tr.add_argument("--json", action="store_true", help="print the result as JSON")
+    tr.add_argument("--rms-tolerance", type=_positive_float, metavar="M", default=0.01,
+                    help="RMS position error a run may have and still be done [m] "
+                         "(default 0.01)")
+    tr.add_argument("--heading-tolerance-deg", type=_positive_float, metavar="DEG",
+                    default=0.5, help="max heading error a run may have and still be done "
+                                      "[deg] (default 0.5)")
     demo = sub.add_parser("demo", help="the showcase: everything on one machine, < 1 min")
     demo.add_argument("--robot", metavar="FILE", help="robot TOML file (default: the paper's)")
     demo.add_argument("--out", metavar="FILE.png", default="demo.png",

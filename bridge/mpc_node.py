@@ -11,9 +11,10 @@
   thread that takes the controller's lock only between ticks.
 - runs one MPC tick on the believed state sample due at the MPC's period (50 Hz: every
   second sample of the plant's 100 Hz; :class:`mpc.tracking.StateGate` drops implausible
-  ones), solved from the state predicted over the delay the robot measures (arrival minus
-  stamp of our setpoints, from its stats), and publishes a version 2 setpoint: the MPC's
-  predicted wheel speeds for the next 0.2 s, stamped with the State it answers;
+  ones), and publishes a version 2 setpoint: the MPC's predicted wheel speeds for the next
+  0.2 s, shifted by the delay measured between the state's stamp and the time the setpoint
+  reaches the robot (a late tick skips the rows already due), stamped with that time in the
+  robot's clock;
 - publishes TrackStatus on ``<prefix>/<id>/status`` at 10 Hz while tracking and a final one:
   ``done`` within the request's tolerances (default 1 cm RMS, 0.5 deg), ``degraded``
   outside them, ``aborted`` with the cause (MPC late, plant silent, solver failure, no
@@ -39,8 +40,7 @@ import zenoh
 from bridge.client import request_plan
 from bridge.codec import SETPOINT_STOP, CodecError, DropCounter, Setpoint, decode_state, \
     encode_setpoint
-from bridge.net import Keys, Trace, first_reply, payload_bytes, publisher, reply_error, \
-    reply_json
+from bridge.net import Keys, Trace, payload_bytes, publisher, reply_error, reply_json
 from mpc.controller import Mpc, MpcSettings
 from mpc.tracking import RunState, StateGate, TrackRun, parse_tolerances
 from plant.robot import Robot
@@ -88,7 +88,7 @@ class MpcNode:
         self.finished: deque = deque(maxlen=FINISHED_KEPT)
         self.late_ticks = 0
         self.delays: deque = deque(maxlen=5000)  # s, measured state-to-setpoint delay
-        self.robot_delay = 0.0  # s: how late the robot says our setpoints arrive (median)
+        self._offsets: deque = deque(maxlen=200)  # wall - stamp / rate of believed states
         self.send_gaps: deque = deque(maxlen=5000)  # s of wall time between a run's setpoints
         self._last_send = None
         self.trace = Trace(f"mpc-{robot_id}")
@@ -104,10 +104,8 @@ class MpcNode:
                                          daemon=True)
         self._worker = threading.Thread(target=self._request_loop, name="mpc-requests",
                                         daemon=True)
-        self._delays = threading.Thread(target=self._delay_loop, name="mpc-delay", daemon=True)
         self._control.start()
         self._worker.start()
-        self._delays.start()
 
     # ------------------------------------------------------------------ inputs
 
@@ -128,6 +126,7 @@ class MpcNode:
                 return
             self.counter.accept("state")
             self._latest = (st, wall)
+            self._offsets.append(wall - st.stamp / self.clock_rate)
             self._new_state.notify()
 
     def _on_liveliness(self, sample) -> None:
@@ -340,12 +339,10 @@ class MpcNode:
             self._tick(run, state)
 
     def _tick(self, run: TrackRun, state) -> None:
-        # the delay until the setpoint reaches the wheels, as the robot measures it
-        ahead = min(self.robot_delay, 0.9 * self.dt)
         with self._lock:
             if self._run is not run:
                 return
-            tick = self.mpc.tick(state.stamp, state.pose, state.velocity, ahead)
+            tick = self.mpc.tick(state.stamp, state.pose, state.velocity)
             ref_pose, _ = self.mpc.reference.states([state.stamp])
             plan = self.mpc._accepted["r"] if tick.mode == "mpc" else None
         due = run.next_tick
@@ -371,38 +368,35 @@ class MpcNode:
         if run.status_due(state.stamp):
             self._status(run, RunState.TRACKING, t_run, err, head)
 
-    def _delay_loop(self) -> None:
-        """Once a second, ask the robot how late our setpoints arrive on its clock (the
-        plant's stats: arrival minus stamp, median over its last 200 setpoints). The MPC
-        stamps each setpoint with the State it answers, so that is the delay from a state's
-        stamp to the time its setpoint applies, whatever the transport and the robot's own
-        timing. A robot that does not say (a serial bridge) leaves it at 0."""
-        key = self.keys.stats("plant")
-        while not self._stop.wait(1.0):
-            try:
-                reply = first_reply(self.session, key, None, 0.5, retry_after=())
-                if reply is None or reply.ok is None:
-                    continue
-                age = json.loads(reply.ok.payload.to_bytes()).get("setpoint_age", {})
-                median = age.get("median") if isinstance(age, dict) else None
-                if isinstance(median, (int, float)) and math.isfinite(median):
-                    self.robot_delay = min(max(float(median), 0.0), 0.9 * self.dt)
-            except Exception:  # a stats reply is advice, never a reason to stop
-                continue
+    def _delay(self, stamp: float) -> float:
+        """The robot-clock time from ``stamp`` until a setpoint sent now arrives: the wall
+        clock now against the smallest recent wall-minus-stamp offset of believed states (the
+        fastest delivery seen), in [0, 0.2] s."""
+        with self._lock:
+            offset = min(self._offsets) if self._offsets else None
+        if offset is None:
+            return 0.0
+        d = (time.monotonic() - offset) * self.clock_rate - stamp
+        return min(max(d, 0.0), 0.2)
 
     def _send_plan(self, speeds, plan, stamp: float) -> None:
-        """Send this tick's setpoint; with the MPC's plan (N, n), solved from ``stamp`` plus
-        the robot's measured delay, as a sequence, stamped with the State it answers."""
+        """Send this tick's setpoint; with the MPC's plan (N, n from the state's ``stamp``) as
+        a sequence, shifted by the delay measured since that stamp, so that each row applies
+        when the robot reaches its time (a tick that ran late skips the rows already due),
+        stamped with the robot time it arrives at."""
         if plan is None:
             self._send(speeds, stamp, SINGLE_TTL)
             return
-        self.delays.append(self.robot_delay)
+        d = self._delay(stamp)
+        self.delays.append(d)
         now = time.monotonic()
         if self._last_send is not None:
             self.send_gaps.append(now - self._last_send)
         self._last_send = now
-        rows = np.clip(plan[:SEQUENCE_ROWS + 1], -self.mpc.wheel_limit, self.mpc.wheel_limit)
-        self._send(rows[0], stamp, (SEQUENCE_ROWS + 1) * self.dt, sequence=rows[1:])
+        idx = np.minimum(np.floor((d + self.dt * np.arange(SEQUENCE_ROWS + 1)) / self.dt
+                                  + 1e-9).astype(int), len(plan) - 1)
+        rows = np.clip(plan[idx], -self.mpc.wheel_limit, self.mpc.wheel_limit)
+        self._send(rows[0], stamp + d, (SEQUENCE_ROWS + 1) * self.dt, sequence=rows[1:])
 
     def _send(self, speeds, stamp: float, ttl: float, flags: int = 0, sequence=None) -> None:
         sp = Setpoint(np.asarray(speeds, float), stamp, ttl, self._seq, flags, sequence,

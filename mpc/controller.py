@@ -400,17 +400,13 @@ class Mpc:
 
     # ------------------------------------------------------------------ tick
 
-    def tick(self, t: float, pose, velocity, delay: float = 0.0) -> MpcTick:
+    def tick(self, t: float, pose, velocity) -> MpcTick:
         """One control period at time ``t`` from the measured pose (world) and body velocity.
 
         Parameters
         ----------
         t : s, the same clock as ``set_trajectory``'s ``t0``
         pose : (3,) x [m], y [m], phi [rad]; velocity : (3,) v1, v2 [m/s], omega [rad/s]
-        delay : s, from ``t`` until the setpoint reaches the wheels, in [0, dt). The state is
-            first predicted over it (the previous setpoint still acting, :meth:`advance`), and
-            the QP is solved from ``t + delay``: the returned setpoint (and the plan
-            ``_accepted["r"]``) start at ``MpcTick.t = t + delay``.
         """
         t_start = time.perf_counter()
         pose = np.asarray(pose, float).reshape(3)
@@ -421,8 +417,6 @@ class Mpc:
             return self._failure(t, "measured state is not finite", "invalid_input", t_start, 0)
         s, N, n, dt = self.settings, self.N, self.n, self.settings.dt
         self._observe(velocity)
-        if delay > 0:
-            t, pose, velocity = self.advance(t, pose, velocity, min(delay, 0.999 * dt))
         # measured state in the reference's heading branch
         times = t + np.arange(N + 1) * dt
         x_ref, r_ref = self._reference_inputs(times)
@@ -500,25 +494,6 @@ class Mpc:
         self._predicted = (F[0] + A[0] @ dx0 + B[0] @ (self._last_sent - r_ref[0]))[3:6]
         timings["total"] = time.perf_counter() - t_start
         return MpcTick(t, r_abs[0].copy(), "mpc", status, "", result.info.iter, timings)
-
-    def advance(self, t: float, pose: np.ndarray, velocity: np.ndarray, delay: float):
-        """The state ``delay`` s (a fraction of a period) after ``t``, the previous setpoint
-        acting: the velocity moves that fraction of the way to the identified model's
-        one-period prediction, the pose integrates the mean velocity (midpoint heading).
-        ``xi-`` moves along likewise, so that the next tick's model input stays consistent."""
-        frac = delay / self.settings.dt
-        xi_prev = self._xi_prev if self._xi_prev is not None else velocity
-        u = np.linalg.pinv(self.K) @ self._last_sent + self.disturbance
-        xi_next = self.response.step(velocity, xi_prev, u)
-        xi_d = velocity + frac * (xi_next - velocity)
-        mean = 0.5 * (velocity + xi_d)
-        phi = pose[2] + 0.5 * delay * mean[2]
-        c, sn = math.cos(phi), math.sin(phi)
-        pose_d = pose + delay * np.array([c * mean[0] - sn * mean[1], sn * mean[0] + c * mean[1],
-                                          mean[2]])
-        if self._xi_prev is not None:
-            self._xi_prev = xi_prev + frac * (velocity - xi_prev)
-        return t + delay, pose_d, xi_d
 
     def _observe(self, velocity: np.ndarray) -> None:
         """Offset-free action: integrate the one-period prediction error of the body velocity

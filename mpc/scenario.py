@@ -118,13 +118,11 @@ def run_closed_loop(robot: Robot, request, *, seed: int = 0, preset: str = "real
                     planner: Planner | None = None, mpc: Mpc | None = None,
                     settings: MpcSettings | None = None, fault: Fault | None = None,
                     name: str = "", trajectory: Trajectory | None = None,
-                    extra_time: float = 0.0, delay: float = 0.0,
-                    compensate: bool = True) -> RunResult:
+                    extra_time: float = 0.0, delay: float = 0.0) -> RunResult:
     """Plan ``request`` and track it with the MPC on a plant of ``seed``.
 
     ``extra_time`` runs on past the trajectory's end (the MPC holds its final motion).
-    ``delay``: each setpoint takes effect that long after the sample it answers; with
-    ``compensate`` the MPC is told and predicts over it (as the MPC service does)."""
+    ``delay``: each setpoint takes effect that long after the sample it answers."""
     if not isinstance(request, PlanRequest):
         request = parse_request(request)
     planner = planner or Planner(robot)
@@ -138,7 +136,7 @@ def run_closed_loop(robot: Robot, request, *, seed: int = 0, preset: str = "real
     ticks = []
 
     def setpoint_of(t, st):
-        tick = mpc.tick(t, st.pose, st.velocity, delay if compensate else 0.0)
+        tick = mpc.tick(t, st.pose, st.velocity)
         ticks.append(tick)
         return tick.setpoints
 

@@ -175,6 +175,14 @@ def test_up_then_track_then_ctrl_c(tmp_path):
         doc = json.loads(proc.stdout)
         assert doc["state"] == "done" and doc["rms_position_error"] < 0.01
         assert (tmp_path / "run.png").stat().st_size > 10_000
+        # a run outside the tolerances it was given is not done: exit 1, one line saying why
+        proc = run("track", '{"task": {"type": "line", "heading_deg": 300, "speed": 0.5, '
+                            '"duration": 1.0}}', "--connect", endpoint, "--no-progress",
+                   "--rms-tolerance", "1e-6")
+        assert proc.returncode == 1, proc.stderr
+        (out,) = proc.stdout.strip().splitlines()
+        assert ": degraded (RMS position error" in out and "above the 0.0 mm tolerance" in out
+        assert "Traceback" not in proc.stderr
     finally:
         up.send_signal(signal.SIGINT)
         start = time.monotonic()

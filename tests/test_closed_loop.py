@@ -76,3 +76,76 @@ def test_tolerates_the_actuation_delay_of_a_real_robot(robot, planner, mpc):
     run = run_closed_loop(robot, request, seed=1, planner=planner, mpc=mpc, delay=0.005)
     assert run.metrics()["rms_position_error_m"] < 0.01  # measured 2.5-4 mm
     assert run.mpc_stats()["failures"] == 0
+
+
+# Time-optimal plans, which drive the motors at the edge of the planner's envelope: the
+# tracking reserve (docs/planner.md) and the MPC's tuning (docs/mpc.md) exist for these.
+TIME_OPTIMAL = {
+    "pose_two_obstacles": {"task": {"type": "pose", "goal": [2.0, 0.5, 1.0]},
+                           "obstacles": [{"type": "circle", "center": [1.0, 0.2], "radius": 0.25},
+                                         {"type": "circle", "center": [1.6, 0.9],
+                                          "radius": 0.2}]},
+    "waypoints_past_a_post": {"task": {"type": "waypoints", "points": [
+        [0.6, 0.3], [1.2, 0.0, 1.5708], [0.6, -0.3, 3.1416]]},
+        "obstacles": [{"type": "circle", "center": [0.9, 0.55], "radius": 0.1}]},
+}
+
+
+@pytest.fixture(scope="module")
+def time_optimal_runs(robot, planner):
+    """Each time-optimal plan tracked on plant seeds 0-2 with the MPC's defaults."""
+    mpc = Mpc(robot)  # the defaults, as the MPC service runs them
+    out = {}
+    for name, doc in TIME_OPTIMAL.items():
+        request = parse_request(doc)
+        traj = planner.plan(request)
+        assert request.objective == "time" and traj.status == "optimal"
+        for seed in (0, 1, 2):
+            run = run_closed_loop(robot, request, seed=seed, mpc=mpc, trajectory=traj)
+            out[name, seed] = (run, run.metrics())
+    return mpc, out
+
+
+CASES = [(name, seed) for name in TIME_OPTIMAL for seed in (0, 1, 2)]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, seed", CASES)
+def test_time_optimal_plans_track_within_a_centimetre(time_optimal_runs, name, seed):
+    mpc, runs = time_optimal_runs
+    run, m = runs[name, seed]
+    assert m["rms_position_error_m"] <= 0.01, m
+    assert run.mpc_stats()["failures"] == 0
+    # the plan kept its reserve: no setpoint beyond the MPC's share of the speed limit
+    assert np.max(np.abs(run.setpoints)) <= mpc.wheel_limit + 1e-9
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, seed", [
+    pytest.param(name, seed, marks=pytest.mark.xfail(
+        strict=True, reason="measured 0.71 deg (goal 0.5): the heading error of this "
+                            "manoeuvre on this seed's motor spread, see the issue 9 note"))
+    if (name, seed) == ("waypoints_past_a_post", 2) else (name, seed) for name, seed in CASES])
+def test_time_optimal_plans_track_within_half_a_degree(time_optimal_runs, name, seed):
+    _, runs = time_optimal_runs
+    assert runs[name, seed][1]["max_heading_error_deg"] <= 0.5, runs[name, seed][1]
+
+
+def test_plans_without_the_friction_in_their_envelope_leave_no_room_for_feedback(robot):
+    """The failure this reserve mends, kept as a regression: the same minimum-time pose
+    planned as if the gearbox had no friction tracks at several times the error."""
+    import dataclasses
+
+    from planner import Planner, PlannerOptions
+
+    frictionless = dataclasses.replace(robot, realism=dataclasses.replace(
+        robot.realism, friction_coulomb=0.0, friction_viscous=0.0))
+    request = parse_request(TIME_OPTIMAL["pose_two_obstacles"])
+    naive = Planner(frictionless, PlannerOptions(supply_fraction=1.0)).plan(request)
+    ours = Planner(robot).plan(request)
+    assert ours.duration > naive.duration  # the reserve costs time ...
+    mpc = Mpc(robot)
+    bad = run_closed_loop(robot, request, seed=0, mpc=mpc, trajectory=naive).metrics()
+    good = run_closed_loop(robot, request, seed=0, mpc=mpc, trajectory=ours).metrics()
+    # ... and buys accuracy
+    assert bad["rms_position_error_m"] > 2 * good["rms_position_error_m"]
