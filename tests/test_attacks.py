@@ -57,8 +57,20 @@ def mpc_stats(session) -> dict:
     return json.loads(reply.ok.payload.to_bytes())
 
 
-def at_rest_now(session, robot):
-    return latest_state(session, KEYS, robot.n_wheels, timeout=20.0, at_rest=True)
+def at_rest_now(session, robot, settle: int = 30):
+    """The robot's state once it has been at rest for ``settle`` consecutive states (a run
+    ends moving; a single sample at rest can be a zero crossing of the ramp)."""
+    at_rest = wheels_at_rest(robot)
+    log = StateLog(session, KEYS, robot.n_wheels)
+    try:
+        def settled(_):
+            with_tail = log.states[-settle:]
+            return len(with_tail) == settle and all(at_rest(s) for s in with_tail)
+
+        assert log.wait(settled, 20.0) is not None, "the robot did not come to rest"
+        return latest_state(session, KEYS, robot.n_wheels, timeout=20.0, at_rest=True)
+    finally:
+        log.sub.undeclare()
 
 
 def a_valid_run_succeeds(session, robot):
@@ -125,15 +137,19 @@ def test_forged_far_future_states_do_not_abort_a_run_or_poison_its_metrics(syste
     forged = session.declare_publisher(KEYS.state)
     done = threading.Event()
 
+    started = threading.Event()
+
     def forge():
-        time.sleep(0.8)  # in the middle of the run
+        started.wait(30)
+        time.sleep(0.5)  # in the middle of the run
         for k in range(5):
             forged.put(encode_state(State(np.array([50.0, -50.0, 3.0]), np.zeros(3),
                                           np.zeros(4), np.zeros(4), 1e9 + k, seq=k)))
         done.set()
 
     threading.Thread(target=forge, daemon=True).start()
-    report = track(session, KEYS, LINE, robot.n_wheels, robot=robot, tolerances=TOLERANCES)
+    report = track(session, KEYS, LINE, robot.n_wheels, robot=robot, tolerances=TOLERANCES,
+                   on_start=lambda reply: started.set())
     assert done.is_set()
     assert report.final["state"] == "done", (report.final["state"], report.final.get("reason"))
     assert report.final["rms_position_error"] < 0.01
@@ -192,12 +208,14 @@ def test_an_oversized_run_is_refused_at_once_and_cancel_is_answered_during_prepa
     assert err["code"] == "invalid_request" and err["field"] == "trajectory.t"
     # 120 s, the cap: accepted, prepared beside the control loop; a cancel sent meanwhile is
     # answered before the preparation's own reply
-    order, lock = [], threading.Lock()
+    order, errors, lock = [], [], threading.Lock()
 
     def ask(name, payload):
         for r in session.get(KEYS.track, payload=json.dumps(payload).encode(), timeout=30.0):
             with lock:
                 order.append((name, r.ok is not None))
+                if r.err is not None:
+                    errors.append(r.err.payload.to_bytes().decode())
 
     long = threading.Thread(target=ask, args=("long", {"version": 1,
                                                        "trajectory": trajectory(120.0)}))
@@ -205,7 +223,7 @@ def test_an_oversized_run_is_refused_at_once_and_cancel_is_answered_during_prepa
     time.sleep(0.05)
     ask("cancel", {"version": 1, "cancel": True})
     long.join(60)
-    assert order == [("cancel", True), ("long", True)]
+    assert order == [("cancel", True), ("long", True)], (order, errors)
     ask("cancel", {"version": 1, "cancel": True})  # and stop the long run it then started
     a_valid_run_succeeds(session, robot)
 
