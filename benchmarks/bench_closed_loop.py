@@ -122,6 +122,7 @@ def run_condition(robot, seeds, load: int, soak: float) -> dict:
                 sup.stop()
             out.setdefault("services", []).append({
                 "seed": seed, "late_ticks": mpc.get("late_ticks"),
+                "tick_modes": mpc.get("tick_modes"),
                 "delay_median_ms": 1e3 * mpc.get("delay_median", math.nan),
                 "delay_max_ms": 1e3 * mpc.get("delay_max", math.nan),
                 "state_gate": mpc.get("state_gate"),
@@ -129,6 +130,7 @@ def run_condition(robot, seeds, load: int, soak: float) -> dict:
                 "setpoint_gap_p99_ms": 1e3 * mpc.get("send_gap_p99", math.nan),
                 "setpoint_gap_max_ms": 1e3 * mpc.get("send_gap_max", math.nan),
                 "watchdog_expirations": plant.get("watchdog_expirations"),
+                "plant_dropped": plant.get("dropped"),
                 "states_seen": watch.count, "states_lost": watch.lost,
                 "state_gap_max_ms": 1e3 * max(watch.gaps) if watch.gaps else None})
     finally:

@@ -395,10 +395,10 @@ def _firmware(args, robot) -> int:
     import serial
 
     from bridge.net import install_shutdown
-    from bridge.processes import raise_priority
+    from bridge.processes import hardware_priority
     from bridge.serial_link import FirmwareEmulator
 
-    raise_priority(args.nice)
+    hardware_priority(args.nice)
 
     try:
         port = serial.Serial(args.serial, baudrate=args.baud, timeout=0)

@@ -11,10 +11,10 @@
   thread that takes the controller's lock only between ticks.
 - runs one MPC tick on the believed state sample due at the MPC's period (50 Hz: every
   second sample of the plant's 100 Hz; :class:`mpc.tracking.StateGate` drops implausible
-  ones), and publishes a version 2 setpoint: the MPC's predicted wheel speeds for the next
-  0.2 s, shifted by the delay measured between the state's stamp and the time the setpoint
-  reaches the robot (a late tick skips the rows already due), stamped with that time in the
-  robot's clock;
+  ones), and publishes a version 2 setpoint: the MPC's predicted wheel speeds for 0.3 s
+  from the state's stamp, stamped with it; the robot plays each row at its time by its own
+  clock, so however late the setpoint arrives (within the skew bound) the row due is the one
+  applied;
 - publishes TrackStatus on ``<prefix>/<id>/status`` at 10 Hz while tracking and a final one:
   ``done`` within the request's tolerances (default 1 cm RMS, 0.5 deg), ``degraded``
   outside them, ``aborted`` with the cause (MPC late, plant silent, solver failure, no
@@ -30,7 +30,7 @@ import json
 import logging
 import math
 import threading
-from collections import deque
+from collections import Counter, deque
 import time
 import uuid
 
@@ -51,7 +51,7 @@ __all__ = ["MpcNode"]
 log = logging.getLogger(__name__)
 
 SINGLE_TTL = 0.1  # s, of a setpoint without a sequence (fallback modes, rest)
-SEQUENCE_ROWS = 10  # future rows per setpoint: 0.2 s at the MPC's period
+SEQUENCE_ROWS = 14  # future rows per setpoint: 0.3 s at the MPC's period
 STATE_TIMEOUT = 0.3  # s of wall time without a believed state: the plant is silent
 LOOP_LATE = 0.3  # s without a pass of the control loop: the MPC itself was late
 NO_PROGRESS = 0.3  # m behind the reference: abort
@@ -59,6 +59,7 @@ START_TOLERANCE = (0.1, 0.2)  # m, rad between a given trajectory's start and th
 MAX_REQUEST_BYTES = 4 << 20  # a TrackRequest's payload
 MAX_DURATION = 120.0  # s of trajectory one run may last
 PREPARE_TIMEOUT = 5.0  # s of wall time a track request's preparation may take
+FRESH = 0.015  # s: a state that arrived this close to the fastest delivery is fresh
 FINISHED_KEPT = 32  # final statuses the stats queryable answers with
 
 class MpcNode:
@@ -87,6 +88,7 @@ class MpcNode:
         self._work = threading.Condition()
         self.finished: deque = deque(maxlen=FINISHED_KEPT)
         self.late_ticks = 0
+        self.modes: Counter = Counter()  # ticks by MpcTick.mode
         self.delays: deque = deque(maxlen=5000)  # s, measured state-to-setpoint delay
         self._offsets: deque = deque(maxlen=200)  # wall - stamp / rate of believed states
         self.send_gaps: deque = deque(maxlen=5000)  # s of wall time between a run's setpoints
@@ -146,7 +148,8 @@ class MpcNode:
         reply_json(query, self.keys.stats("mpc"), {
             "role": "mpc", "run": run, "finished": len(self.finished),
             "runs": {doc["run"]: doc for doc in list(self.finished)},
-            "late_ticks": self.late_ticks, "state_gate": dict(self.gate.counts),
+            "late_ticks": self.late_ticks, "tick_modes": dict(self.modes),
+            "state_gate": dict(self.gate.counts),
             "delay_median": float(np.median(delays)), "delay_max": float(np.max(delays)),
             "send_gap_p99": float(np.percentile(gaps, 99)), "send_gap_max": float(np.max(gaps)),
             **self.counter.snapshot()})
@@ -291,11 +294,30 @@ class MpcNode:
         with self._lock:
             return None if self._latest is None else self._latest[0]
 
+    def _fresh_state(self, timeout: float = 1.0) -> None:
+        """Wait (at most ``timeout``) for a state that arrived as fast as the fastest seen:
+        after a preparation (which holds the interpreter for long stretches) the states
+        received meanwhile may be a backlog, and a run started from a stale one would start
+        its clock in the robot's past."""
+        deadline = time.monotonic() + timeout
+        with self._new_state:
+            while True:
+                if self._latest is not None and self._offsets:
+                    st, wall = self._latest
+                    lag = (wall - st.stamp / self.clock_rate) - min(self._offsets)
+                    if lag <= FRESH and time.monotonic() - wall <= FRESH:
+                        return
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return
+                self._new_state.wait(left)
+
     def _start(self, run_id: str, traj: Trajectory, prepared, tolerances) -> float:
         with self._lock:
             previous = self._run
         if previous is not None:
             self._abort(f"preempted by run {run_id}", rest=False)
+        self._fresh_state()
         with self._lock:
             latest = self._latest[0]
             t0 = latest.stamp + self.dt
@@ -345,6 +367,7 @@ class MpcNode:
             tick = self.mpc.tick(state.stamp, state.pose, state.velocity)
             ref_pose, _ = self.mpc.reference.states([state.stamp])
             plan = self.mpc._accepted["r"] if tick.mode == "mpc" else None
+        self.modes[tick.mode] += 1
         due = run.next_tick
         missed = math.floor((state.stamp - due) / self.dt + 1e-9)
         if missed > 0:
@@ -380,23 +403,20 @@ class MpcNode:
         return min(max(d, 0.0), 0.2)
 
     def _send_plan(self, speeds, plan, stamp: float) -> None:
-        """Send this tick's setpoint; with the MPC's plan (N, n from the state's ``stamp``) as
-        a sequence, shifted by the delay measured since that stamp, so that each row applies
-        when the robot reaches its time (a tick that ran late skips the rows already due),
-        stamped with the robot time it arrives at."""
+        """Send this tick's setpoint; with the MPC's plan (N, n), solved from the state at
+        ``stamp``, as a sequence stamped with that state's stamp: the robot plays row j from
+        stamp + j dt by its own clock, so a setpoint that arrives late starts at the row due
+        then, however late the tick was."""
         if plan is None:
             self._send(speeds, stamp, SINGLE_TTL)
             return
-        d = self._delay(stamp)
-        self.delays.append(d)
+        self.delays.append(self._delay(stamp))
         now = time.monotonic()
         if self._last_send is not None:
             self.send_gaps.append(now - self._last_send)
         self._last_send = now
-        idx = np.minimum(np.floor((d + self.dt * np.arange(SEQUENCE_ROWS + 1)) / self.dt
-                                  + 1e-9).astype(int), len(plan) - 1)
-        rows = np.clip(plan[idx], -self.mpc.wheel_limit, self.mpc.wheel_limit)
-        self._send(rows[0], stamp + d, (SEQUENCE_ROWS + 1) * self.dt, sequence=rows[1:])
+        rows = np.clip(plan[:SEQUENCE_ROWS + 1], -self.mpc.wheel_limit, self.mpc.wheel_limit)
+        self._send(rows[0], stamp, (SEQUENCE_ROWS + 1) * self.dt, sequence=rows[1:])
 
     def _send(self, speeds, stamp: float, ttl: float, flags: int = 0, sequence=None) -> None:
         sp = Setpoint(np.asarray(speeds, float), stamp, ttl, self._seq, flags, sequence,

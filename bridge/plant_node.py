@@ -62,6 +62,8 @@ class PlantNode:
         self.trace = Trace(f"plant-{robot_id}")
         self.seq = 0
         self.published = 0
+        self.behind_max = 0.0  # s: the furthest the simulation fell behind the wall clock
+        self.behind_ticks = 0  # PID ticks computed late (catching up)
         self._stop = threading.Event()
         self._state_pub = publisher(session, self.keys.state, realtime=True)
         self._sub = session.declare_subscriber(self.keys.setpoint, self._on_setpoint)
@@ -91,6 +93,7 @@ class PlantNode:
                "published": self.published, "watchdog_expirations": self.watchdog.expirations,
                "seq_jumps": self.watchdog.counts["seq_jump"],
                "setpoint_age": self.watchdog.age(),
+               "behind_max": self.behind_max, "behind_ticks": self.behind_ticks,
                **self.counter.snapshot()}
         reply_json(query, self.keys.stats("plant"), doc)
 
@@ -143,8 +146,11 @@ class PlantNode:
             delay = next_wall - time.monotonic()
             if delay > 0:
                 stop.wait(delay)
-            elif delay < -0.5:  # far behind (machine suspended): do not catch up
-                next_wall = time.monotonic()
+            else:
+                self.behind_max = max(self.behind_max, -delay)
+                self.behind_ticks += 1
+                if delay < -0.5:  # far behind (machine suspended): do not catch up
+                    next_wall = time.monotonic()
 
     def close(self) -> None:
         self._stop.set()

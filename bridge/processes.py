@@ -6,7 +6,6 @@ within a second (the MPC commands rest first).
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import signal
@@ -20,7 +19,7 @@ import zenoh
 from bridge.net import DEFAULT_ENDPOINT, Keys, install_shutdown, open_client, open_session, \
     zenoh_config
 
-__all__ = ["CONTROL_NICE", "Supervisor", "raise_priority", "run_mpc", "run_plant", "run_planner",
+__all__ = ["CONTROL_NICE", "Supervisor", "hardware_priority", "raise_priority", "run_mpc", "run_plant", "run_planner",
            "run_router", "wait_alive"]
 
 log = logging.getLogger(__name__)
@@ -63,10 +62,25 @@ def raise_priority(nice: int | None = CONTROL_NICE) -> bool:
         return False
 
 
+def hardware_priority(nice: int | None = CONTROL_NICE) -> str:
+    """For the processes that stand in for the robot's own hardware (the simulated plant, the
+    firmware emulator): a real robot's motor controller runs on its own microcontroller,
+    which no load on the host delays, so these ask for real-time scheduling (SCHED_FIFO,
+    priority 10: they sleep between 5 ms PID ticks and use a few per cent of a core). Where
+    that is not permitted, the niceness of :func:`raise_priority`. Returns what was set."""
+    if nice is None:
+        return "normal"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        return "SCHED_FIFO 10"
+    except (AttributeError, PermissionError, OSError):
+        return f"nice {nice}" if raise_priority(nice) else "normal"
+
+
 def run_plant(args, robot) -> int:
     from bridge.plant_node import PlantNode
 
-    raise_priority(args.nice)
+    hardware_priority(args.nice)
     stop = install_shutdown()
     session = open_session(args)
     node = PlantNode(session, robot, args.id, args.preset, args.seed, args.rate_factor,

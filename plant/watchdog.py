@@ -14,9 +14,11 @@ firmware implements (docs/serial.md). The rules:
   counted (``seq_jump``), never a reason to ignore the messages after it; an exact repeat of
   the held message (same seq and stamp) is dropped as ``duplicate``.
 - A setpoint may carry a **sequence**: the wheel speeds for now and for ``k`` further steps of
-  ``step`` seconds. Row ``j`` applies from ``arrival + j step``; past the last row (or the
-  clamped ttl, whichever is first) the wheels ramp to rest. A late next setpoint therefore
-  finds the wheels still following the plan instead of holding a stale speed.
+  ``step`` seconds. Row ``j`` applies from ``origin + j step``, the origin being the stamp
+  (once it passed the skew check) or, without one, the arrival; a setpoint that arrives late
+  starts at the row due by the receiver's clock. Past the last row (or the clamped ttl from
+  arrival, whichever is first) the wheels ramp to rest. A late next setpoint therefore finds
+  the wheels still following the plan instead of holding a stale speed.
 - "Stop now", an expired hold and no setpoint at all ramp the wheels to rest at ``decel``
   (rad/s^2, the torque-limited deceleration), never by a step.
 """
@@ -53,6 +55,7 @@ class _Hold:
     rows: np.ndarray  # (k + 1, n) rad/s
     step: float  # s between rows
     arrival: float  # s, receiver clock
+    origin: float  # s, receiver clock: when row 0 applies
     until: float  # s, receiver clock
     seq: int | None
     stamp: float | None
@@ -116,9 +119,10 @@ class Watchdog:
             if stamp is not None:
                 self.ages.append(now - stamp)
             until = now + min(ttl, self.limits.ttl_max)
+            origin = now if stamp is None else float(stamp)
             if len(rows) > 1:
-                until = min(until, now + len(rows) * step)
-            self._hold = _Hold(rows, step, now, until, seq, stamp)
+                until = min(until, origin + len(rows) * step)
+            self._hold = _Hold(rows, step, now, origin, until, seq, stamp)
             self.counts["accepted"] += 1
             return None
 
@@ -146,8 +150,8 @@ class Watchdog:
         with self._lock:
             hold = self._hold
             if hold is not None and hold.arrival - 1e-9 <= now < hold.until:
-                j = 0 if len(hold.rows) == 1 else min(int((now - hold.arrival) / hold.step
-                                                          + 1e-9), len(hold.rows) - 1)
+                j = 0 if len(hold.rows) == 1 else min(max(0, int(math.floor(
+                    (now - hold.origin) / hold.step + 1e-9))), len(hold.rows) - 1)
                 self._command = np.clip(hold.rows[j], -self.wheel_limit, self.wheel_limit)
                 engaged = False
             else:

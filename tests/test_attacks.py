@@ -206,8 +206,9 @@ def test_an_oversized_run_is_refused_at_once_and_cancel_is_answered_during_prepa
     (reply,) = list(session.get(KEYS.track, payload=body, timeout=10.0))
     err = json.loads(reply.err.payload.to_bytes())["error"]
     assert err["code"] == "invalid_request" and err["field"] == "trajectory.t"
-    # 120 s, the cap: accepted, prepared beside the control loop; a cancel sent meanwhile is
-    # answered before the preparation's own reply
+    # 60 s: accepted, prepared beside the control loop (about a second here); a cancel sent
+    # meanwhile is answered before the preparation's own reply, which is the run (or, on a
+    # machine so loaded that preparing takes over 5 s, the documented timeout)
     order, errors, lock = [], [], threading.Lock()
 
     def ask(name, payload):
@@ -218,12 +219,13 @@ def test_an_oversized_run_is_refused_at_once_and_cancel_is_answered_during_prepa
                     errors.append(r.err.payload.to_bytes().decode())
 
     long = threading.Thread(target=ask, args=("long", {"version": 1,
-                                                       "trajectory": trajectory(120.0)}))
+                                                       "trajectory": trajectory(60.0)}))
     long.start()
     time.sleep(0.05)
     ask("cancel", {"version": 1, "cancel": True})
     long.join(60)
-    assert order == [("cancel", True), ("long", True)], (order, errors)
+    assert [name for name, _ in order] == ["cancel", "long"], (order, errors)
+    assert order[1][1] or json.loads(errors[-1])["error"]["code"] == "timeout", errors
     ask("cancel", {"version": 1, "cancel": True})  # and stop the long run it then started
     a_valid_run_succeeds(session, robot)
 

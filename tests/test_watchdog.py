@@ -170,3 +170,18 @@ def test_limits_are_validated():
         WatchdogLimits(ttl_max=0.0)
     with pytest.raises(ValueError, match="skew"):
         WatchdogLimits(skew=float("nan"))
+
+
+def test_a_late_sequence_starts_at_the_row_due_by_the_receivers_clock():
+    """Rows are timed from the stamp (checked against the skew bound), so a setpoint that
+    arrives 45 ms after its stamp plays the row due then, not its first."""
+    w = dog(skew=0.25)
+    rows = np.array([SPEEDS * k for k in (0.9, 0.8, 0.7, 0.6)])
+    assert w.offer(1.045, SPEEDS, 1.0, stamp=1.0, seq=1, sequence=rows, step=0.02) is None
+    assert np.allclose(w.command(1.045, TICK)[0], rows[1])  # row 2 of 5: 1.04 <= t < 1.06
+    assert np.allclose(w.command(1.06, TICK)[0], rows[2])
+    assert np.allclose(w.command(1.095, TICK)[0], rows[3])
+    assert w.command(1.1, TICK)[1]  # past stamp + 5 rows: ramping
+    # a stamp slightly ahead (within the skew) waits on the first row
+    w.offer(2.0, SPEEDS, 1.0, stamp=2.01, seq=2, sequence=rows, step=0.02)
+    assert np.allclose(w.command(2.0, TICK)[0], SPEEDS)
