@@ -337,7 +337,14 @@ class RobotBridge:
                               ("future" if sp.stamp > last else "stale"))
             return
         self.counter.accept("setpoint")
-        self.send(sp.wheel_speed, sp.ttl, sp.flags, sp.sequence, sp.step)
+        speeds, rows = sp.wheel_speed, sp.sequence
+        if rows is not None and len(rows) and last > sp.stamp:
+            # frames carry no stamp, so the device times rows from arrival: drop the rows
+            # already due by its clock
+            due = np.vstack([speeds, rows])[min(int((last - sp.stamp) / sp.step + 1e-9),
+                                                len(rows)):]
+            speeds, rows = due[0], due[1:]
+        self.send(speeds, sp.ttl, sp.flags, rows, sp.step)
 
     def _on_pose(self, sample) -> None:
         from bridge.net import payload_bytes
