@@ -81,6 +81,24 @@ def free_endpoint():
     return pick()
 
 
+def deployment_with_client(tmp_path_factory, **kw):
+    """A deployment on a free loopback port and a client-mode session to it, for a fixture to
+    yield: (supervisor, session, endpoint); both are closed when the generator finishes."""
+    import zenoh
+
+    from bridge.demo import free_endpoint
+    from bridge.net import zenoh_config
+
+    endpoint = free_endpoint()
+    sup = start_deployment(endpoint, tmp_path_factory, **kw)
+    session = zenoh.open(zenoh_config([endpoint], mode="client"))
+    try:
+        yield sup, session, endpoint
+    finally:
+        session.close()
+        sup.stop()
+
+
 def start_deployment(endpoint, tmp_path_factory, **kw):
     from bridge.processes import Supervisor
 

@@ -16,11 +16,10 @@ import time
 
 import numpy as np
 import pytest
-import zenoh
 
 from bridge.client import latest_state, request_plan, track
 from bridge.codec import Setpoint, State, encode_setpoint, encode_state
-from bridge.net import Keys, first_reply, zenoh_config
+from bridge.net import Keys, first_reply
 from plant.model import Model
 from test_faults import StateLog, wheels_at_rest
 
@@ -35,16 +34,9 @@ TOLERANCES = {"rms_position_error": 0.01, "max_heading_error_deg": 1.0}
 
 @pytest.fixture(scope="module")
 def system(tmp_path_factory):
-    from conftest import start_deployment
+    from conftest import deployment_with_client
 
-    from bridge.demo import free_endpoint
-
-    endpoint = free_endpoint()
-    sup = start_deployment(endpoint, tmp_path_factory, ids=["r1"])
-    session = zenoh.open(zenoh_config([endpoint], mode="client"))
-    yield sup, session, endpoint
-    session.close()
-    sup.stop()
+    yield from deployment_with_client(tmp_path_factory, ids=["r1"])
 
 
 def plant_stats(session) -> dict:

@@ -25,16 +25,9 @@ CIRCLE = {"task": {"type": "circle", "radius": 0.65, "speed": 1.0, "rotate": Tru
 
 @pytest.fixture
 def deployment(tmp_path_factory):
-    from conftest import start_deployment
+    from conftest import deployment_with_client
 
-    from bridge.demo import free_endpoint
-
-    endpoint = free_endpoint()
-    sup = start_deployment(endpoint, tmp_path_factory, ids=["r1"])
-    session = zenoh.open(zenoh_config([endpoint], mode="client"))
-    yield sup, session, endpoint
-    session.close()
-    sup.stop()
+    yield from deployment_with_client(tmp_path_factory, ids=["r1"])
 
 
 class StateLog:
