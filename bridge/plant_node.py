@@ -35,12 +35,15 @@ log = logging.getLogger(__name__)
 PUBLISH_PERIOD = 0.01  # s of simulated time (100 Hz)
 
 
-def make_watchdog(robot: Robot) -> Watchdog:
-    """The robot's watchdog: its wheel speed clamp, ttl clamp and skew bound from the robot
-    file, the ramp at 90 % of the stall torque."""
+def make_watchdog(robot: Robot, ttl_max: float | None = None) -> Watchdog:
+    """The robot's watchdog: its wheel speed clamp, ttl clamp (the robot file's, or the
+    shorter ``ttl_max``) and skew bound from the robot file, the ramp at 90 % of the stall
+    torque."""
     decel = Model(robot).wheel_acceleration_limit(0.9 * robot.stall_wheel_torque)
+    clamp = robot.limits.setpoint_ttl if ttl_max is None else min(ttl_max,
+                                                                 robot.limits.setpoint_ttl)
     return Watchdog(robot.n_wheels, robot.limits.wheel_speed, decel,
-                    WatchdogLimits(robot.limits.setpoint_ttl, robot.limits.clock_skew))
+                    WatchdogLimits(clamp, robot.limits.clock_skew))
 
 
 class PlantNode:

@@ -219,10 +219,8 @@ class FirmwareEmulator:
 
     def __init__(self, port, robot, preset: str = "realistic", seed: int = 0,
                  rate_factor: float = 1.0):
-        from bridge.plant_node import PUBLISH_PERIOD
-        from plant.model import Model
+        from bridge.plant_node import PUBLISH_PERIOD, make_watchdog
         from plant.simulator import Plant
-        from plant.watchdog import Watchdog, WatchdogLimits
 
         self.port = port
         self.robot = robot
@@ -231,10 +229,7 @@ class FirmwareEmulator:
         self.state = self.plant.initial_state()
         self.period = PUBLISH_PERIOD
         self.rate_factor = rate_factor
-        decel = Model(robot).wheel_acceleration_limit(0.9 * robot.stall_wheel_torque)
-        timeout = min(DEVICE_TIMEOUT, robot.limits.setpoint_ttl)
-        self.watchdog = Watchdog(self.n, robot.limits.wheel_speed, decel,
-                                 WatchdogLimits(ttl_max=timeout, skew=robot.limits.clock_skew))
+        self.watchdog = make_watchdog(robot, ttl_max=DEVICE_TIMEOUT)
         self.parser = FrameParser(kinds=(TYPE_SETPOINT, TYPE_SEQUENCE))
         self.counts: Counter = Counter()
         self.executed: list[tuple[int, np.ndarray]] = []

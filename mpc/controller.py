@@ -29,6 +29,7 @@ constraints, no softening needed.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass, field
@@ -301,7 +302,7 @@ class Mpc:
         for s in range(0, len(knots), N):  # a chunk of knots per buffer use
             rows = slice(s, min(s + N, len(knots)))
             x_ref, r_ref = self._knot_inputs(reference, times[rows])
-            with (lock if lock is not None else _NoLock()):
+            with (lock if lock is not None else contextlib.nullcontext()):
                 _, A, B = self._linearise(x_ref, r_ref)
             for k in range(len(A)):
                 if deadline is not None and time.monotonic() > deadline:
@@ -564,14 +565,6 @@ class Mpc:
         self._predicted = None
         self.solver.warm_start(x=np.zeros(self.nz), y=np.zeros(self.m))
         self.solver.update_settings(rho=self.settings.rho)  # undo the adaptation
-
-
-class _NoLock:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
 
 
 def _pattern(rows, cols, m, n):
