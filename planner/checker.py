@@ -194,11 +194,14 @@ def check_trajectory(robot: Robot, traj: Trajectory, request: PlanRequest | None
     if isinstance(task, WaypointsTask):
         j0 = 0
         for i, p in enumerate(task.points):
-            dist = np.linalg.norm(states[j0:, 0:2] - np.array(p[:2]), axis=1)
-            j = j0 + int(np.argmin(dist))
-            miss = float(dist[j - j0])
+            # the miss of a waypoint with a heading is judged on both at once: the nearest
+            # position alone may come while the robot still turns towards that heading
+            miss_at = np.linalg.norm(states[j0:, 0:2] - np.array(p[:2]), axis=1)
             if len(p) == 3:
-                miss = max(miss, abs(math.remainder(states[j, 2] - p[2], 2 * math.pi)))
+                turn = np.remainder(states[j0:, 2] - p[2] + math.pi, 2 * math.pi) - math.pi
+                miss_at = np.maximum(miss_at, np.abs(turn))
+            j = j0 + int(np.argmin(miss_at))
+            miss = float(miss_at[j - j0])
             if miss > goal_tolerance:
                 out.append(Violation("waypoint", miss, goal_tolerance, float(grid[j]), i))
             j0 = j

@@ -125,6 +125,30 @@ def test_waypoints_with_headings_and_an_obstacle(planner, plan_limits):
     assert traj.pose[k, 2] == pytest.approx(1.57, abs=0.02)
 
 
+def test_a_waypoint_reached_while_still_turning_is_judged_where_it_is_met(robot):
+    """Regression: at a lower speed share the plan reaches the last waypoint's position while
+    still turning into its heading, then turns on the spot. The checker judged the heading at
+    the nearest position (2.85 mm-rad off) and the planner refused its own optimal plan."""
+    from planner import Planner, PlannerOptions
+
+    planner = Planner(robot, PlannerOptions(speed_fraction=0.8))
+    doc = {"task": {"type": "waypoints",
+                    "points": [[0.6, 0.3], [1.2, 0.0, 1.5708], [0.6, -0.3, 3.1416]]},
+           "obstacles": [{"type": "circle", "center": [0.9, 0.55], "radius": 0.1}]}
+    req = parse_request(doc)
+    traj = planner.plan(req)
+    assert traj.status == "optimal"
+    assert not check_trajectory(robot, traj, req, limits=planner.limits(req),
+                                limit_tolerance=1e-6)
+    # and a heading the plan never meets is still caught: the same plan against a last
+    # waypoint turned by 0.05 rad
+    doc["task"]["points"][-1][2] += 0.05
+    other = parse_request(doc)
+    misses = [v for v in check_trajectory(robot, traj, other, limits=planner.limits(other))
+              if v.kind == "waypoint"]
+    assert [v.index for v in misses] == [2] and misses[0].size == pytest.approx(0.05, abs=2e-3)
+
+
 def test_energy_objective_spends_less_than_minimum_time(planner, plan_limits, robot):
     fast, _ = checked(planner, plan_limits, {"task": {"type": "pose", "goal": [1.0, 0.5, 0.0]}})
     slow, _ = checked(planner, plan_limits, {"task": {"type": "pose", "goal": [1.0, 0.5, 0.0],
