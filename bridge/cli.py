@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from typing import NoReturn, Sequence
 
@@ -463,16 +464,35 @@ def cmd_up(args) -> int:
     from bridge.processes import Supervisor
 
     _load_robot(args.robot)  # a bad robot file is reported here, not by four children
-    endpoint = (args.listen or [DEFAULT_ENDPOINT])[0]
+    ids = args.id or ["r1"]
+    if args.secure:
+        from bridge.security import load_deployment
+
+        dep = load_deployment(args.secure)
+        missing = [rid for rid in ids if rid not in dep.ids]
+        if missing:
+            raise UsageError(f"--id {missing[0]}: the deployment {dep.root} has robots "
+                             f"{', '.join(dep.ids)}; add it with `omniwheel secure init "
+                             f"{dep.root} --id {missing[0]}`")
+        endpoint = (args.listen or [dep.endpoint])[0]
+        dep.router_config([endpoint])  # a wrong scheme or certificate: said here, once
+    else:
+        from bridge.net import check_exposure, zenoh_config
+
+        endpoint = (args.listen or [DEFAULT_ENDPOINT])[0]
+        check_exposure(zenoh_config(listen=[endpoint], mode="router"), args.insecure)
+    if args.log_dir and not os.path.isdir(args.log_dir):
+        raise UsageError(f"--log-dir {args.log_dir}: no such directory")
     stop = install_shutdown()
-    sup = Supervisor(endpoint, ids=args.id or ["r1"], robot_file=args.robot,
+    sup = Supervisor(endpoint, ids=ids, robot_file=args.robot,
                      preset=args.preset, rate_factor=args.rate_factor, prefix=args.prefix,
-                     log_dir=args.log_dir)
+                     log_dir=args.log_dir, secure=args.secure, insecure=args.insecure)
     try:
         sup.start()
     except RuntimeError as exc:
         raise UsageError(str(exc)) from None
-    print(f"omniwheel up on {endpoint}: {', '.join(sup.children)}; Ctrl-C stops", flush=True)
+    print(f"omniwheel up on {endpoint}" + (f", secured by {args.secure}" if args.secure else "")
+          + f": {', '.join(sup.children)}; Ctrl-C stops", flush=True)
     try:
         while not stop.wait(0.2):
             for name, proc in sup.children.items():
@@ -542,11 +562,66 @@ def cmd_demo(args) -> int:
     robot = _load_robot(args.robot)
     human = contextlib.redirect_stdout(sys.stderr) if args.json else contextlib.nullcontext()
     with human:  # with --json, stdout carries the JSON alone
-        results = run_demo(robot, out=args.out, progress=not args.no_progress,
-                           robot_file=args.robot)
+        try:
+            results = run_demo(robot, out=args.out, progress=not args.no_progress,
+                               robot_file=args.robot, secure=args.secure)
+        except ValueError as exc:  # a deployment that cannot be used
+            raise UsageError(str(exc)) from None
     if args.json:
         print(json.dumps(results))
     return 0 if all(r["state"] == "done" for r in results) else 1
+
+
+def cmd_secure_init(args) -> int:
+    from bridge.security import init_deployment
+
+    try:
+        done = init_deployment(args.dir, ids=args.id or ["r1"], tls=args.tls,
+                               prefix=args.prefix, endpoint=args.listen, hosts=args.host,
+                               days=args.days, force=args.force, rotate=args.rotate)
+    except (ValueError, OSError) as exc:
+        raise UsageError(str(exc)) from None
+    if args.json:
+        print(json.dumps(done))
+        return 0
+    kept = len(done["identities"]) - sum(1 for w in done["written"]
+                                         if w.startswith("credentials/"))
+    print(f"{done['root']}: {done['transport']} deployment for {', '.join(done['ids'])} on "
+          f"{done['endpoint']}; {len(done['written'])} files written"
+          + (f", {kept} identities' secrets kept" if kept else ""))
+    print(f"  router:  omniwheel router --secure {done['root']}")
+    print(f"  all:     omniwheel up --secure {done['root']}"
+          + "".join(f" --id {i}" for i in done["ids"]))
+    print("  secrets: credentials/ and secrets/ (mode 0600); hand each process only its own "
+          "file (docs/security.md)")
+    return 0
+
+
+def cmd_secure_show(args) -> int:
+    from bridge.security import ROLES, grants, identities_for, load_deployment
+
+    try:
+        dep = load_deployment(args.dir)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    rows = []
+    for ident in identities_for(dep.ids):
+        path = dep.root / "credentials" / f"{ident.name}.json"
+        rows.append({"name": ident.name, "role": ident.role, "robot": ident.robot,
+                     "credentials": str(path) if path.exists() else None,
+                     "may": grants(ident, dep.prefix)["send"]})
+    if args.json:
+        print(json.dumps({"root": str(dep.root), "transport": dep.transport,
+                          "endpoint": dep.endpoint, "prefix": dep.prefix, "ids": list(dep.ids),
+                          "identities": rows}))
+        return 0
+    print(f"{dep.root}: {dep.transport} on {dep.endpoint}, robots {', '.join(dep.ids)}")
+    for r in rows:
+        acts = "; ".join(f"{m} {', '.join(k)}" for m, k in r["may"].items())
+        print(f"  {r['name']:<16} {ROLES[r['role']]['doc']}"
+              + ("" if r["credentials"] else "  [credentials missing]"))
+        print(f"  {'':<16} may send: {acts}")
+    return 0
 
 
 # ----------------------------------------------------------------------------- parser
@@ -597,7 +672,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from bridge.net import add_zenoh_arguments
 
-    def service(name, help_text, func, robot=True, robot_id=True, default_id="r1"):
+    def service(name, help_text, func, robot=True, robot_id=True, default_id="r1", role=None):
         p = sub.add_parser(name, help=help_text)
         if robot:
             p.add_argument("--robot", metavar="FILE", help="robot TOML file (default: the paper's)")
@@ -605,29 +680,32 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--id", type=_robot_id, default=default_id,
                            help=f"robot id (default {default_id})")
         add_zenoh_arguments(p)
-        p.set_defaults(func=func)
+        p.set_defaults(func=func, role=role)
         return p
 
     service("router", "a Zenoh router (default on tcp/127.0.0.1:7447)", cmd_router,
             robot=False, robot_id=False)
     pl = service("plant", "the simulated robot as a process (or its firmware, --serial)",
-                 cmd_plant)
+                 cmd_plant, role="robot")
     pl.add_argument("--preset", choices=("realistic", "ideal"), default="realistic")
     pl.add_argument("--seed", type=_seed, default=0, help="the simulated robot's seed")
     pl.add_argument("--rate-factor", type=_rate_factor, default=1.0,
                     help="simulated seconds per wall second (default 1)")
     pl.add_argument("--serial", metavar="DEV", help="emulate the firmware on serial port DEV")
     pl.add_argument("--baud", type=int, default=115200)
-    pn = service("planner", "the PlanRequest service", cmd_planner, default_id="*")
+    pn = service("planner", "the PlanRequest service", cmd_planner, default_id="*",
+                 role="planner")
     pn.add_argument("--workers", type=_positive_int, default=2)
     def nice_option(p):
+        p.set_defaults(control_loop=True)
         p.add_argument("--nice", type=_niceness, default=-10, metavar="N",
                        help="niceness of this control process (default -10: ahead of other "
                             "work on a busy machine; needs root or CAP_SYS_NICE, else a "
                             "warning; 'off' leaves it)")
 
     nice_option(pl)
-    mp = service("mpc", "the tracking service (TrackRequest) of one robot", cmd_mpc)
+    mp = service("mpc", "the tracking service (TrackRequest) of one robot", cmd_mpc,
+                 role="controller")
     nice_option(mp)
     mp.add_argument("--rate-factor", type=_rate_factor, default=1.0,
                     help="the robot's clock seconds per wall second: the plant's --rate-factor "
@@ -643,7 +721,7 @@ def build_parser() -> argparse.ArgumentParser:
     ser.add_argument("--id", type=_robot_id, default="r1")
     nice_option(ser)
     add_zenoh_arguments(ser)
-    ser.set_defaults(func=cmd_robot_bridge)
+    ser.set_defaults(func=cmd_robot_bridge, role="robot")
     up = sub.add_parser("up", help="router, plant, planner and MPC as child processes")
     up.add_argument("--robot", metavar="FILE", help="robot TOML file (default: the paper's)")
     up.add_argument("--id", type=_robot_id, action="append",
@@ -652,9 +730,9 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--rate-factor", type=_rate_factor, default=1.0)
     up.add_argument("--log-dir", metavar="DIR", help="write each child's output there")
     add_zenoh_arguments(up)
-    up.set_defaults(func=cmd_up)
+    up.set_defaults(func=cmd_up, role="observer")
     tr = service("track", "plan and track a request over Zenoh, with a progress bar",
-                 cmd_track)
+                 cmd_track, role="operator")
     tr.add_argument("request", metavar="REQUEST", help="PlanRequest: file, - or inline JSON")
     tr.add_argument("--plot", metavar="FILE.png", help="plot the plan and the robot's path")
     tr.add_argument("--no-progress", action="store_true")
@@ -671,13 +749,53 @@ def build_parser() -> argparse.ArgumentParser:
                       help="the plot (default ./demo.png)")
     demo.add_argument("--no-progress", action="store_true")
     demo.add_argument("--json", action="store_true")
+    demo.add_argument("--secure", metavar="DIR",
+                      help="run secured with this deployment (written for r1 if DIR holds "
+                           "none yet; docs/security.md)")
     demo.set_defaults(func=cmd_demo)
+
+    sec = sub.add_parser("secure", help="secured deployments: credentials and access control")
+    sec_sub = sec.add_subparsers(dest="secure_command", required=True, parser_class=_Parser)
+    init = sec_sub.add_parser("init", help="write a deployment: router config with the ACL, "
+                                           "credentials per role and robot")
+    init.add_argument("dir", metavar="DIR", help="the deployment directory (created)")
+    init.add_argument("--id", type=_robot_id, action="append",
+                      help="robot id (repeatable; default r1; ids already there are kept)")
+    init.add_argument("--tls", action="store_true",
+                      help="mutual TLS: a CA, a router certificate and one client certificate "
+                           "per identity, instead of user/password")
+    init.add_argument("--listen", metavar="ENDPOINT",
+                      help="the router's endpoint (default tcp/127.0.0.1:7447, with --tls "
+                           "tls/localhost:7447)")
+    init.add_argument("--host", action="append", default=[], metavar="NAME",
+                      help="with --tls: a name or address the router certificate is valid for "
+                           "(repeatable; localhost, 127.0.0.1 and ::1 always)")
+    init.add_argument("--days", type=_positive_int, default=365,
+                      help="with --tls: certificate validity (default 365)")
+    init.add_argument("--rotate", action="append", default=[], metavar="NAME",
+                      help="issue new credentials for this identity (repeatable), e.g. "
+                           "controller-r1")
+    init.add_argument("--force", action="store_true",
+                      help="replace every existing secret (all credentials are re-issued)")
+    init.add_argument("--prefix", default="omniwheel", help="key prefix (default omniwheel)")
+    init.add_argument("--json", action="store_true", help="print what was written as JSON")
+    init.set_defaults(func=cmd_secure_init)
+    show = sec_sub.add_parser("show", help="a deployment's identities and what each may do")
+    show.add_argument("dir", metavar="DIR")
+    show.add_argument("--json", action="store_true")
+    show.set_defaults(func=cmd_secure_show)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if getattr(args, "control_loop", False):
+        # before numpy loads: a control loop's matrices are small, and a BLAS call that
+        # waits for a worker thread on a busy core is as late as that thread (measured under
+        # load: ticks skipped, BENCHMARKS.md); set the variable to override
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+        os.environ.setdefault("OMP_NUM_THREADS", "1")
     from plant.robot import RobotFileError
 
     try:

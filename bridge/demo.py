@@ -49,24 +49,46 @@ def _final_error(report) -> float:
     return float(np.hypot(x - report.trajectory.pose[-1, 0], y - report.trajectory.pose[-1, 1]))
 
 
-def run_demo(robot, out: str = "demo.png", endpoint: str | None = None, progress: bool = True,
-             log_dir: str | None = None, robot_file: str | None = None) -> list[dict]:
-    import zenoh
+def secure_endpoint(secure: str) -> str:
+    """A free loopback endpoint for the deployment in ``secure`` (initialised for robot r1
+    if the directory holds none yet): tls/ for a TLS deployment, tcp/ otherwise."""
+    from pathlib import Path
 
+    from bridge.security import init_deployment, load_deployment
+
+    if not (Path(secure) / "deployment.json").exists():
+        init_deployment(secure, ids=["r1"])
+        print(f"wrote a secured deployment for r1 in {secure} (omniwheel secure init)",
+              flush=True)
+    dep = load_deployment(secure)
+    if "r1" not in dep.ids:
+        raise ValueError(f"--secure {secure}: the demo drives robot r1, which this deployment "
+                         f"has not: add it with `omniwheel secure init {secure} --id r1`")
+    port = free_endpoint().rsplit(":", 1)[1]
+    return f"tls/localhost:{port}" if dep.tls else f"tcp/127.0.0.1:{port}"
+
+
+def run_demo(robot, out: str = "demo.png", endpoint: str | None = None, progress: bool = True,
+             log_dir: str | None = None, robot_file: str | None = None,
+             secure: str | None = None) -> list[dict]:
+    """The demo; with ``secure`` (a deployment directory) every process, the demo's own
+    client included, opens a secured session with its role's credentials."""
     from bridge.client import track
-    from bridge.net import Keys, open_client, zenoh_config
+    from bridge.net import Keys
     from bridge.processes import Supervisor
 
-    endpoint = endpoint or free_endpoint()
+    endpoint = endpoint or (secure_endpoint(secure) if secure else free_endpoint())
     t_begin = time.monotonic()
     results = []
-    sup = Supervisor(endpoint, ids=["r1"], robot_file=robot_file, log_dir=log_dir)
-    print(f"starting router, plant, planner and MPC on {endpoint} ...", flush=True)
+    sup = Supervisor(endpoint, ids=["r1"], robot_file=robot_file, log_dir=log_dir,
+                     secure=secure)
+    print(f"starting router, plant, planner and MPC on {endpoint}"
+          + (f", secured by {secure}" if secure else "") + " ...", flush=True)
     sup.start()
     print(f"up in {time.monotonic() - t_begin:.1f} s", flush=True)
     reports = []
     try:
-        session = open_client(zenoh_config([endpoint], mode="client"))
+        session = sup.client("operator", "r1")
         try:
             keys = Keys("r1")
             for title, request in SHOWCASE:

@@ -40,7 +40,7 @@ import zenoh
 from bridge.client import request_plan
 from bridge.codec import SETPOINT_STOP, CodecError, DropCounter, Setpoint, decode_state, \
     encode_setpoint
-from bridge.net import Keys, Trace, payload_bytes, publisher, reply_error, reply_json
+from bridge.net import GcPauses, Keys, Trace, payload_bytes, publisher, reply_error, reply_json
 from mpc.controller import Mpc, MpcSettings
 from mpc.tracking import RunState, StateGate, TrackRun, parse_tolerances
 from plant.robot import Robot
@@ -93,6 +93,8 @@ class MpcNode:
         self._offsets: deque = deque(maxlen=200)  # wall - stamp / rate of believed states
         self.send_gaps: deque = deque(maxlen=5000)  # s of wall time between a run's setpoints
         self._last_send = None
+        self.tick_walls: deque = deque(maxlen=5000)  # s of wall time per tick of a run
+        self.gc_pauses = GcPauses()
         self.trace = Trace(f"mpc-{robot_id}")
         self._sp_pub = publisher(session, self.keys.setpoint, realtime=True)
         self._status_pub = publisher(session, self.keys.status)
@@ -145,6 +147,7 @@ class MpcNode:
             run = self._run.id if self._run else None
             delays = np.array(self.delays) if self.delays else np.zeros(1)
             gaps = np.array(self.send_gaps) if self.send_gaps else np.zeros(1)
+            walls = np.array(self.tick_walls) if self.tick_walls else np.zeros(1)
         reply_json(query, self.keys.stats("mpc"), {
             "role": "mpc", "run": run, "finished": len(self.finished),
             "runs": {doc["run"]: doc for doc in list(self.finished)},
@@ -152,6 +155,8 @@ class MpcNode:
             "state_gate": dict(self.gate.counts),
             "delay_median": float(np.median(delays)), "delay_max": float(np.max(delays)),
             "send_gap_p99": float(np.percentile(gaps, 99)), "send_gap_max": float(np.max(gaps)),
+            "tick_wall_p99": float(np.percentile(walls, 99)), "tick_wall_max": float(np.max(walls)),
+            "gc": self.gc_pauses.snapshot(),
             **self.counter.snapshot()})
 
     def _on_track(self, query) -> None:
@@ -361,6 +366,7 @@ class MpcNode:
             self._tick(run, state)
 
     def _tick(self, run: TrackRun, state) -> None:
+        w0 = time.perf_counter()
         with self._lock:
             if self._run is not run:
                 return
@@ -368,6 +374,7 @@ class MpcNode:
             ref_pose, _ = self.mpc.reference.states([state.stamp])
             plan = self.mpc._accepted["r"] if tick.mode == "mpc" else None
         self.modes[tick.mode] += 1
+        self.tick_walls.append(time.perf_counter() - w0)
         due = run.next_tick
         missed = math.floor((state.stamp - due) / self.dt + 1e-9)
         if missed > 0:
@@ -481,6 +488,7 @@ class MpcNode:
         with self._work:
             self._work.notify_all()
         self._control.join(timeout=0.5)
+        self.gc_pauses.close()
         self.trace.write()
         for entity in (self._token, self._track_q, self._stats_q, self._live_sub,
                        self._state_sub, self._status_pub, self._sp_pub):

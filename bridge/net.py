@@ -27,11 +27,10 @@ from pathlib import Path
 import zenoh
 
 __all__ = ["DEFAULT_ENDPOINT", "Keys", "add_zenoh_arguments", "first_reply", "install_shutdown",
-           "open_client", "open_session", "publisher", "zenoh_config", "ROLES"]
+           "open_client", "open_secure", "open_session", "publisher", "zenoh_config"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_PREFIX = "omniwheel"
-ROLES = ("plant", "robot", "mpc", "planner")
 
 
 def add_zenoh_arguments(parser) -> None:
@@ -43,6 +42,12 @@ def add_zenoh_arguments(parser) -> None:
     g.add_argument("--zenoh-config", metavar="FILE.json5",
                    help="a zenoh configuration file, taken as it is")
     g.add_argument("--prefix", default=DEFAULT_PREFIX, help="key prefix (default omniwheel)")
+    g.add_argument("--secure", metavar="DIR",
+                   help="open the session with this process' credentials from a deployment "
+                        "written by `omniwheel secure init DIR` (docs/security.md)")
+    g.add_argument("--insecure", action="store_true",
+                   help="allow listening on a non-loopback address without --secure (anyone "
+                        "who reaches it can drive the robots)")
 
 
 def zenoh_config(connect=(), listen=(), config_file: str | None = None,
@@ -70,12 +75,105 @@ def zenoh_config(connect=(), listen=(), config_file: str | None = None,
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    elif mode == "peer" and not config_file:
+        # a peer listens for the other peers; Zenoh's default is every interface
+        conf.insert_json5("listen/endpoints", json.dumps([PEER_LISTEN]))
     return conf
 
 
-def open_session(args, mode: str = "peer") -> zenoh.Session:
+SERVICE_WAIT = 30.0  # s a secured service retries its router at start
+PEER_LISTEN = "tcp/127.0.0.1:0"  # a peer's own listener, unless told otherwise: loopback
+
+
+def check_exposure(conf: zenoh.Config, insecure: bool) -> None:
+    """Refuse a listener that other machines can reach when the session is not secured
+    (``--insecure`` allows it, with a warning line). A client listens on nothing."""
+    import sys
+
+    from bridge.security import SecurityError, is_loopback
+
+    try:
+        mode = json.loads(conf.get_json("mode")) or "peer"
+        endpoints = conf.get_json("listen/endpoints")
+        endpoints = json.loads(endpoints) if isinstance(endpoints, str) else endpoints
+    except Exception:
+        return
+    if mode == "client":
+        return
+    if isinstance(endpoints, dict):  # Zenoh's per-mode defaults
+        endpoints = endpoints.get(mode) or []
+    exposed = [e for e in endpoints or [] if not is_loopback(str(e))]
+    if not exposed:
+        return
+    if not insecure:
+        raise SecurityError(f"listening on {exposed[0]} would let anyone who reaches it drive "
+                            "the robots: add --secure DIR (`omniwheel secure init`, "
+                            "docs/security.md), or --insecure to allow it unprotected")
+    print(f"omniwheel: warning: listening on {', '.join(map(str, exposed))} without "
+          "authentication (--insecure): anyone who reaches it can drive the robots",
+          file=sys.stderr, flush=True)
+
+
+def identity_of(args):
+    """The identity a command acts as in a secured deployment (``args.role``; the robot id
+    from ``--id``)."""
+    from bridge.security import Identity
+
+    role = getattr(args, "role", None) or "observer"
+    robot = getattr(args, "id", None)
+    if isinstance(robot, list):
+        robot = robot[0] if robot else "r1"
+    return Identity(role, None if robot == "*" else robot)
+
+
+def secure_config(args, identity=None) -> tuple[zenoh.Config, object, object]:
+    """(config, deployment, identity) of a secured session (``args.secure``)."""
+    from bridge.security import SecurityError, load_deployment
+
+    if getattr(args, "zenoh_config", None):
+        raise SecurityError("--secure and --zenoh-config exclude each other: the deployment "
+                            "directory holds the whole configuration")
+    if getattr(args, "listen", None):
+        raise SecurityError("--listen is the router's: a secured process connects to the "
+                            "router as a client (give --connect)")
+    dep = load_deployment(args.secure)
+    identity = identity or identity_of(args)
+    if args.prefix != dep.prefix:
+        raise SecurityError(f"--prefix {args.prefix}: the deployment {dep.root} is for "
+                            f"prefix {dep.prefix!r}")
+    if identity.robot is not None and identity.robot not in dep.ids:
+        raise SecurityError(f"--id {identity.robot}: the deployment {dep.root} has robots "
+                            f"{', '.join(dep.ids)}; add it with `omniwheel secure init "
+                            f"{dep.root} --id {identity.robot}`")
+    conf = zenoh.Config()
+    for path, value in dep.session_config(identity, args.connect).items():
+        conf.insert_json5(path, json.dumps(value))
+    return conf, dep, identity
+
+
+def open_session(args, mode: str = "peer", identity=None) -> zenoh.Session:
+    """The session of a command: secured (a client of the router, with this process'
+    credentials) with ``--secure``, else ``mode`` as the module doc says."""
+    if getattr(args, "secure", None):  # a service waits for its router, as a peer would
+        return open_secure(args, identity, wait=0.0 if mode == "client" else SERVICE_WAIT)
     conf = zenoh_config(args.connect, args.listen, args.zenoh_config, mode)
+    check_exposure(conf, getattr(args, "insecure", False))
     return open_client(conf) if mode == "client" else zenoh.open(conf)
+
+
+def open_secure(args, identity=None, wait: float = 0.0) -> zenoh.Session:
+    from bridge.security import SecurityError, explain_refusal
+
+    conf, dep, identity = secure_config(args, identity)
+    endpoints = list(args.connect) or [dep.endpoint]
+    deadline = time.monotonic() + wait
+    while True:
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError:
+            if time.monotonic() >= deadline:
+                raise SecurityError(explain_refusal(endpoints[0], identity, dep)) from None
+            time.sleep(0.1)
 
 
 def open_client(conf: zenoh.Config, wait: float = 0.0) -> zenoh.Session:
@@ -87,10 +185,33 @@ def open_client(conf: zenoh.Config, wait: float = 0.0) -> zenoh.Session:
             return zenoh.open(conf)
         except zenoh.ZError as exc:
             if time.monotonic() >= deadline:
-                raise ConnectionError(f"no zenoh router at {conf.get_json('connect/endpoints')}"
+                endpoints = json.loads(conf.get_json("connect/endpoints"))
+                refused = [e for e in endpoints if _accepts_tcp(e)]
+                if refused:
+                    raise ConnectionError(f"the router at {refused[0]} refused an "
+                                          "unauthenticated session: it is secured; give "
+                                          "--secure DIR with this deployment's credentials "
+                                          "(docs/security.md)") from None
+                raise ConnectionError(f"no zenoh router at {endpoints}"
                                       f" ({str(exc).split('!')[0]}): is `omniwheel up` (or "
                                       f"`omniwheel router`) running?") from None
             time.sleep(0.1)
+
+
+def _accepts_tcp(endpoint: str) -> bool:
+    """Whether something accepts TCP connections where ``endpoint`` points."""
+    import socket
+
+    from bridge.security import endpoint_host
+
+    try:
+        _, host, port = endpoint_host(str(endpoint))
+        if port is None:
+            return False
+        with socket.create_connection((host, port), timeout=1.0):
+            return True
+    except (OSError, ValueError):
+        return False
 
 
 @dataclass(frozen=True)
@@ -212,3 +333,41 @@ class Trace:
 
         with open(os.path.join(self.dir, f"{self.name}.csv"), "w") as f:
             f.writelines(f"{seq},{wall!r},{stamp!r}\n" for seq, wall, stamp in self.rows)
+
+
+class GcPauses:
+    """The interpreter's garbage-collection pauses in this process (``gc.callbacks``): a
+    control loop in Python stops for as long as a collection runs. ``snapshot()``: count,
+    longest and total pause [s], by generation."""
+
+    def __init__(self):
+        import gc
+
+        self._t0: float | None = None
+        self.count = [0, 0, 0]
+        self.longest = [0.0, 0.0, 0.0]
+        self.total = [0.0, 0.0, 0.0]
+        gc.callbacks.append(self._on_gc)
+
+    def _on_gc(self, phase: str, info: dict) -> None:
+        import time
+
+        if phase == "start":
+            self._t0 = time.perf_counter()
+        elif self._t0 is not None:
+            g = int(info.get("generation", 0))
+            d = time.perf_counter() - self._t0
+            self.count[g] += 1
+            self.longest[g] = max(self.longest[g], d)
+            self.total[g] += d
+            self._t0 = None
+
+    def snapshot(self) -> dict:
+        return {"count": list(self.count), "longest": list(self.longest),
+                "total": list(self.total)}
+
+    def close(self) -> None:
+        import gc
+
+        if self._on_gc in gc.callbacks:
+            gc.callbacks.remove(self._on_gc)

@@ -6,6 +6,7 @@ within a second (the MPC commands rest first).
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
@@ -16,8 +17,8 @@ import time
 
 import zenoh
 
-from bridge.net import DEFAULT_ENDPOINT, Keys, install_shutdown, open_client, open_session, \
-    zenoh_config
+from bridge.net import DEFAULT_ENDPOINT, Keys, check_exposure, install_shutdown, open_client, \
+    open_secure, open_session, zenoh_config
 
 __all__ = ["CONTROL_NICE", "Supervisor", "hardware_priority", "raise_priority", "run_mpc", "run_plant", "run_planner",
            "run_router", "wait_alive"]
@@ -34,15 +35,62 @@ def _serve(stop: threading.Event, close) -> None:
 
 
 def run_router(args) -> int:
-    listen = args.listen or [DEFAULT_ENDPOINT]
+    """The router; with ``--secure DIR`` the deployment's (authentication and the access
+    control policy of docs/security.md), anywhere it is told to listen; without, on loopback
+    unless ``--insecure``."""
+    if getattr(args, "secure", None):
+        from bridge.security import ROUTER_STATS, DenialLog, load_deployment
+
+        if args.zenoh_config:
+            raise ValueError("--secure and --zenoh-config exclude each other: the deployment "
+                             "directory holds the whole configuration")
+        dep = load_deployment(args.secure)
+        doc = dep.router_config(args.listen)
+        denials = DenialLog()
+        denials.install()
+        listen = doc["listen"]["endpoints"]
+        conf = zenoh.Config.from_json5(json.dumps(doc))
+        what = f"secured ({dep.transport}, {len(dep.ids)} robots: {', '.join(dep.ids)})"
+    else:
+        listen = args.listen or [DEFAULT_ENDPOINT]
+        conf = zenoh_config(args.connect, listen, args.zenoh_config, mode="router")
+        check_exposure(conf, args.insecure)
+        what = "unsecured"
     stop = install_shutdown()
-    session = zenoh.open(zenoh_config(args.connect, listen, args.zenoh_config, mode="router"))
-    print(f"omniwheel router listening on {', '.join(listen)}", flush=True)
-    _serve(stop, session.close)
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise ValueError(f"the router cannot listen on {', '.join(listen)} "
+                         f"({str(exc).split(' at ')[0]}): is the port in use?") from None
+    stats = None
+    if getattr(args, "secure", None):
+        from bridge.net import reply_json
+
+        key = f"{dep.prefix}/{ROUTER_STATS}"
+        stats = session.declare_queryable(
+            key, lambda q: reply_json(q, key, {"role": "router", **denials.snapshot()}))
+    print(f"omniwheel router listening on {', '.join(listen)}, {what}", flush=True)
+
+    def close():
+        if stats is not None:
+            stats.undeclare()
+        session.close()
+
+    _serve(stop, close)
     return 0
 
 
 CONTROL_NICE = -10  # the control processes' niceness (plant, MPC, robot bridge, firmware)
+
+
+def _threads() -> list[int]:
+    """Every thread of this process. A priority is a thread's on Linux, and some exist before
+    the process asks for one (the BLAS worker threads numpy starts on import): a control loop
+    that waits on a thread left at normal priority is as late as that thread."""
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:  # no procfs: the calling thread, and those it starts later
+        return [0]
 
 
 def raise_priority(nice: int | None = CONTROL_NICE) -> bool:
@@ -53,7 +101,8 @@ def raise_priority(nice: int | None = CONTROL_NICE) -> bool:
     if nice is None:
         return False
     try:
-        os.setpriority(os.PRIO_PROCESS, 0, nice)
+        for tid in _threads():
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
         return True
     except (PermissionError, OSError) as exc:
         print(f"omniwheel: warning: cannot set niceness {nice} ({exc.strerror}): the control "
@@ -71,7 +120,8 @@ def hardware_priority(nice: int | None = CONTROL_NICE) -> str:
     if nice is None:
         return "normal"
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        for tid in _threads():
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(10))
         return "SCHED_FIFO 10"
     except (AttributeError, PermissionError, OSError):
         return f"nice {nice}" if raise_priority(nice) else "normal"
@@ -156,8 +206,10 @@ class Supervisor:
     def __init__(self, endpoint: str, ids=("r1",), robot_file: str | None = None,
                  preset: str = "realistic", rate_factor: float = 1.0, prefix: str = "omniwheel",
                  router: bool = True, log_dir: str | None = None, seeds=None,
-                 mpc: bool = True):
+                 mpc: bool = True, secure: str | None = None, insecure: bool = False):
         self.endpoint = endpoint
+        self.secure = secure  # a deployment directory: every child opens a secured session
+        self.insecure = insecure  # the router may listen beyond loopback unsecured
         self.ids = list(ids)
         self.robot_file = robot_file
         self.preset = preset
@@ -171,6 +223,8 @@ class Supervisor:
 
     def _common(self) -> list[str]:
         out = ["--connect", self.endpoint, "--prefix", self.prefix]
+        if self.secure:
+            out += ["--secure", str(self.secure)]
         if self.robot_file:
             out += ["--robot", self.robot_file]
         return out
@@ -197,7 +251,9 @@ class Supervisor:
 
     def _spawn_all(self) -> None:
         if self.router:
-            self.spawn("router", ["router", "--listen", self.endpoint, "--prefix", self.prefix])
+            self.spawn("router", ["router", "--listen", self.endpoint, "--prefix", self.prefix,
+                                  *(["--secure", str(self.secure)] if self.secure else []),
+                                  *(["--insecure"] if self.insecure else [])])
         common = self._common()
         self.spawn("planner", ["planner", "--id", "*", *common])
         for rid, seed in zip(self.ids, self.seeds):
@@ -214,7 +270,7 @@ class Supervisor:
             k = Keys(rid, self.prefix)
             keys += [k.alive("plant")] + ([k.alive("mpc")] if self.mpc else [])
         deadline = time.monotonic() + timeout
-        session = open_client(zenoh_config([self.endpoint], mode="client"), wait=timeout)
+        session = self.client(wait=timeout)
         try:
             missing = set(keys)
             while missing and time.monotonic() < deadline:
@@ -226,6 +282,20 @@ class Supervisor:
         if missing or not planner_up:
             raise RuntimeError(f"processes did not come up within {timeout} s: "
                                f"{sorted(missing) or ['planner']}")
+
+    def client(self, role: str = "observer", robot: str | None = None, wait: float = 5.0):
+        """A client session of this deployment: with ``secure``, with the credentials of
+        ``role`` (for ``robot``; default the first id); else unauthenticated."""
+        if not self.secure:
+            return open_client(zenoh_config([self.endpoint], mode="client"), wait=wait)
+        import argparse
+
+        from bridge.security import ROLES, Identity
+
+        ident = Identity(role, (robot or self.ids[0]) if ROLES[role]["bound"] else None)
+        args = argparse.Namespace(secure=self.secure, connect=[self.endpoint], listen=[],
+                                  zenoh_config=None, prefix=self.prefix)
+        return open_secure(args, ident, wait=wait)
 
     def _planner_alive(self, session, deadline) -> bool:
         key = f"{self.prefix}/*/alive/planner"
