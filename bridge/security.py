@@ -409,7 +409,7 @@ def init_deployment(root, ids=("r1",), tls: bool = False, prefix: str = "omniwhe
         raise SecurityError(f"--listen {endpoint}: a {transport} deployment needs a "
                             f"{'tls/' if tls else 'tcp/'} endpoint")
     identities = identities_for(ids)
-    unknown = set(rotate) - {i.name for i in identities}
+    unknown = set(rotate) - {i.name for i in identities} - ({"router"} if tls else set())
     if unknown:
         raise SecurityError(f"--rotate {sorted(unknown)[0]}: no such identity (one of "
                             f"{', '.join(i.name for i in identities)})")
