@@ -625,7 +625,7 @@ class DenialLog:
     read by a thread: decision lines are counted, every other line is passed on. The first
     denial of each (identity, message, key) is printed as one line, the rest counted."""
 
-    FILTER = "zenoh::net::routing::interceptor::access_control=trace"
+    FILTER = "error,zenoh::net::routing::interceptor::access_control=trace"
 
     def __init__(self):
         import threading

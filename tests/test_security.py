@@ -458,3 +458,17 @@ def test_secured_demo_runs_end_to_end_and_reports_honestly(tmp_path):
         assert r["state"] == ("done" if within else "degraded"), r
     assert out.returncode == (0 if all(r["state"] == "done" for r in results) else 1)
     assert (tmp_path / "demo.png").stat().st_size > 10_000
+
+
+def test_insecure_allows_a_network_listener_with_a_warning(capsys):
+    """Checked on the configuration alone: no test process listens beyond loopback."""
+    from bridge.net import check_exposure
+
+    conf = zenoh_config(listen=["tcp/0.0.0.0:7447"], mode="router")
+    with pytest.raises(SecurityError, match="--secure DIR"):
+        check_exposure(conf, insecure=False)
+    check_exposure(conf, insecure=True)
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "warning" in err and "tcp/0.0.0.0:7447" in err
+    check_exposure(zenoh_config(["tcp/10.0.0.5:7447"], mode="client"), insecure=False)  # a
+    # client listens on nothing, wherever its router is
