@@ -4,7 +4,7 @@
 
 For each mode (unsecured: peers, MPC and plant linked directly; usrpwd: every session a
 client of the router, which authenticates it and filters every message by the ACL and counts
-denials; tls: the same over mutual TLS) it starts `omniwheel up`'s processes on a free
+denials; usrpwd-nocount: the same without the count; tls: the same over mutual TLS) it starts `omniwheel up`'s processes on a free
 loopback port and measures:
 
 - setpoint latency: from the MPC's send to the plant's receipt, per setpoint, from both
@@ -63,11 +63,14 @@ def run_mode(mode: str, robot, runs: int, plans: int) -> dict:
     traces = work / "trace"
     traces.mkdir()
     os.environ["OMNIWHEEL_TRACE_DIR"] = str(traces)
+    if mode == "usrpwd-nocount":  # the router without its denial count, to measure its cost
+        os.environ["OMNIWHEEL_COUNT_DENIALS"] = "0"
     sup = Supervisor(endpoint, ids=["r1"], log_dir=str(work), secure=secure)
     try:
         sup.start(timeout=120)
     finally:
         del os.environ["OMNIWHEEL_TRACE_DIR"]
+        os.environ.pop("OMNIWHEEL_COUNT_DENIALS", None)
     out = {"mode": mode, "runs": []}
     try:
         session = sup.client("operator", "r1")
@@ -113,7 +116,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", type=int, default=6, help="circles tracked per mode")
     ap.add_argument("--plans", type=int, default=20, help="plan round trips per mode")
-    ap.add_argument("--modes", default="unsecured,usrpwd,tls")
+    ap.add_argument("--modes", default="unsecured,usrpwd,usrpwd-nocount,tls",
+                    help="of unsecured, usrpwd, usrpwd-nocount (no denial count), tls")
     args = ap.parse_args()
     robot = load_robot()
     result = {"modes": {}}

@@ -47,7 +47,8 @@ def run_router(args) -> int:
         dep = load_deployment(args.secure)
         doc = dep.router_config(args.listen)
         denials = DenialLog()
-        denials.install()
+        if os.environ.get("OMNIWHEEL_COUNT_DENIALS", "1") != "0":  # 0: measure without
+            denials.install()
         listen = doc["listen"]["endpoints"]
         conf = zenoh.Config.from_json5(json.dumps(doc))
         what = f"secured ({dep.transport}, {len(dep.ids)} robots: {', '.join(dep.ids)})"
