@@ -13,6 +13,12 @@ each other, and a peer session that asks right after it opened has not met the o
 measured, half of such queries (104 of 200) reached no queryable and ended without a reply. A
 client has no such window (0 of 200). :func:`first_reply` retries a query that no queryable
 matched, so that a service's own requests (the MPC's plan requests) survive that window too.
+
+A peer listens on ``tcp/127.0.0.1:0`` unless given ``--listen`` (Zenoh's own default is every
+interface), and a listener beyond loopback is refused without ``--secure`` (``--insecure``
+allows it). With ``--secure DIR`` every process, services included, is a client of the router
+and authenticates with its role's credentials (bridge/security.py, docs/security.md): direct
+peer links would pass around the router's access control.
 """
 
 from __future__ import annotations
@@ -167,11 +173,18 @@ def open_secure(args, identity=None, wait: float = 0.0) -> zenoh.Session:
     conf, dep, identity = secure_config(args, identity)
     endpoints = list(args.connect) or [dep.endpoint]
     deadline = time.monotonic() + wait
+    refused_since = None
     while True:
         try:
             return zenoh.open(conf)
         except zenoh.ZError:
-            if time.monotonic() >= deadline:
+            # waiting helps while no router listens; one that has accepted connections and
+            # refused the session for a while (a router still starting gets 2 s) will go on
+            # refusing it
+            now = time.monotonic()
+            if _accepts_tcp(endpoints[0]):
+                refused_since = now if refused_since is None else refused_since
+            if now >= deadline or (refused_since is not None and now - refused_since > 2.0):
                 raise SecurityError(explain_refusal(endpoints[0], identity, dep)) from None
             time.sleep(0.1)
 
