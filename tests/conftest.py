@@ -117,3 +117,33 @@ def client_session(free_endpoint):
     session = zenoh.open(zenoh_config([free_endpoint], mode="client"))
     yield session
     session.close()
+
+
+# the two robots' lines of the cross-talk tests (tests/test_services.py, secured in
+# tests/test_security.py): r1 along x, r2 along y, at once
+TWO_LINES = {"r1": {"task": {"type": "line", "heading_deg": 0, "speed": 0.5, "duration": 2.0}},
+             "r2": {"task": {"type": "line", "heading_deg": 90, "speed": 0.5, "duration": 2.0}}}
+
+
+def track_at_once(session_of, requests: dict, wheels: int, timeout: float = 120.0, **kw):
+    """Track ``requests`` ({robot id: request}) at the same time, each from the session
+    ``session_of(rid)`` (one thread per robot); returns ({rid: RunReport}, [exceptions])."""
+    import threading
+
+    from bridge.client import track
+    from bridge.net import Keys
+
+    reports, errors = {}, []
+
+    def run(rid):
+        try:
+            reports[rid] = track(session_of(rid), Keys(rid), requests[rid], wheels, **kw)
+        except Exception as exc:  # reported by the caller
+            errors.append(exc)
+
+    threads = [threading.Thread(target=run, args=(rid,)) for rid in requests]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=timeout)
+    return reports, errors

@@ -23,6 +23,8 @@ import numpy as np
 import pytest
 import zenoh
 
+from conftest import TWO_LINES, track_at_once
+
 from bridge.client import latest_state, track
 from bridge.codec import Setpoint, encode_setpoint
 from bridge.demo import SHOWCASE, free_endpoint
@@ -383,25 +385,9 @@ def test_two_secured_robots_track_to_the_goals(secured, robot):
     on r1 and r2, each tracked by its own operator, the same figures (1 cm RMS; the heading
     held to 1 deg there too, as two plants and two MPCs share the two cores)."""
     root, endpoint, get, _ = secured
-    requests = {"r1": {"task": {"type": "line", "heading_deg": 0, "speed": 0.5,
-                                "duration": 2.0}},
-                "r2": {"task": {"type": "line", "heading_deg": 90, "speed": 0.5,
-                                "duration": 2.0}}}
-    out, errors = {}, []
-
-    def run(rid):
-        try:
-            out[rid] = track(get("operator", rid), Keys(rid), requests[rid], WHEELS,
-                             robot=robot, tolerances={"rms_position_error": GOAL_RMS,
-                                                      "max_heading_error_deg": 1.0})
-        except Exception as exc:  # reported below
-            errors.append(exc)
-
-    threads = [threading.Thread(target=run, args=(rid,)) for rid in requests]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(timeout=120)
+    out, errors = track_at_once(lambda rid: get("operator", rid), TWO_LINES, WHEELS,
+                                robot=robot, tolerances={"rms_position_error": GOAL_RMS,
+                                                         "max_heading_error_deg": 1.0})
     assert not errors, errors
     assert set(out) == {"r1", "r2"}
     for rid, report in out.items():

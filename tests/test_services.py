@@ -16,6 +16,8 @@ import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from conftest import TWO_LINES, track_at_once
+
 from bridge.client import request_plan, track
 from bridge.codec import Setpoint, State, encode_setpoint, encode_state
 from bridge.demo import SHOWCASE
@@ -55,27 +57,11 @@ def test_demo_scenario_over_zenoh_meets_the_mpc_goals(deployment, client_session
 def test_two_robots_at_once_without_cross_talk(deployment, client_session, robot):
     before = {rid: stats(client_session, Keys(rid), "plant")["accepted"].get("setpoint", 0)
               for rid in ("r1", "r2")}
-    requests = {"r1": {"task": {"type": "line", "heading_deg": 0, "speed": 0.5,
-                                "duration": 2.0}},
-                "r2": {"task": {"type": "line", "heading_deg": 90, "speed": 0.5,
-                                "duration": 2.0}}}
-    reports, errors = {}, []
-
-    def run(rid):
-        try:
-            # this test is about cross talk: its accuracy claim is the RMS error (below), the
-            # heading is held to 1 deg (two plants and two MPCs share the two cores)
-            reports[rid] = track(client_session, Keys(rid), requests[rid], robot.n_wheels,
-                                 tolerances={"rms_position_error": GOAL_RMS,
-                                             "max_heading_error_deg": 1.0})
-        except Exception as exc:  # reported below
-            errors.append(exc)
-
-    threads = [threading.Thread(target=run, args=(rid,)) for rid in requests]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(timeout=60)
+    # this test is about cross talk: its accuracy claim is the RMS error (below), the heading
+    # is held to 1 deg (two plants and two MPCs share the two cores)
+    reports, errors = track_at_once(lambda rid: client_session, TWO_LINES, robot.n_wheels,
+                                    timeout=60, tolerances={"rms_position_error": GOAL_RMS,
+                                                            "max_heading_error_deg": 1.0})
     assert not errors, errors
     for rid, report in reports.items():
         assert report.ok and report.final["rms_position_error"] <= GOAL_RMS, (
