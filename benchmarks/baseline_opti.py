@@ -14,9 +14,9 @@ import math
 import casadi as ca
 import numpy as np
 
-from plant.model import Model
-from plant.robot import Robot
-from planner.request import CircleTask, PlanRequest, PoseTask
+from omniwheel.plant.model import Model
+from omniwheel.plant.robot import Robot
+from omniwheel.planner.request import CircleTask, PlanRequest, PoseTask
 
 
 def solve(robot: Robot, request: PlanRequest, supply_fraction: float = 0.9,

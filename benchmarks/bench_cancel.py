@@ -23,11 +23,11 @@ import time
 
 from _stats import summary, write
 
-from bridge.client import latest_state, request_plan
-from bridge.demo import free_endpoint
-from bridge.net import Keys, open_client, zenoh_config
-from bridge.processes import Supervisor
-from plant.robot import load_robot
+from omniwheel.bridge.client import latest_state, request_plan
+from omniwheel.bridge.demo import free_endpoint
+from omniwheel.bridge.net import Keys, open_client, zenoh_config
+from omniwheel.bridge.processes import Supervisor
+from omniwheel.plant.robot import load_robot
 
 CIRCLE = {"task": {"type": "circle", "radius": 0.65, "speed": 1.0, "rotate": True}}
 KEYS = Keys("r1")

@@ -31,12 +31,12 @@ import time
 
 from _stats import machine, summary, write
 
-from bridge.client import track
-from bridge.codec import CodecError, decode_state
-from bridge.demo import SHOWCASE, free_endpoint
-from bridge.net import Keys, first_reply, open_client, payload_bytes, zenoh_config
-from bridge.processes import Supervisor
-from plant.robot import load_robot
+from omniwheel.bridge.client import track
+from omniwheel.bridge.codec import CodecError, decode_state
+from omniwheel.bridge.demo import SHOWCASE, free_endpoint
+from omniwheel.bridge.net import Keys, first_reply, open_client, payload_bytes, zenoh_config
+from omniwheel.bridge.processes import Supervisor
+from omniwheel.plant.robot import load_robot
 
 POSE = {"task": {"type": "pose", "goal": [2.0, 0.5, 1.0]},
         "obstacles": [{"type": "circle", "center": [1.0, 0.2], "radius": 0.25},

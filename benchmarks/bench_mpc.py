@@ -23,8 +23,8 @@ from _stats import summary, write
 
 
 def per_tick(seeds) -> dict:
-    from mpc.experiments import SCENARIOS, run_paper_experiments
-    from plant.robot import load_robot
+    from omniwheel.mpc.experiments import SCENARIOS, run_paper_experiments
+    from omniwheel.plant.robot import load_robot
 
     results = run_paper_experiments(load_robot(), seeds=seeds, progress=False)
     parts = {k: [] for k in ("linearise", "update", "solve", "total")}
@@ -43,9 +43,9 @@ def per_tick(seeds) -> dict:
 
 
 def time_limit() -> dict:
-    from mpc.controller import Mpc, MpcSettings
-    from plant.robot import load_robot
-    from planner import Planner
+    from omniwheel.mpc.controller import Mpc, MpcSettings
+    from omniwheel.plant.robot import load_robot
+    from omniwheel.planner import Planner
 
     robot = load_robot()
     traj = Planner(robot).plan({"task": {"type": "circle", "radius": 0.65, "speed": 1.0,
@@ -72,12 +72,12 @@ def do_mpc_comparison(seed: int = 0) -> dict:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         import do_mpc
-    from mpc.controller import Mpc
-    from mpc.prediction import NX
-    from mpc.scenario import run_closed_loop
-    from plant.robot import load_robot
-    from plant.simulator import Plant
-    from planner import Planner, parse_request
+    from omniwheel.mpc.controller import Mpc
+    from omniwheel.mpc.prediction import NX
+    from omniwheel.mpc.scenario import run_closed_loop
+    from omniwheel.plant.robot import load_robot
+    from omniwheel.plant.simulator import Plant
+    from omniwheel.planner import Planner, parse_request
 
     robot = load_robot()
     request = parse_request({"task": {"type": "circle", "radius": 0.65, "speed": 1.0,
@@ -141,7 +141,7 @@ def do_mpc_comparison(seed: int = 0) -> dict:
     nmpc.setup()
     plant = Plant(robot, "realistic", seed=seed)
     state = plant.initial_state()
-    from mpc.reference import Reference
+    from omniwheel.mpc.reference import Reference
 
     reference = Reference(traj)
     xi_prev, last = state.velocity.copy(), np.zeros(n)

@@ -14,9 +14,9 @@ import argparse
 import numpy as np
 
 from _stats import repeat, summary, write
-from plant.robot import load_robot
-from plant.tuning import grid_search, paper_grid
-from plant.wheel_air import WheelRig, settling, step_response
+from omniwheel.plant.robot import load_robot
+from omniwheel.plant.tuning import grid_search, paper_grid
+from omniwheel.plant.wheel_air import WheelRig, settling, step_response
 
 
 def main() -> None:

@@ -33,8 +33,8 @@ CASES = {"pose_two_obstacles": POSE, "circle_with_rotation": CIRCLE}
 _FIRST_BUILD = """
 import json, sys, time
 t0 = time.perf_counter()
-from plant.robot import load_robot
-from planner import Planner
+from omniwheel.plant.robot import load_robot
+from omniwheel.planner import Planner
 planner = Planner(load_robot())
 traj = planner.plan(json.loads(sys.argv[1]))
 print(json.dumps({"build_s": traj.solver.build_time, "first_plan_s": time.perf_counter() - t0}))
@@ -55,8 +55,8 @@ def main() -> None:
     args = ap.parse_args()
     sys.path.insert(0, os.path.dirname(__file__))
     import baseline_opti
-    from plant.robot import load_robot
-    from planner import Planner, parse_request
+    from omniwheel.plant.robot import load_robot
+    from omniwheel.planner import Planner, parse_request
 
     robot = load_robot()
     results = {}

@@ -15,8 +15,8 @@ import argparse
 import numpy as np
 
 from _stats import repeat, summary, write
-from plant.robot import load_robot
-from plant.simulator import Plant
+from omniwheel.plant.robot import load_robot
+from omniwheel.plant.simulator import Plant
 
 
 def main() -> None:

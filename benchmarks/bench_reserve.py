@@ -20,10 +20,10 @@ import math
 
 from _stats import summary, write
 
-from mpc.controller import Mpc
-from mpc.scenario import run_closed_loop
-from plant.robot import load_robot
-from planner import PlanError, Planner, PlannerOptions
+from omniwheel.mpc.controller import Mpc
+from omniwheel.mpc.scenario import run_closed_loop
+from omniwheel.plant.robot import load_robot
+from omniwheel.planner import PlanError, Planner, PlannerOptions
 from bench_closed_loop import POSE, WAYPOINTS
 
 CASES = {"pose": POSE, "waypoints": WAYPOINTS}

@@ -33,12 +33,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from _stats import summary, write  # noqa: E402
 
-from bridge.client import request_plan, track  # noqa: E402
-from bridge.demo import SHOWCASE, free_endpoint  # noqa: E402
-from bridge.net import Keys  # noqa: E402
-from bridge.processes import Supervisor  # noqa: E402
-from bridge.security import init_deployment  # noqa: E402
-from plant.robot import load_robot  # noqa: E402
+from omniwheel.bridge.client import request_plan, track  # noqa: E402
+from omniwheel.bridge.demo import SHOWCASE, free_endpoint  # noqa: E402
+from omniwheel.bridge.net import Keys  # noqa: E402
+from omniwheel.bridge.processes import Supervisor  # noqa: E402
+from omniwheel.bridge.security import init_deployment  # noqa: E402
+from omniwheel.plant.robot import load_robot  # noqa: E402
 
 PLAN = {"task": {"type": "pose", "goal": [1.0, 0.4, 0.5]},
         "obstacles": [{"type": "circle", "center": [0.5, 0.25], "radius": 0.1}]}
@@ -76,7 +76,7 @@ def run_mode(mode: str, robot, runs: int, plans: int) -> dict:
         session = sup.client("operator", "r1")
         keys = Keys("r1")
         state = None
-        from bridge.client import latest_state
+        from omniwheel.bridge.client import latest_state
 
         state = latest_state(session, keys, robot.n_wheels)
         request = {**PLAN, "start": {"pose": [float(v) for v in state.pose],

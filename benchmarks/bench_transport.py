@@ -51,8 +51,8 @@ s.close()
 def bare_pubsub(endpoint: str, seconds: float):
     import zenoh
 
-    from bridge.net import zenoh_config
-    from bridge.processes import wait_alive
+    from omniwheel.bridge.net import zenoh_config
+    from omniwheel.bridge.processes import wait_alive
 
     proc = subprocess.Popen([sys.executable, "-c", _BARE_SUB, endpoint, str(seconds + 8)],
                             stdout=subprocess.PIPE, text=True)
@@ -89,11 +89,11 @@ def main() -> None:
     args = ap.parse_args()
     import zenoh
 
-    from bridge.client import request_plan, track
-    from bridge.demo import free_endpoint
-    from bridge.net import Keys, zenoh_config
-    from bridge.processes import Supervisor
-    from plant.robot import load_robot
+    from omniwheel.bridge.client import request_plan, track
+    from omniwheel.bridge.demo import free_endpoint
+    from omniwheel.bridge.net import Keys, zenoh_config
+    from omniwheel.bridge.processes import Supervisor
+    from omniwheel.plant.robot import load_robot
 
     robot = load_robot()
     trace_dir = tempfile.mkdtemp(prefix="omniwheel-trace-")

@@ -37,7 +37,7 @@ def _emit(obj, as_json: bool, text: str) -> None:
 
 
 def _load_robot(path):
-    from plant.robot import load_robot
+    from omniwheel.plant.robot import load_robot
 
     return load_robot(path)
 
@@ -47,7 +47,7 @@ def _load_robot(path):
 
 def robot_summary(robot) -> dict:
     """The ``omniwheel robot show --json`` document."""
-    from plant.model import Model
+    from omniwheel.plant.model import Model
 
     model = Model(robot)
     m = robot.motor
@@ -131,8 +131,8 @@ def cmd_robot_show(args) -> int:
 
 def tune_pid(robot, preset: str = "realistic", seed: int = 0, progress: bool = True) -> dict:
     """The ``omniwheel tune pid --json`` document."""
-    from plant.tuning import (PAPER_CHOICE, PAPER_FIGURE_7, grid_search, ziegler_nichols)
-    from plant.wheel_air import WheelRig
+    from omniwheel.plant.tuning import (PAPER_CHOICE, PAPER_FIGURE_7, grid_search, ziegler_nichols)
+    from omniwheel.plant.wheel_air import WheelRig
 
     zn = ziegler_nichols(WheelRig.from_robot(robot, "ideal"))
     grid = grid_search(WheelRig.from_robot(robot, preset), seed=seed, progress=progress)
@@ -193,7 +193,7 @@ def cmd_tune_pid(args) -> int:
     robot = _load_robot(args.robot)
     result = tune_pid(robot, args.preset, args.seed, progress=not args.no_progress)
     if args.plot:
-        from plant.plots import plot_step_responses
+        from omniwheel.plant.plots import plot_step_responses
 
         plot_step_responses(robot, args.preset, args.plot, seed=args.seed)
     _emit(result, args.json, _tune_text(result))
@@ -247,7 +247,7 @@ def _plan_text(traj, request, robot, limits) -> str:
 
 
 def cmd_plan(args) -> int:
-    from planner import Planner, PlanError, parse_request
+    from omniwheel.planner import Planner, PlanError, parse_request
 
     robot = _load_robot(args.robot)
     try:
@@ -262,7 +262,7 @@ def cmd_plan(args) -> int:
             print(f"omniwheel: error: {doc}", file=sys.stderr)
         return EXIT_USAGE
     if args.plot:
-        from planner.plots import plot_trajectory
+        from omniwheel.planner.plots import plot_trajectory
 
         plot_trajectory(robot, traj, args.plot, request,
                         planner.limits(request))
@@ -280,7 +280,7 @@ def cmd_plan(args) -> int:
 def cmd_experiments_paper(args) -> int:
     from pathlib import Path
 
-    from mpc.experiments import markdown_table, plot_figures, run_paper_experiments
+    from omniwheel.mpc.experiments import markdown_table, plot_figures, run_paper_experiments
 
     robot = _load_robot(args.robot)
     seeds = tuple(range(args.seeds))
@@ -322,7 +322,7 @@ _seed = _integer_at_least(0, "non-negative")
 
 
 def _robot_id(text: str) -> str:
-    from bridge.net import Keys
+    from omniwheel.bridge.net import Keys
 
     try:
         Keys(text)
@@ -377,7 +377,7 @@ def _zenoh_guard(fn):
 
 @_zenoh_guard
 def cmd_router(args) -> int:
-    from bridge.processes import run_router
+    from omniwheel.bridge.processes import run_router
 
     return run_router(args)
 
@@ -387,7 +387,7 @@ def cmd_plant(args) -> int:
     robot = _load_robot(args.robot)
     if args.serial:
         return _firmware(args, robot)
-    from bridge.processes import run_plant
+    from omniwheel.bridge.processes import run_plant
 
     return run_plant(args, robot)
 
@@ -395,9 +395,9 @@ def cmd_plant(args) -> int:
 def _firmware(args, robot) -> int:
     import serial
 
-    from bridge.net import install_shutdown
-    from bridge.processes import hardware_priority
-    from bridge.serial_link import FirmwareEmulator
+    from omniwheel.bridge.net import install_shutdown
+    from omniwheel.bridge.processes import hardware_priority
+    from omniwheel.bridge.serial_link import FirmwareEmulator
 
     hardware_priority(args.nice)
 
@@ -417,14 +417,14 @@ def _firmware(args, robot) -> int:
 
 @_zenoh_guard
 def cmd_planner(args) -> int:
-    from bridge.processes import run_planner
+    from omniwheel.bridge.processes import run_planner
 
     return run_planner(args, _load_robot(args.robot))
 
 
 @_zenoh_guard
 def cmd_mpc(args) -> int:
-    from bridge.processes import run_mpc
+    from omniwheel.bridge.processes import run_mpc
 
     return run_mpc(args, _load_robot(args.robot))
 
@@ -433,9 +433,9 @@ def cmd_mpc(args) -> int:
 def cmd_robot_bridge(args) -> int:
     import serial
 
-    from bridge.net import install_shutdown, open_session
-    from bridge.processes import raise_priority
-    from bridge.serial_link import RobotBridge
+    from omniwheel.bridge.net import install_shutdown, open_session
+    from omniwheel.bridge.processes import raise_priority
+    from omniwheel.bridge.serial_link import RobotBridge
 
     raise_priority(args.nice)
 
@@ -460,13 +460,13 @@ def cmd_robot_bridge(args) -> int:
 
 @_zenoh_guard
 def cmd_up(args) -> int:
-    from bridge.net import DEFAULT_ENDPOINT, install_shutdown
-    from bridge.processes import Supervisor
+    from omniwheel.bridge.net import DEFAULT_ENDPOINT, install_shutdown
+    from omniwheel.bridge.processes import Supervisor
 
     _load_robot(args.robot)  # a bad robot file is reported here, not by four children
     ids = args.id or ["r1"]
     if args.secure:
-        from bridge.security import load_deployment
+        from omniwheel.bridge.security import load_deployment
 
         dep = load_deployment(args.secure)
         missing = [rid for rid in ids if rid not in dep.ids]
@@ -477,7 +477,7 @@ def cmd_up(args) -> int:
         endpoint = (args.listen or [dep.endpoint])[0]
         dep.router_config([endpoint])  # a wrong scheme or certificate: said here, once
     else:
-        from bridge.net import check_exposure, zenoh_config
+        from omniwheel.bridge.net import check_exposure, zenoh_config
 
         endpoint = (args.listen or [DEFAULT_ENDPOINT])[0]
         check_exposure(zenoh_config(listen=[endpoint], mode="router"), args.insecure)
@@ -507,10 +507,10 @@ def cmd_up(args) -> int:
 
 @_zenoh_guard
 def cmd_track(args) -> int:
-    from planner import PlanError
+    from omniwheel.planner import PlanError
 
-    from bridge.client import track
-    from bridge.net import Keys, open_session
+    from omniwheel.bridge.client import track
+    from omniwheel.bridge.net import Keys, open_session
 
     robot = _load_robot(args.robot)
     try:
@@ -540,7 +540,7 @@ def cmd_track(args) -> int:
            "rms_position_error": f.get("rms_position_error"),
            "max_heading_error": f.get("max_heading_error")}
     if args.plot:
-        from bridge.demo import _plot
+        from omniwheel.bridge.demo import _plot
 
         _plot(robot, [("track", request, report)], args.plot)
     if args.json:
@@ -555,7 +555,7 @@ def cmd_track(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from bridge.demo import run_demo
+    from omniwheel.bridge.demo import run_demo
 
     import contextlib
 
@@ -573,7 +573,7 @@ def cmd_demo(args) -> int:
 
 
 def cmd_secure_init(args) -> int:
-    from bridge.security import init_deployment
+    from omniwheel.bridge.security import init_deployment
 
     try:
         done = init_deployment(args.dir, ids=args.id or ["r1"], tls=args.tls,
@@ -598,7 +598,7 @@ def cmd_secure_init(args) -> int:
 
 
 def cmd_secure_show(args) -> int:
-    from bridge.security import ROLES, grants, identities_for, load_deployment
+    from omniwheel.bridge.security import ROLES, grants, identities_for, load_deployment
 
     try:
         dep = load_deployment(args.dir)
@@ -670,7 +670,7 @@ def build_parser() -> argparse.ArgumentParser:
     paper.add_argument("--json", action="store_true", help="print JSON (docs/cli.md)")
     paper.set_defaults(func=cmd_experiments_paper)
 
-    from bridge.net import add_zenoh_arguments
+    from omniwheel.bridge.net import add_zenoh_arguments
 
     def service(name, help_text, func, robot=True, robot_id=True, default_id="r1", role=None):
         p = sub.add_parser(name, help=help_text)
@@ -796,7 +796,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         # load: ticks skipped, BENCHMARKS.md); set the variable to override
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
         os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from plant.robot import RobotFileError
+    from omniwheel.plant.robot import RobotFileError
 
     try:
         return args.func(args)

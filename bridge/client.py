@@ -17,10 +17,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from bridge.codec import CodecError, decode_state
-from bridge.net import Keys, first_reply, payload_bytes
-from mpc.tracking import RunState, StateGate
-from planner import PlanError, Trajectory
+from omniwheel.bridge.codec import CodecError, decode_state
+from omniwheel.bridge.net import Keys, first_reply, payload_bytes
+from omniwheel.mpc.tracking import RunState, StateGate
+from omniwheel.planner import PlanError, Trajectory
 
 _FINAL = {s.value for s in RunState if s.final}
 _STATES = {s.value for s in RunState}

@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from planner import PlanError
+from omniwheel.planner import PlanError
 
 __all__ = ["SHOWCASE", "free_endpoint", "run_demo"]
 
@@ -54,7 +54,7 @@ def secure_endpoint(secure: str) -> str:
     if the directory holds none yet): tls/ for a TLS deployment, tcp/ otherwise."""
     from pathlib import Path
 
-    from bridge.security import init_deployment, load_deployment
+    from omniwheel.bridge.security import init_deployment, load_deployment
 
     if not (Path(secure) / "deployment.json").exists():
         init_deployment(secure, ids=["r1"])
@@ -73,9 +73,9 @@ def run_demo(robot, out: str = "demo.png", endpoint: str | None = None, progress
              secure: str | None = None) -> list[dict]:
     """The demo; with ``secure`` (a deployment directory) every process, the demo's own
     client included, opens a secured session with its role's credentials."""
-    from bridge.client import track
-    from bridge.net import Keys
-    from bridge.processes import Supervisor
+    from omniwheel.bridge.client import track
+    from omniwheel.bridge.net import Keys
+    from omniwheel.bridge.processes import Supervisor
 
     endpoint = endpoint or (secure_endpoint(secure) if secure else free_endpoint())
     t_begin = time.monotonic()
@@ -129,7 +129,7 @@ def _plot(robot, reports, out) -> None:
     from matplotlib.figure import Figure
     from matplotlib.patches import Circle
 
-    from planner.request import parse_request
+    from omniwheel.planner.request import parse_request
 
     fig = Figure(figsize=(12, 5.5), layout="constrained")
     for i, (title, request, report) in enumerate(reports):

@@ -37,14 +37,14 @@ import uuid
 import numpy as np
 import zenoh
 
-from bridge.client import request_plan
-from bridge.codec import SETPOINT_STOP, CodecError, DropCounter, Setpoint, decode_state, \
+from omniwheel.bridge.client import request_plan
+from omniwheel.bridge.codec import SETPOINT_STOP, CodecError, DropCounter, Setpoint, decode_state, \
     encode_setpoint
-from bridge.net import GcPauses, Keys, Trace, payload_bytes, publisher, reply_error, reply_json
-from mpc.controller import Mpc, MpcSettings
-from mpc.tracking import RunState, StateGate, TrackRun, parse_tolerances
-from plant.robot import Robot
-from planner import PlanError, Trajectory, parse_request
+from omniwheel.bridge.net import GcPauses, Keys, Trace, payload_bytes, publisher, reply_error, reply_json
+from omniwheel.mpc.controller import Mpc, MpcSettings
+from omniwheel.mpc.tracking import RunState, StateGate, TrackRun, parse_tolerances
+from omniwheel.plant.robot import Robot
+from omniwheel.planner import PlanError, Trajectory, parse_request
 
 __all__ = ["MpcNode"]
 

@@ -96,7 +96,7 @@ def check_exposure(conf: zenoh.Config, insecure: bool) -> None:
     (``--insecure`` allows it, with a warning line). A client listens on nothing."""
     import sys
 
-    from bridge.security import SecurityError, is_loopback
+    from omniwheel.bridge.security import SecurityError, is_loopback
 
     try:
         mode = json.loads(conf.get_json("mode")) or "peer"
@@ -123,7 +123,7 @@ def check_exposure(conf: zenoh.Config, insecure: bool) -> None:
 def identity_of(args):
     """The identity a command acts as in a secured deployment (``args.role``; the robot id
     from ``--id``)."""
-    from bridge.security import Identity
+    from omniwheel.bridge.security import Identity
 
     role = getattr(args, "role", None) or "observer"
     robot = getattr(args, "id", None)
@@ -134,7 +134,7 @@ def identity_of(args):
 
 def secure_config(args, identity=None) -> tuple[zenoh.Config, object, object]:
     """(config, deployment, identity) of a secured session (``args.secure``)."""
-    from bridge.security import SecurityError, load_deployment
+    from omniwheel.bridge.security import SecurityError, load_deployment
 
     if getattr(args, "zenoh_config", None):
         raise SecurityError("--secure and --zenoh-config exclude each other: the deployment "
@@ -168,7 +168,7 @@ def open_session(args, mode: str = "peer", identity=None) -> zenoh.Session:
 
 
 def open_secure(args, identity=None, wait: float = 0.0) -> zenoh.Session:
-    from bridge.security import SecurityError, explain_refusal
+    from omniwheel.bridge.security import SecurityError, explain_refusal
 
     conf, dep, identity = secure_config(args, identity)
     endpoints = list(args.connect) or [dep.endpoint]
@@ -215,7 +215,7 @@ def _accepts_tcp(endpoint: str) -> bool:
     """Whether something accepts TCP connections where ``endpoint`` points."""
     import socket
 
-    from bridge.security import endpoint_host
+    from omniwheel.bridge.security import endpoint_host
 
     try:
         _, host, port = endpoint_host(str(endpoint))

@@ -19,9 +19,9 @@ import traceback
 
 import zenoh
 
-from bridge.net import Keys, payload_bytes, reply_error, reply_json
-from plant.robot import Robot
-from planner import PlanError, Planner, parse_request
+from omniwheel.bridge.net import Keys, payload_bytes, reply_error, reply_json
+from omniwheel.plant.robot import Robot
+from omniwheel.planner import PlanError, Planner, parse_request
 
 __all__ = ["PlannerNode"]
 

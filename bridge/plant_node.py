@@ -20,13 +20,13 @@ import time
 import numpy as np
 import zenoh
 
-from bridge.codec import (STATE_EXPIRED, STATE_SATURATED, CodecError, DropCounter, State,
+from omniwheel.bridge.codec import (STATE_EXPIRED, STATE_SATURATED, CodecError, DropCounter, State,
                           decode_setpoint, encode_state)
-from bridge.net import Keys, Trace, payload_bytes, publisher, reply_json
-from plant.model import Model
-from plant.robot import Robot
-from plant.simulator import Plant
-from plant.watchdog import Watchdog, WatchdogLimits
+from omniwheel.bridge.net import Keys, Trace, payload_bytes, publisher, reply_json
+from omniwheel.plant.model import Model
+from omniwheel.plant.robot import Robot
+from omniwheel.plant.simulator import Plant
+from omniwheel.plant.watchdog import Watchdog, WatchdogLimits
 
 __all__ = ["PlantNode", "make_watchdog"]
 

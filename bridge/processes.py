@@ -17,7 +17,7 @@ import time
 
 import zenoh
 
-from bridge.net import DEFAULT_ENDPOINT, Keys, check_exposure, install_shutdown, open_client, \
+from omniwheel.bridge.net import DEFAULT_ENDPOINT, Keys, check_exposure, install_shutdown, open_client, \
     open_secure, open_session, zenoh_config
 
 __all__ = ["CONTROL_NICE", "Supervisor", "hardware_priority", "raise_priority", "run_mpc", "run_plant", "run_planner",
@@ -39,7 +39,7 @@ def run_router(args) -> int:
     control policy of docs/security.md), anywhere it is told to listen; without, on loopback
     unless ``--insecure``."""
     if getattr(args, "secure", None):
-        from bridge.security import ROUTER_STATS, DenialLog, load_deployment
+        from omniwheel.bridge.security import ROUTER_STATS, DenialLog, load_deployment
 
         if args.zenoh_config:
             raise ValueError("--secure and --zenoh-config exclude each other: the deployment "
@@ -65,7 +65,7 @@ def run_router(args) -> int:
                          f"({str(exc).split(' at ')[0]}): is the port in use?") from None
     stats = None
     if getattr(args, "secure", None):
-        from bridge.net import reply_json
+        from omniwheel.bridge.net import reply_json
 
         key = f"{dep.prefix}/{ROUTER_STATS}"
         stats = session.declare_queryable(
@@ -129,7 +129,7 @@ def hardware_priority(nice: int | None = CONTROL_NICE) -> str:
 
 
 def run_plant(args, robot) -> int:
-    from bridge.plant_node import PlantNode
+    from omniwheel.bridge.plant_node import PlantNode
 
     hardware_priority(args.nice)
     stop = install_shutdown()
@@ -161,7 +161,7 @@ def _run_node(args, make, banner: str) -> int:
 
 
 def run_planner(args, robot) -> int:
-    from bridge.planner_node import PlannerNode
+    from omniwheel.bridge.planner_node import PlannerNode
 
     return _run_node(args, lambda s: PlannerNode(s, robot, args.id, workers=args.workers,
                                                  prefix=args.prefix),
@@ -169,7 +169,7 @@ def run_planner(args, robot) -> int:
 
 
 def run_mpc(args, robot) -> int:
-    from bridge.mpc_node import MpcNode
+    from omniwheel.bridge.mpc_node import MpcNode
 
     raise_priority(args.nice)
     return _run_node(args, lambda s: MpcNode(s, robot, args.id, args.prefix,
@@ -231,7 +231,7 @@ class Supervisor:
         return out
 
     def spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
-        cmd = [sys.executable, "-m", "bridge.cli", *argv]
+        cmd = [sys.executable, "-m", "omniwheel", *argv]
         out = subprocess.DEVNULL
         if self.log_dir:
             out = open(os.path.join(self.log_dir, f"{name}.log"), "w")
@@ -291,7 +291,7 @@ class Supervisor:
             return open_client(zenoh_config([self.endpoint], mode="client"), wait=wait)
         import argparse
 
-        from bridge.security import ROLES, Identity
+        from omniwheel.bridge.security import ROLES, Identity
 
         ident = Identity(role, (robot or self.ids[0]) if ROLES[role]["bound"] else None)
         args = argparse.Namespace(secure=self.secure, connect=[self.endpoint], listen=[],

@@ -12,7 +12,7 @@ import threading
 
 import zenoh
 
-from bridge.net import Keys, payload_bytes, publisher
+from omniwheel.bridge.net import Keys, payload_bytes, publisher
 
 __all__ = ["LossyRelay"]
 

@@ -219,8 +219,8 @@ class FirmwareEmulator:
 
     def __init__(self, port, robot, preset: str = "realistic", seed: int = 0,
                  rate_factor: float = 1.0):
-        from bridge.plant_node import PUBLISH_PERIOD, make_watchdog
-        from plant.simulator import Plant
+        from omniwheel.bridge.plant_node import PUBLISH_PERIOD, make_watchdog
+        from omniwheel.plant.simulator import Plant
 
         self.port = port
         self.robot = robot
@@ -291,8 +291,8 @@ class RobotBridge:
 
     def __init__(self, session, port, robot, robot_id: str = "r1", prefix: str = "omniwheel",
                  external_pose: bool = False):
-        from bridge.codec import DropCounter
-        from bridge.net import Keys, publisher
+        from omniwheel.bridge.codec import DropCounter
+        from omniwheel.bridge.net import Keys, publisher
 
         self.session = session
         self.port = port
@@ -315,8 +315,8 @@ class RobotBridge:
         self._token = session.liveliness().declare_token(self.keys.alive("robot"))
 
     def _on_setpoint(self, sample) -> None:
-        from bridge.codec import CodecError, decode_setpoint
-        from bridge.net import payload_bytes
+        from omniwheel.bridge.codec import CodecError, decode_setpoint
+        from omniwheel.bridge.net import payload_bytes
 
         try:
             sp = decode_setpoint(payload_bytes(sample), self.n)
@@ -342,7 +342,7 @@ class RobotBridge:
         self.send(speeds, sp.ttl, sp.flags, rows, sp.step)
 
     def _on_pose(self, sample) -> None:
-        from bridge.net import payload_bytes
+        from omniwheel.bridge.net import payload_bytes
 
         data = payload_bytes(sample)
         if len(data) != 24:
@@ -368,7 +368,7 @@ class RobotBridge:
 
     def poll(self) -> int:
         """Read what arrived; publish a State per telemetry frame. Returns the count."""
-        from bridge.codec import State, encode_state
+        from omniwheel.bridge.codec import State, encode_state
 
         waiting = self.port.in_waiting
         if not waiting:

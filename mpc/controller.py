@@ -39,11 +39,11 @@ import osqp
 import scipy.linalg
 import scipy.sparse as sp
 
-from plant.robot import Robot
-from mpc.identify import WheelResponse, identify
-from mpc.prediction import NX, PredictionModel
-from mpc.reference import Reference
-from planner.trajectory import Trajectory
+from omniwheel.plant.robot import Robot
+from omniwheel.mpc.identify import WheelResponse, identify
+from omniwheel.mpc.prediction import NX, PredictionModel
+from omniwheel.mpc.reference import Reference
+from omniwheel.planner.trajectory import Trajectory
 
 __all__ = ["Mpc", "MpcSettings", "MpcTick"]
 
@@ -175,7 +175,7 @@ class Mpc:
     def _envelope_rate(self) -> float:
         """Largest setpoint change per period the motors can follow: the wheel acceleration
         that 90 % of the stall torque on every wheel gives along the hardest body axis."""
-        from plant.model import Model
+        from omniwheel.plant.model import Model
 
         limit = Model(self.robot).wheel_acceleration_limit(0.9 * self.robot.stall_wheel_torque)
         return limit * self.settings.dt

@@ -19,11 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-from plant.robot import Robot
-from mpc.controller import Mpc, MpcSettings
-from mpc.scenario import RunResult, run_closed_loop, run_open_loop
-from planner.core import Planner
-from planner.request import parse_request
+from omniwheel.plant.robot import Robot
+from omniwheel.mpc.controller import Mpc, MpcSettings
+from omniwheel.mpc.scenario import RunResult, run_closed_loop, run_open_loop
+from omniwheel.planner.core import Planner
+from omniwheel.planner.request import parse_request
 
 __all__ = ["SCENARIOS", "ExperimentResult", "markdown_table", "run_paper_experiments"]
 

@@ -25,8 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plant.robot import Robot
-from plant.simulator import Plant
+from omniwheel.plant.robot import Robot
+from omniwheel.plant.simulator import Plant
 
 __all__ = ["WheelResponse", "identify"]
 

@@ -19,10 +19,10 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from plant.compiled import compile_function
-from plant.model import Model
-from plant.robot import Robot
-from mpc.identify import WheelResponse
+from omniwheel.plant.compiled import compile_function
+from omniwheel.plant.model import Model
+from omniwheel.plant.robot import Robot
+from omniwheel.mpc.identify import WheelResponse
 
 __all__ = ["PredictionModel"]
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner.trajectory import Trajectory
+from omniwheel.planner.trajectory import Trajectory
 
 __all__ = ["Reference"]
 

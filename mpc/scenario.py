@@ -19,12 +19,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from plant.robot import Robot
-from plant.simulator import Plant
-from mpc.controller import Mpc, MpcSettings
-from planner.core import Planner
-from planner.request import CircleTask, LineTask, PlanRequest, parse_request
-from planner.trajectory import Trajectory
+from omniwheel.plant.robot import Robot
+from omniwheel.plant.simulator import Plant
+from omniwheel.mpc.controller import Mpc, MpcSettings
+from omniwheel.planner.core import Planner
+from omniwheel.planner.request import CircleTask, LineTask, PlanRequest, parse_request
+from omniwheel.planner.trajectory import Trajectory
 
 __all__ = ["Fault", "RunResult", "nominal_body_velocity", "run_closed_loop", "run_open_loop"]
 
@@ -170,7 +170,7 @@ def run_open_loop(robot: Robot, request, *, seed: int = 0, preset: str = "realis
     if not isinstance(request, PlanRequest):
         request = parse_request(request)
     traj = trajectory or (planner or Planner(robot)).plan(request)
-    from mpc.reference import Reference
+    from omniwheel.mpc.reference import Reference
 
     reference = Reference(traj)
     K = robot.kinematic_matrix

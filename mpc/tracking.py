@@ -10,7 +10,7 @@ states to believe.
   and poses that moved further than the robot can in the stamps' interval. Nothing it drops
   is ever used for control or reported in a metric; the drops are counted by reason.
 
-Both are plain classes with the clock passed in (``bridge.mpc_node`` and ``bridge.client``
+Both are plain classes with the clock passed in (``omniwheel.bridge.mpc_node`` and ``omniwheel.bridge.client``
 decode, call them and encode); tests drive them without processes.
 """
 

@@ -1,12 +1,12 @@
 """planner: optimal control on the eq. 5 dynamics with wheel torque and speed limits.
 
-    from planner import Planner, parse_request, check_trajectory
+    from omniwheel.planner import Planner, parse_request, check_trajectory
 """
 
-from planner.checker import Violation, check_trajectory
-from planner.core import EffectiveLimits, Planner, PlannerOptions, limits_for
-from planner.request import PlanError, PlanRequest, parse_request
-from planner.trajectory import Control, SolverStats, Trajectory
+from omniwheel.planner.checker import Violation, check_trajectory
+from omniwheel.planner.core import EffectiveLimits, Planner, PlannerOptions, limits_for
+from omniwheel.planner.request import PlanError, PlanRequest, parse_request
+from omniwheel.planner.trajectory import Control, SolverStats, Trajectory
 
 __all__ = [
     "Control", "EffectiveLimits", "PlanError", "PlanRequest", "Planner", "PlannerOptions",

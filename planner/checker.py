@@ -1,6 +1,6 @@
 """The public trajectory checker: does a trajectory obey the robot and the request?
 
-    from planner.checker import check_trajectory
+    from omniwheel.planner.checker import check_trajectory
     violations = check_trajectory(robot, trajectory, request)
     assert not violations, violations
 
@@ -35,11 +35,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plant.model import J, Model
-from plant.robot import Robot
-from planner.propagate import Propagator
-from planner.request import CircleTask, LineTask, PlanRequest, PoseTask, WaypointsTask
-from planner.trajectory import Trajectory
+from omniwheel.plant.model import J, Model
+from omniwheel.plant.robot import Robot
+from omniwheel.planner.propagate import Propagator
+from omniwheel.planner.request import CircleTask, LineTask, PlanRequest, PoseTask, WaypointsTask
+from omniwheel.planner.trajectory import Trajectory
 
 __all__ = ["Violation", "check_trajectory"]
 
@@ -94,7 +94,7 @@ def check_trajectory(robot: Robot, traj: Trajectory, request: PlanRequest | None
     state_tolerance : absolute slack on the dynamics defect (m, rad, m/s, rad/s)
     goal_tolerance : absolute slack on start, end and waypoint conditions
     """
-    from planner.core import limits_for
+    from omniwheel.planner.core import limits_for
 
     model, prop = _model(robot)
     if limits is None:

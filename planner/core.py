@@ -19,17 +19,17 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linprog
 
-from plant.model import Model
-from plant.motor import MotorParameters, drive_envelope
-from plant.robot import Robot
-from planner import guess as guesslib
-from planner.checker import check_trajectory
-from planner.problem import Problem, Shape
-from planner.propagate import Propagator
-from planner.request import (CircleTask, LineTask, PlanError, PlanRequest, PoseTask,
+from omniwheel.plant.model import Model
+from omniwheel.plant.motor import MotorParameters, drive_envelope
+from omniwheel.plant.robot import Robot
+from omniwheel.planner import guess as guesslib
+from omniwheel.planner.checker import check_trajectory
+from omniwheel.planner.problem import Problem, Shape
+from omniwheel.planner.propagate import Propagator
+from omniwheel.planner.request import (CircleTask, LineTask, PlanError, PlanRequest, PoseTask,
                              WaypointsTask, nominal_duration, parse_request,
                              validate_against_robot)
-from planner.trajectory import Control, SolverStats, Trajectory
+from omniwheel.planner.trajectory import Control, SolverStats, Trajectory
 
 __all__ = ["EffectiveLimits", "Planner", "PlannerOptions", "limits_for"]
 

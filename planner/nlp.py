@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from plant.compiled import compile_code, compiler
+from omniwheel.plant.compiled import compile_code, compiler
 
 __all__ = ["Nlp", "NlpBuilder"]
 

@@ -38,8 +38,8 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from plant.model import Model
-from planner.nlp import Nlp, NlpBuilder
+from omniwheel.plant.model import Model
+from omniwheel.planner.nlp import Nlp, NlpBuilder
 
 __all__ = ["Problem", "Shape", "SHOOTING_SUBSTEPS", "COLLOCATION_DEGREE"]
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from plant.model import Model
+from omniwheel.plant.model import Model
 
 __all__ = ["Propagator"]
 

@@ -1,4 +1,4 @@
-"""PlanRequest: the typed request of ../shared/PROTOCOL.md, parsed and validated.
+"""PlanRequest: the typed request of the wire contract (docs/protocol.md), parsed and validated.
 
 Every problem raises :class:`PlanError` with ``code = "invalid_request"`` and ``field`` naming
 the offending entry in dotted form (``task.radius``, ``obstacles[1].center``), so a service can

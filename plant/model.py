@@ -33,7 +33,7 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
-from plant.robot import Robot
+from omniwheel.plant.robot import Robot
 
 __all__ = ["J", "Model", "kinematic_matrix"]
 

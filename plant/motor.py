@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plant.ops import NUMPY, Ops
-from plant.robot import Motor
+from omniwheel.plant.ops import NUMPY, Ops
+from omniwheel.plant.robot import Motor
 
 __all__ = [
     "MotorParameters",

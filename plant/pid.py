@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-from plant.ops import NUMPY, Ops
+from omniwheel.plant.ops import NUMPY, Ops
 
 __all__ = ["RPM_PER_RAD_S", "PidOutput", "pid_update"]
 

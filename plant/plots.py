@@ -5,15 +5,15 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.figure import Figure
 
-from plant.robot import Robot
+from omniwheel.plant.robot import Robot
 
 __all__ = ["plot_step_responses"]
 
 
 def plot_step_responses(robot: Robot, preset: str, path, seed: int = 0) -> None:
     """The analogue of the paper's Figure 7: the 170 r/min step for its three gain sets."""
-    from plant.tuning import DURATION, LOG_RATE, PAPER_FIGURE_7, SETPOINT_RPM
-    from plant.wheel_air import WheelRig, settling, step_response
+    from omniwheel.plant.tuning import DURATION, LOG_RATE, PAPER_FIGURE_7, SETPOINT_RPM
+    from omniwheel.plant.wheel_air import WheelRig, settling, step_response
 
     rig = WheelRig.from_robot(robot, preset)
     kp, ki, kd = (np.array(g) for g in zip(*PAPER_FIGURE_7))

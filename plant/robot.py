@@ -270,21 +270,21 @@ class Robot:
     @cached_property
     def kinematic_matrix(self) -> np.ndarray:
         """K, shape (n, 3): wheel speeds [rad/s] = K @ (v1 [m/s], v2 [m/s], omega [rad/s])."""
-        from plant.model import kinematic_matrix  # model depends on this module, not vice versa
+        from omniwheel.plant.model import kinematic_matrix  # model depends on this module, not vice versa
 
         return kinematic_matrix(self)
 
     @cached_property
     def stall_wheel_torque(self) -> float:
         """Wheel torque of the motor at the supply voltage and zero speed [N m]."""
-        from plant.motor import stall_wheel_torque
+        from omniwheel.plant.motor import stall_wheel_torque
 
         return stall_wheel_torque(self.motor)
 
     @cached_property
     def no_load_wheel_speed(self) -> float:
         """Wheel speed at the supply voltage with no load and no friction [rad/s]."""
-        from plant.motor import no_load_wheel_speed
+        from omniwheel.plant.motor import no_load_wheel_speed
 
         return no_load_wheel_speed(self.motor)
 
@@ -324,7 +324,7 @@ def load_robot(path: str | Path | None = None) -> Robot:
         With ``field`` naming the offending entry.
     """
     if path is None:
-        text = resources.files("plant.robots").joinpath(f"{DEFAULT_ROBOT}.toml").read_text()
+        text = resources.files("omniwheel.plant.robots").joinpath(f"{DEFAULT_ROBOT}.toml").read_text()
         source = f"<default robot {DEFAULT_ROBOT}>"
     else:
         p = Path(path)

@@ -33,12 +33,12 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from plant.compiled import compile_function
-from plant.model import Model
-from plant.motor import MotorParameters, current_rate, friction_torque, motor_torque
-from plant.ops import CASADI
-from plant.pid import RPM_PER_RAD_S, pid_update
-from plant.robot import Robot
+from omniwheel.plant.compiled import compile_function
+from omniwheel.plant.model import Model
+from omniwheel.plant.motor import MotorParameters, current_rate, friction_torque, motor_torque
+from omniwheel.plant.ops import CASADI
+from omniwheel.plant.pid import RPM_PER_RAD_S, pid_update
+from omniwheel.plant.robot import Robot
 
 __all__ = ["Plant", "PlantState", "Preset", "Simulator"]
 

@@ -23,8 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plant.pid import RPM_PER_RAD_S
-from plant.wheel_air import WheelRig, settling, step_response
+from omniwheel.plant.pid import RPM_PER_RAD_S
+from omniwheel.plant.wheel_air import WheelRig, settling, step_response
 
 __all__ = [
     "PAPER_CHOICE",

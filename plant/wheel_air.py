@@ -23,10 +23,10 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
-from plant.motor import MotorParameters, current_rate, friction_torque, motor_torque
-from plant.ops import CASADI, NUMPY, Ops
-from plant.pid import RPM_PER_RAD_S, pid_update
-from plant.robot import Robot
+from omniwheel.plant.motor import MotorParameters, current_rate, friction_torque, motor_torque
+from omniwheel.plant.ops import CASADI, NUMPY, Ops
+from omniwheel.plant.pid import RPM_PER_RAD_S, pid_update
+from omniwheel.plant.robot import Robot
 
 __all__ = ["StepLog", "WheelRig", "settling", "step_response"]
 

@@ -14,8 +14,8 @@ else:  # pragma: no cover
 
 from importlib import resources
 
-from plant.model import Model
-from plant.robot import DEFAULT_ROBOT, load_robot
+from omniwheel.plant.model import Model
+from omniwheel.plant.robot import DEFAULT_ROBOT, load_robot
 
 
 @pytest.fixture(scope="session")
@@ -31,7 +31,7 @@ def model(robot):
 @pytest.fixture(scope="session")
 def robot_table():
     """The default robot file as parsed TOML (a fresh deep copy per use via ``copy``)."""
-    text = resources.files("plant.robots").joinpath(f"{DEFAULT_ROBOT}.toml").read_text()
+    text = resources.files("omniwheel.plant.robots").joinpath(f"{DEFAULT_ROBOT}.toml").read_text()
     return tomllib.loads(text)
 
 
@@ -42,21 +42,21 @@ def table(robot_table):
 
 @pytest.fixture(scope="session")
 def ideal_plant(robot):
-    from plant.simulator import Plant
+    from omniwheel.plant.simulator import Plant
 
     return Plant(robot, "ideal", seed=0)
 
 
 @pytest.fixture(scope="session")
 def realistic_plant(robot):
-    from plant.simulator import Plant
+    from omniwheel.plant.simulator import Plant
 
     return Plant(robot, "realistic", seed=0)
 
 
 @pytest.fixture(scope="session")
 def planner(robot):
-    from planner import Planner
+    from omniwheel.planner import Planner
 
     return Planner(robot)
 
@@ -76,7 +76,7 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture(scope="module")
 def free_endpoint():
-    from bridge.demo import free_endpoint as pick
+    from omniwheel.bridge.demo import free_endpoint as pick
 
     return pick()
 
@@ -86,8 +86,8 @@ def deployment_with_client(tmp_path_factory, **kw):
     yield: (supervisor, session, endpoint); both are closed when the generator finishes."""
     import zenoh
 
-    from bridge.demo import free_endpoint
-    from bridge.net import zenoh_config
+    from omniwheel.bridge.demo import free_endpoint
+    from omniwheel.bridge.net import zenoh_config
 
     endpoint = free_endpoint()
     sup = start_deployment(endpoint, tmp_path_factory, **kw)
@@ -100,7 +100,7 @@ def deployment_with_client(tmp_path_factory, **kw):
 
 
 def start_deployment(endpoint, tmp_path_factory, **kw):
-    from bridge.processes import Supervisor
+    from omniwheel.bridge.processes import Supervisor
 
     logs = tmp_path_factory.mktemp("logs")
     sup = Supervisor(endpoint, log_dir=str(logs), **kw)
@@ -112,7 +112,7 @@ def start_deployment(endpoint, tmp_path_factory, **kw):
 def client_session(free_endpoint):
     import zenoh
 
-    from bridge.net import zenoh_config
+    from omniwheel.bridge.net import zenoh_config
 
     session = zenoh.open(zenoh_config([free_endpoint], mode="client"))
     yield session
@@ -130,8 +130,8 @@ def track_at_once(session_of, requests: dict, wheels: int, timeout: float = 120.
     ``session_of(rid)`` (one thread per robot); returns ({rid: RunReport}, [exceptions])."""
     import threading
 
-    from bridge.client import track
-    from bridge.net import Keys
+    from omniwheel.bridge.client import track
+    from omniwheel.bridge.net import Keys
 
     reports, errors = {}, []
 

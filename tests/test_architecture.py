@@ -1,4 +1,5 @@
-"""The math core knows nothing of transport: only bridge/ may import zenoh."""
+"""The math core knows nothing of transport (only bridge/ may import zenoh), and everything
+imports through the one root, ``omniwheel``."""
 
 from __future__ import annotations
 
@@ -15,10 +16,21 @@ def _imports(path: Path) -> set[str]:
     names = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            names |= {a.name.split(".")[0] for a in node.names}
+            names |= {_root(a.name) for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.add(node.module.split(".")[0])
+            names.add(_root(node.module))
     return names
+
+
+def _root(module: str) -> str:
+    """``zenoh.ext`` -> ``zenoh``; ``omniwheel.bridge.net`` -> ``omniwheel.bridge``."""
+    parts = module.split(".")
+    return ".".join(parts[:2]) if parts[0] == "omniwheel" else parts[0]
+
+
+FOLDERS = ["plant", "planner", "mpc", "bridge"]
+SOURCES = sorted(p for d in [*FOLDERS, "omniwheel", "tests", "benchmarks"]
+                 for p in (ROOT / d).rglob("*.py"))
 
 
 @pytest.mark.parametrize("package", ["plant", "planner", "mpc"])
@@ -26,11 +38,21 @@ def test_core_packages_never_import_zenoh_or_bridge(package):
     files = sorted((ROOT / package).rglob("*.py"))
     assert files, f"no sources found in {package}/"
     for path in files:
-        bad = _imports(path) & {"zenoh", "bridge"}
+        bad = _imports(path) & {"zenoh", "omniwheel.bridge"}
         assert not bad, f"{path.relative_to(ROOT)} imports {bad}"
 
 
-def test_the_check_would_catch_an_import(tmp_path):
+def test_nothing_imports_a_folder_as_a_top_level_package():
+    # ``plant`` or ``mpc`` imported bare would load a second copy of a module beside
+    # ``omniwheel.plant`` (two Robot classes) and clash with the PyPI packages of those names.
+    assert SOURCES
+    for path in SOURCES:
+        bad = _imports(path) & set(FOLDERS)
+        assert not bad, f"{path.relative_to(ROOT)} imports {bad} (use omniwheel.{next(iter(bad))})"
+
+
+def test_the_checks_would_catch_an_import(tmp_path):
     p = tmp_path / "x.py"
-    p.write_text("def f():\n    import zenoh.ext\n")
-    assert "zenoh" in _imports(p)
+    p.write_text("def f():\n    import zenoh.ext\n    from omniwheel.bridge.net import Keys\n"
+                 "    from plant.robot import Robot\n")
+    assert {"zenoh", "omniwheel.bridge", "plant"} <= _imports(p)

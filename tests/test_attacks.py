@@ -17,10 +17,10 @@ import time
 import numpy as np
 import pytest
 
-from bridge.client import latest_state, request_plan, track
-from bridge.codec import Setpoint, State, encode_setpoint, encode_state
-from bridge.net import Keys, first_reply
-from plant.model import Model
+from omniwheel.bridge.client import latest_state, request_plan, track
+from omniwheel.bridge.codec import Setpoint, State, encode_setpoint, encode_state
+from omniwheel.bridge.net import Keys, first_reply
+from omniwheel.plant.model import Model
 from test_faults import StateLog, wheels_at_rest
 
 pytestmark = pytest.mark.slow

@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from bridge.cli import main
+from omniwheel.bridge.cli import main
 
 EQ6 = [[21.053, 21.053, 4.764], [-21.053, 21.053, 4.764],
        [-21.053, -21.053, 4.764], [21.053, -21.053, 4.764]]
@@ -19,7 +19,7 @@ EQ6 = [[21.053, 21.053, 4.764], [-21.053, 21.053, 4.764],
 
 def _exe():
     path = shutil.which("omniwheel")
-    return [path] if path else [sys.executable, "-m", "bridge.cli"]
+    return [path] if path else [sys.executable, "-m", "omniwheel"]
 
 
 def run(*args, input=None):
@@ -74,7 +74,7 @@ def _one_line_error(proc, *words):
 def test_bad_robot_file_is_one_line_naming_the_field(tmp_path):
     from importlib import resources
 
-    text = resources.files("plant.robots").joinpath("kilin2017.toml").read_text()
+    text = resources.files("omniwheel.plant.robots").joinpath("kilin2017.toml").read_text()
     bad = tmp_path / "bad.toml"
     bad.write_text(text.replace("radius = 0.0475\nmass = 0.3", "radius = -0.0475\nmass = 0.3", 1))
     _one_line_error(run("robot", "show", "--robot", str(bad)), "wheels[0].radius", "positive")
@@ -144,7 +144,7 @@ def test_service_commands_refuse_bad_arguments_in_one_line(args, words):
 
 
 def test_track_without_a_router_says_so_in_one_line():
-    from bridge.demo import free_endpoint
+    from omniwheel.bridge.demo import free_endpoint
 
     endpoint = free_endpoint()  # nothing listens there
     proc = run("track", '{"task": {"type": "pose", "goal": [1, 0, 0]}}', "--connect", endpoint)
@@ -160,7 +160,7 @@ def test_up_then_track_then_ctrl_c(tmp_path):
     import signal
     import time
 
-    from bridge.demo import free_endpoint
+    from omniwheel.bridge.demo import free_endpoint
 
     endpoint = free_endpoint()
     up = subprocess.Popen([*_exe(), "up", "--listen", endpoint, "--log-dir", str(tmp_path)],

@@ -9,11 +9,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mpc.controller import Mpc
-from mpc.experiments import SCENARIOS
-from mpc.identify import identify
-from mpc.scenario import Fault, run_closed_loop, run_open_loop
-from planner import parse_request
+from omniwheel.mpc.controller import Mpc
+from omniwheel.mpc.experiments import SCENARIOS
+from omniwheel.mpc.identify import identify
+from omniwheel.mpc.scenario import Fault, run_closed_loop, run_open_loop
+from omniwheel.planner import parse_request
 
 
 @pytest.fixture(scope="module")
@@ -136,7 +136,7 @@ def test_plans_without_the_friction_in_their_envelope_leave_no_room_for_feedback
     planned as if the gearbox had no friction tracks at several times the error."""
     import dataclasses
 
-    from planner import Planner, PlannerOptions
+    from omniwheel.planner import Planner, PlannerOptions
 
     frictionless = dataclasses.replace(robot, realism=dataclasses.replace(
         robot.realism, friction_coulomb=0.0, friction_viscous=0.0))

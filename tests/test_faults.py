@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 import zenoh
 
-from bridge.client import latest_state, request_plan, track
-from bridge.codec import decode_state
-from bridge.mpc_node import SEQUENCE_ROWS
-from bridge.net import Keys, payload_bytes, zenoh_config
-from bridge.processes import wait_alive
-from bridge.relay import LossyRelay
-from plant.model import Model
+from omniwheel.bridge.client import latest_state, request_plan, track
+from omniwheel.bridge.codec import decode_state
+from omniwheel.bridge.mpc_node import SEQUENCE_ROWS
+from omniwheel.bridge.net import Keys, payload_bytes, zenoh_config
+from omniwheel.bridge.processes import wait_alive
+from omniwheel.bridge.relay import LossyRelay
+from omniwheel.plant.model import Model
 
 pytestmark = pytest.mark.slow
 CIRCLE = {"task": {"type": "circle", "radius": 0.65, "speed": 1.0, "rotate": True}}
@@ -131,7 +131,7 @@ def test_kill_the_plant_and_the_mpc_aborts_and_says_so(deployment, robot):
 def test_a_run_completes_with_20_percent_of_the_setpoints_lost(tmp_path_factory, robot):
     from conftest import start_deployment
 
-    from bridge.demo import free_endpoint
+    from omniwheel.bridge.demo import free_endpoint
 
     endpoint = free_endpoint()
     sup = start_deployment(endpoint, tmp_path_factory, ids=["r1"], mpc=False)
@@ -181,8 +181,8 @@ def test_sigterm_stops_every_process_within_a_second_wheels_to_rest_first(deploy
 def test_a_failed_start_leaves_no_process_behind(tmp_path):
     """A child that dies at start-up (here: a robot file that does not exist) makes start()
     raise, and the router and every other child it had started are stopped."""
-    from bridge.demo import free_endpoint
-    from bridge.processes import Supervisor
+    from omniwheel.bridge.demo import free_endpoint
+    from omniwheel.bridge.processes import Supervisor
 
     sup = Supervisor(free_endpoint(), robot_file=str(tmp_path / "missing.toml"),
                      log_dir=str(tmp_path))

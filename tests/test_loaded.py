@@ -18,8 +18,8 @@ import sys
 import pytest
 import zenoh
 
-from bridge.client import track
-from bridge.net import Keys, first_reply, zenoh_config
+from omniwheel.bridge.client import track
+from omniwheel.bridge.net import Keys, first_reply, zenoh_config
 
 pytestmark = pytest.mark.slow
 CIRCLE = {"task": {"type": "circle", "radius": 0.65, "speed": 1.0, "rotate": True}}
@@ -39,7 +39,7 @@ def busy_machine():
 def test_the_paper_circle_tracks_on_a_busy_machine(busy_machine, tmp_path_factory, robot):
     from conftest import start_deployment
 
-    from bridge.demo import free_endpoint
+    from omniwheel.bridge.demo import free_endpoint
 
     endpoint = free_endpoint()
     sup = start_deployment(endpoint, tmp_path_factory, ids=["r1"])

@@ -11,10 +11,10 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from plant.model import J, Model
-from plant.motor import friction_torque
-from plant.ops import CASADI
-from plant.robot import robot_from_dict
+from omniwheel.plant.model import J, Model
+from omniwheel.plant.motor import friction_torque
+from omniwheel.plant.ops import CASADI
+from omniwheel.plant.robot import robot_from_dict
 
 
 @pytest.fixture

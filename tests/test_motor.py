@@ -8,9 +8,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from plant.motor import MotorParameters, current_rate, motor_torque, torque_envelope
-from plant.ops import CASADI
-from plant.wheel_air import WheelRig
+from omniwheel.plant.motor import MotorParameters, current_rate, motor_torque, torque_envelope
+from omniwheel.plant.ops import CASADI
+from omniwheel.plant.wheel_air import WheelRig
 
 # As stated in docs/motor.md (derived from Table 1 with C_e = C_m and eta = 0.9).
 NO_LOAD_WHEEL_SPEED = 35.874  # rad/s = 12 / (0.01115 * 30)

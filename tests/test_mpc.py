@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from mpc.controller import Mpc, MpcSettings
-from mpc.identify import identify
-from mpc.prediction import NX
-from planner import Trajectory
+from omniwheel.mpc.controller import Mpc, MpcSettings
+from omniwheel.mpc.identify import identify
+from omniwheel.mpc.prediction import NX
+from omniwheel.planner import Trajectory
 
 
 @pytest.fixture(scope="session")

@@ -8,10 +8,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from plant.ops import CASADI, NUMPY
-from plant.pid import pid_update
-from plant.tuning import PAPER_FIGURE_7
-from plant.wheel_air import WheelRig, settling, step_response
+from omniwheel.plant.ops import CASADI, NUMPY
+from omniwheel.plant.pid import pid_update
+from omniwheel.plant.tuning import PAPER_FIGURE_7
+from omniwheel.plant.wheel_air import WheelRig, settling, step_response
 
 gain = st.floats(min_value=0.0, max_value=1e3, allow_nan=False)
 signal = st.floats(min_value=-1e5, max_value=1e5, allow_nan=False)

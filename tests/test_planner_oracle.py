@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from planner import check_trajectory, parse_request
+from omniwheel.planner import check_trajectory, parse_request
 
 D = 0.5  # m
 TAU = 0.1  # N m, a box small enough that the speed-dependent envelope never binds

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from planner import PlanError, parse_request
+from omniwheel.planner import PlanError, parse_request
 
 GOOD = {"task": {"type": "pose", "goal": [1.0, 0.0, 0.0]}}
 

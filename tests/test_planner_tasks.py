@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from planner import check_trajectory, parse_request
+from omniwheel.planner import check_trajectory, parse_request
 
 
 def checked(planner, plan_limits, request, **kw):
@@ -129,7 +129,7 @@ def test_a_waypoint_reached_while_still_turning_is_judged_where_it_is_met(robot)
     """Regression: at a lower speed share the plan reaches the last waypoint's position while
     still turning into its heading, then turns on the spot. The checker judged the heading at
     the nearest position (2.85 mm-rad off) and the planner refused its own optimal plan."""
-    from planner import Planner, PlannerOptions
+    from omniwheel.planner import Planner, PlannerOptions
 
     planner = Planner(robot, PlannerOptions(speed_fraction=0.8))
     doc = {"task": {"type": "waypoints",

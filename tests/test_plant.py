@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from plant.simulator import Plant, PlantState, Simulator
+from omniwheel.plant.simulator import Plant, PlantState, Simulator
 
 V, DURATION = 0.5, 2.0
 HEADINGS = [n * 30 for n in range(13)]
@@ -128,8 +128,8 @@ def test_native_code_and_casadi_vm_agree(robot, tmp_path):
     """The compiled tick (plant.compiled) gives the same numbers as CasADi's VM."""
     code = (
         "import numpy as np\n"
-        "from plant.robot import load_robot\n"
-        "from plant.simulator import Plant\n"
+        "from omniwheel.plant.robot import load_robot\n"
+        "from omniwheel.plant.simulator import Plant\n"
         "r = load_robot(); p = Plant(r, 'realistic', seed=3)\n"
         "s = p.step(p.initial_state(), r.kinematic_matrix @ [0.3, -0.2, 0.5], 0.5)\n"
         "np.save(%r, s.x)\n"

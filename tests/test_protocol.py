@@ -11,10 +11,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bridge.codec import (SETPOINT_STOP, STATE_EXPIRED, STATE_SATURATED, CodecError, Setpoint,
+from omniwheel.bridge.codec import (SETPOINT_STOP, STATE_EXPIRED, STATE_SATURATED, CodecError, Setpoint,
                           State, decode_setpoint, decode_state, encode_setpoint, encode_state)
-from bridge.net import Keys
-from planner import PlanError, Trajectory, parse_request
+from omniwheel.bridge.net import Keys
+from omniwheel.planner import PlanError, Trajectory, parse_request
 
 
 def test_setpoint_layout_byte_by_byte():

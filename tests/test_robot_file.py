@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from plant.robot import RobotFileError, load_robot, robot_from_dict
+from omniwheel.plant.robot import RobotFileError, load_robot, robot_from_dict
 
 # Eq. 6 of the paper, rows = wheels 1..4, columns = v1, v2, omega.
 EQ6 = np.array([

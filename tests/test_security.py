@@ -25,11 +25,11 @@ import zenoh
 
 from conftest import TWO_LINES, track_at_once
 
-from bridge.client import latest_state, track
-from bridge.codec import Setpoint, encode_setpoint
-from bridge.demo import SHOWCASE, free_endpoint
-from bridge.net import Keys, open_secure, zenoh_config
-from bridge.security import (DenialLog, Identity, SecurityError, acl_config, check_certificate,
+from omniwheel.bridge.client import latest_state, track
+from omniwheel.bridge.codec import Setpoint, encode_setpoint
+from omniwheel.bridge.demo import SHOWCASE, free_endpoint
+from omniwheel.bridge.net import Keys, open_secure, zenoh_config
+from omniwheel.bridge.security import (DenialLog, Identity, SecurityError, acl_config, check_certificate,
                              grants, init_deployment, is_loopback, load_deployment, may)
 
 GOAL_RMS, GOAL_HEADING = 0.01, math.radians(0.5)
@@ -178,7 +178,7 @@ def test_unsecured_peers_listen_on_loopback_only():
 
 
 def _cli(*argv, timeout=60.0):
-    return subprocess.run([sys.executable, "-m", "bridge.cli", *argv], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "omniwheel", *argv], capture_output=True,
                           text=True, timeout=timeout)
 
 
@@ -191,7 +191,7 @@ def _session(root, endpoint, role, robot=None):
 @pytest.fixture(scope="module")
 def secured(tmp_path_factory):
     """A secured deployment of two robots (user/password), `omniwheel up`'s processes."""
-    from bridge.processes import Supervisor
+    from omniwheel.bridge.processes import Supervisor
 
     root = tmp_path_factory.mktemp("secure") / "dep"
     endpoint = free_endpoint()
@@ -224,7 +224,7 @@ class Wheels:
         self._sub = session.declare_subscriber(Keys(robot_id).state, self._on)
 
     def _on(self, sample):
-        from bridge.codec import decode_state
+        from omniwheel.bridge.codec import decode_state
 
         st = decode_state(sample.payload.to_bytes(), WHEELS)
         self.latest = st
@@ -368,7 +368,7 @@ def test_forged_status_and_foreign_cancel_leave_the_run_alone(secured, robot):
     finally:
         stop.set()
     # the client's outcome is the MPC's own record of the run, never a forged one
-    from bridge.client import run_outcome
+    from omniwheel.bridge.client import run_outcome
 
     truth = run_outcome(get("operator", "r1"), Keys("r1"), report.run)
     assert truth is not None and truth["state"] in ("done", "degraded"), truth
@@ -405,7 +405,7 @@ def test_tls_refuses_anonymous_and_foreign_certificates(tmp_path):
     root, foreign = tmp_path / "dep", tmp_path / "foreign"
     init_deployment(root, ids=["r1"], tls=True, endpoint=endpoint)
     init_deployment(foreign, ids=["r1"], tls=True, endpoint=endpoint)
-    router = subprocess.Popen([sys.executable, "-m", "bridge.cli", "router", "--secure",
+    router = subprocess.Popen([sys.executable, "-m", "omniwheel", "router", "--secure",
                                str(root)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                               text=True)
     try:
@@ -464,7 +464,7 @@ def test_secured_demo_runs_end_to_end_and_reports_honestly(tmp_path):
 
 def test_insecure_allows_a_network_listener_with_a_warning(capsys):
     """Checked on the configuration alone: no test process listens beyond loopback."""
-    from bridge.net import check_exposure
+    from omniwheel.bridge.net import check_exposure
 
     conf = zenoh_config(listen=["tcp/0.0.0.0:7447"], mode="router")
     with pytest.raises(SecurityError, match="--secure DIR"):

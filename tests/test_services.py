@@ -18,11 +18,11 @@ from hypothesis import strategies as st
 
 from conftest import TWO_LINES, track_at_once
 
-from bridge.client import request_plan, track
-from bridge.codec import Setpoint, State, encode_setpoint, encode_state
-from bridge.demo import SHOWCASE
-from bridge.net import Keys, zenoh_config
-from planner import PlanError, check_trajectory, parse_request
+from omniwheel.bridge.client import request_plan, track
+from omniwheel.bridge.codec import Setpoint, State, encode_setpoint, encode_state
+from omniwheel.bridge.demo import SHOWCASE
+from omniwheel.bridge.net import Keys, zenoh_config
+from omniwheel.planner import PlanError, check_trajectory, parse_request
 
 GOAL_RMS, GOAL_HEADING = 0.01, math.radians(0.5)
 pytestmark = pytest.mark.slow

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from mpc.tracking import RunState, StateGate, Tolerances, TrackRun, parse_tolerances
+from omniwheel.mpc.tracking import RunState, StateGate, Tolerances, TrackRun, parse_tolerances
 
 
 def test_a_run_within_its_tolerances_is_done():

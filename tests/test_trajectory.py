@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from planner import Trajectory, check_trajectory, parse_request
+from omniwheel.planner import Trajectory, check_trajectory, parse_request
 
 REQUEST = {"task": {"type": "pose", "goal": [1.2, 0.4, 0.5]},
            "obstacles": [{"type": "circle", "center": [0.6, 0.45], "radius": 0.15}]}

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from plant.watchdog import Watchdog, WatchdogLimits
+from omniwheel.plant.watchdog import Watchdog, WatchdogLimits
 
 N, LIMIT, DECEL, TICK = 4, 32.0, 84.6, 0.005
 SPEEDS = np.array([10.0, -10.0, 5.0, -5.0])
