@@ -47,9 +47,9 @@ def _load_robot(path):
 
 def robot_summary(robot) -> dict:
     """The ``omniwheel robot show --json`` document."""
-    from omniwheel.plant.model import Model
+    from omniwheel.plant.model import model_for
 
-    model = Model(robot)
+    model = model_for(robot)
     m = robot.motor
     return {
         "name": robot.name,

@@ -32,28 +32,11 @@ from pathlib import Path
 
 import zenoh
 
-__all__ = ["DEFAULT_ENDPOINT", "Keys", "add_zenoh_arguments", "first_reply", "install_shutdown",
+from omniwheel.bridge.keys import DEFAULT_ENDPOINT, DEFAULT_PREFIX, Keys
+
+__all__ = ["DEFAULT_ENDPOINT", "Keys", "first_reply", "install_shutdown",
            "open_client", "open_secure", "open_session", "publisher", "zenoh_config"]
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-DEFAULT_PREFIX = "omniwheel"
-
-
-def add_zenoh_arguments(parser) -> None:
-    g = parser.add_argument_group("zenoh")
-    g.add_argument("--connect", metavar="ENDPOINT", action="append", default=[],
-                   help=f"endpoint to connect to (repeatable; default {DEFAULT_ENDPOINT})")
-    g.add_argument("--listen", metavar="ENDPOINT", action="append", default=[],
-                   help="endpoint to listen on (repeatable)")
-    g.add_argument("--zenoh-config", metavar="FILE.json5",
-                   help="a zenoh configuration file, taken as it is")
-    g.add_argument("--prefix", default=DEFAULT_PREFIX, help="key prefix (default omniwheel)")
-    g.add_argument("--secure", metavar="DIR",
-                   help="open the session with this process' credentials from a deployment "
-                        "written by `omniwheel secure init DIR` (docs/security.md)")
-    g.add_argument("--insecure", action="store_true",
-                   help="allow listening on a non-loopback address without --secure (anyone "
-                        "who reaches it can drive the robots)")
 
 
 def zenoh_config(connect=(), listen=(), config_file: str | None = None,
@@ -225,41 +208,6 @@ def _accepts_tcp(endpoint: str) -> bool:
             return True
     except (OSError, ValueError):
         return False
-
-
-@dataclass(frozen=True)
-class Keys:
-    """The key space of PROTOCOL.md for robot ``robot_id`` (``*`` matches every robot)."""
-
-    robot_id: str
-    prefix: str = DEFAULT_PREFIX
-
-    def __post_init__(self):
-        bad = set("/*?#$ ") & set(self.robot_id) - ({"*"} if self.robot_id == "*" else set())
-        if not self.robot_id or bad:
-            raise ValueError(f"robot id {self.robot_id!r} must be a non-empty name without "
-                             "/, *, ?, #, $ or spaces")
-
-    def _k(self, name: str) -> str:
-        return f"{self.prefix}/{self.robot_id}/{name}"
-
-    plan = property(lambda self: self._k("plan"))
-    track = property(lambda self: self._k("track"))
-    status = property(lambda self: self._k("status"))
-    setpoint = property(lambda self: self._k("setpoint"))
-    state = property(lambda self: self._k("state"))
-    pose = property(lambda self: self._k("pose"))  # extension: external pose source
-
-    def alive(self, role: str) -> str:
-        return self._k(f"alive/{role}")
-
-    def stats(self, role: str) -> str:  # extension: counters of a process, JSON
-        return self._k(f"stats/{role}")
-
-    @staticmethod
-    def robot_of(key: str, prefix: str = DEFAULT_PREFIX) -> str:
-        parts = str(key).split("/")
-        return parts[1] if len(parts) > 2 and parts[0] == prefix else ""
 
 
 def first_reply(session: zenoh.Session, key: str, payload: bytes | None = None,

@@ -7,7 +7,7 @@ the one it publishes in State: a setpoint is held from its arrival for its ttl c
 robot file's ``limits.setpoint_ttl`` (or plays out its sequence), a stamp further than
 ``limits.clock_skew`` from the plant's clock is dropped, and an expired hold or "stop now"
 brings the wheels to rest at the torque-limited wheel deceleration
-(``Model.wheel_acceleration_limit`` at 90 % of the stall torque), never by a step. Malformed
+(``Model.stop_deceleration``: the stop policy), never by a step. Malformed
 setpoints are dropped and counted; the counters answer on ``<prefix>/<id>/stats/plant``.
 """
 
@@ -23,7 +23,7 @@ import zenoh
 from omniwheel.bridge.codec import (STATE_EXPIRED, STATE_SATURATED, CodecError, DropCounter, State,
                           decode_setpoint, encode_state)
 from omniwheel.bridge.net import Keys, Trace, payload_bytes, publisher, reply_json
-from omniwheel.plant.model import Model
+from omniwheel.plant.model import model_for
 from omniwheel.plant.robot import Robot
 from omniwheel.plant.simulator import Plant
 from omniwheel.plant.watchdog import Watchdog, WatchdogLimits
@@ -37,9 +37,9 @@ PUBLISH_PERIOD = 0.01  # s of simulated time (100 Hz)
 
 def make_watchdog(robot: Robot, ttl_max: float | None = None) -> Watchdog:
     """The robot's watchdog: its wheel speed clamp, ttl clamp (the robot file's, or the
-    shorter ``ttl_max``) and skew bound from the robot file, the ramp at 90 % of the stall
-    torque."""
-    decel = Model(robot).wheel_acceleration_limit(0.9 * robot.stall_wheel_torque)
+    shorter ``ttl_max``) and skew bound from the robot file, the stop policy's ramp
+    (``Model.stop_deceleration``)."""
+    decel = model_for(robot).stop_deceleration
     clamp = robot.limits.setpoint_ttl if ttl_max is None else min(ttl_max,
                                                                  robot.limits.setpoint_ttl)
     return Watchdog(robot.n_wheels, robot.limits.wheel_speed, decel,

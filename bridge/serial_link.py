@@ -39,6 +39,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from omniwheel.plant.model import to_world
+
 __all__ = ["FirmwareEmulator", "FrameParser", "RobotBridge", "TYPE_SEQUENCE", "TYPE_SETPOINT",
            "TYPE_TELEMETRY", "sequence_payload", "crc16", "encode_frame", "setpoint_payload", "telemetry_payload"]
 
@@ -384,9 +386,7 @@ class RobotBridge:
             if self._last_stamp is not None and stamp > self._last_stamp:
                 dt = stamp - self._last_stamp
                 phi = self.pose[2] + 0.5 * dt * xi[2]
-                c, s = np.cos(phi), np.sin(phi)
-                self.pose = self.pose + dt * np.array([c * xi[0] - s * xi[1],
-                                                       s * xi[0] + c * xi[1], xi[2]])
+                self.pose = self.pose + dt * np.r_[to_world(phi, xi[0:2]), xi[2]]
             self._last_stamp = stamp
             pose = self._external if (self.external_pose and self._external is not None) \
                 else self.pose

@@ -39,6 +39,7 @@ import osqp
 import scipy.linalg
 import scipy.sparse as sp
 
+from omniwheel.plant.model import model_for
 from omniwheel.plant.robot import Robot
 from omniwheel.mpc.identify import WheelResponse, identify
 from omniwheel.mpc.prediction import NX, PredictionModel
@@ -174,11 +175,8 @@ class Mpc:
 
     def _envelope_rate(self) -> float:
         """Largest setpoint change per period the motors can follow: the wheel acceleration
-        that 90 % of the stall torque on every wheel gives along the hardest body axis."""
-        from omniwheel.plant.model import Model
-
-        limit = Model(self.robot).wheel_acceleration_limit(0.9 * self.robot.stall_wheel_torque)
-        return limit * self.settings.dt
+        of the stop policy (:attr:`Model.stop_deceleration`)."""
+        return model_for(self.robot).stop_deceleration * self.settings.dt
 
     # ------------------------------------------------------------------ QP pattern
 

@@ -23,6 +23,7 @@ from omniwheel.plant.robot import Robot
 from omniwheel.mpc.controller import Mpc, MpcSettings
 from omniwheel.mpc.scenario import RunResult, run_closed_loop, run_open_loop
 from omniwheel.planner.core import Planner
+from omniwheel.planner.nominal import nominal_path
 from omniwheel.planner.request import parse_request
 
 __all__ = ["SCENARIOS", "ExperimentResult", "markdown_table", "run_paper_experiments"]
@@ -135,12 +136,8 @@ def _band(ax, runs: list[RunResult], color: str, label: str) -> None:
 
 def _theory(name: str, t: np.ndarray) -> np.ndarray:
     """The paper's theoretical trajectory (instant start), sampled at t."""
-    task = SCENARIOS[name]["task"]
-    if task["type"] == "line":
-        th = math.radians(task["heading_deg"])
-        return np.column_stack([task["speed"] * t * math.cos(th), task["speed"] * t * math.sin(th)])
-    a = task["speed"] * t / task["radius"]
-    return np.column_stack([task["radius"] * np.sin(a), task["radius"] * (1 - np.cos(a))])
+    request = parse_request(SCENARIOS[name])
+    return nominal_path(request.task, request.start_pose, t)
 
 
 def plot_figures(results: list[ExperimentResult], robot: Robot, out: Path) -> list[Path]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from omniwheel.plant.model import to_world
 from omniwheel.planner.trajectory import Trajectory
 
 __all__ = ["Reference"]
@@ -56,5 +57,4 @@ def _twist_displacement(phi0: float, xi: np.ndarray, tau: np.ndarray) -> np.ndar
     # int_0^tau R(w s) ds @ v = [[s, -c1], [c1, s]] @ v, then rotate by phi0
     bx = s * xi[0] - c1 * xi[1]
     by = c1 * xi[0] + s * xi[1]
-    c, sn = np.cos(phi0), np.sin(phi0)
-    return np.column_stack([c * bx - sn * by, sn * bx + c * by, wt])
+    return np.column_stack([*to_world(phi0, np.stack([bx, by])), wt])

@@ -23,10 +23,11 @@ from omniwheel.plant.robot import Robot
 from omniwheel.plant.simulator import Plant
 from omniwheel.mpc.controller import Mpc, MpcSettings
 from omniwheel.planner.core import Planner
-from omniwheel.planner.request import CircleTask, LineTask, PlanRequest, parse_request
+from omniwheel.planner.nominal import nominal_twist
+from omniwheel.planner.request import PlanRequest, parse_request
 from omniwheel.planner.trajectory import Trajectory
 
-__all__ = ["Fault", "RunResult", "nominal_body_velocity", "run_closed_loop", "run_open_loop"]
+__all__ = ["Fault", "RunResult", "run_closed_loop", "run_open_loop"]
 
 
 @dataclass(frozen=True)
@@ -149,20 +150,6 @@ def run_closed_loop(robot: Robot, request, *, seed: int = 0, preset: str = "real
                      ticks, traj)
 
 
-def nominal_body_velocity(task, start_heading: float, t: float) -> np.ndarray:
-    """The task's nominal body velocity at ``t`` (instant start), as the paper fed eq. 6."""
-    if isinstance(task, LineTask):
-        th = math.radians(task.heading_deg) - start_heading
-        return np.array([task.speed * math.cos(th), task.speed * math.sin(th), 0.0])
-    if isinstance(task, CircleTask):
-        sense = -1.0 if task.clockwise else 1.0
-        if task.rotate:
-            return np.array([task.speed, 0.0, sense * task.speed / task.radius])
-        a = sense * task.speed * t / task.radius  # the tangent has turned by a
-        return np.array([task.speed * math.cos(a), task.speed * math.sin(a), 0.0])
-    raise ValueError("open loop runs the paper's line and circle tasks")
-
-
 def run_open_loop(robot: Robot, request, *, seed: int = 0, preset: str = "realistic",
                   trajectory: Trajectory | None = None, planner: Planner | None = None,
                   dt: float = 0.02, name: str = "", fault: Fault | None = None) -> RunResult:
@@ -179,7 +166,7 @@ def run_open_loop(robot: Robot, request, *, seed: int = 0, preset: str = "realis
     state = plant.initial_state(request.start_pose, request.start_velocity)
 
     def setpoint_of(t, st):
-        return K @ nominal_body_velocity(request.task, phi0, t)
+        return K @ nominal_twist(request.task, phi0, t)[0]
 
     def reference_at(t):
         return reference.states([t])[0][0]

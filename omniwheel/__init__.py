@@ -51,7 +51,13 @@ _EXPORTS = {
     "run_open_loop": "omniwheel.mpc.scenario",
 }
 
-__all__ = ["__version__", *sorted(_EXPORTS)]
+__all__ = [
+    "__version__",
+    "Model", "Mpc", "MpcSettings", "PlanError", "PlanRequest", "Planner", "PlannerOptions",
+    "Plant", "Preset", "Robot", "RobotFileError", "RunResult", "Trajectory", "check_trajectory",
+    "load_robot", "model_for", "parse_request", "robot_from_dict", "run_closed_loop",
+    "run_open_loop",
+]
 
 if TYPE_CHECKING:
     from omniwheel.mpc.controller import Mpc, MpcSettings

@@ -4,7 +4,8 @@
 """
 
 from omniwheel.planner.checker import Violation, check_trajectory
-from omniwheel.planner.core import EffectiveLimits, Planner, PlannerOptions, limits_for
+from omniwheel.planner.core import Planner, PlannerOptions
+from omniwheel.planner.limits import EffectiveLimits, limits_for
 from omniwheel.planner.request import PlanError, PlanRequest, parse_request
 from omniwheel.planner.trajectory import Control, SolverStats, Trajectory
 

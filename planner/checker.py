@@ -32,18 +32,24 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
-
-from omniwheel.plant.model import J, Model
-from omniwheel.plant.robot import Robot
+from omniwheel.planner.limits import limits_for
 from omniwheel.planner.propagate import Propagator
-from omniwheel.planner.request import CircleTask, LineTask, PlanRequest, PoseTask, WaypointsTask
+from omniwheel.planner.request import (
+    CircleTask,
+    LineTask,
+    PlanRequest,
+    PoseTask,
+    WaypointsTask,
+)
 from omniwheel.planner.trajectory import Trajectory
+from omniwheel.plant.model import model_for
+from omniwheel.plant.robot import Robot
 
 __all__ = ["Violation", "check_trajectory"]
 
-_MODELS: dict[int, tuple[Robot, Model, Propagator]] = {}
 
 
 @dataclass(frozen=True)
@@ -65,16 +71,10 @@ class Violation:
                 f"{self.limit:.4g}" + (f" ({self.detail})" if self.detail else ""))
 
 
-def _model(robot: Robot):
-    key = id(robot)
-    hit = _MODELS.get(key)
-    if hit is None or hit[0] is not robot:
-        model = Model(robot)
-        hit = (robot, model, Propagator(model, max_step=6.25e-4))
-        if len(_MODELS) > 8:
-            _MODELS.clear()
-        _MODELS[key] = hit
-    return hit[1], hit[2]
+@lru_cache(maxsize=16)
+def _fine_propagator(robot: Robot) -> Propagator:
+    """The checker's propagator of ``robot``: four times finer steps than the planner's."""
+    return Propagator(model_for(robot), max_step=6.25e-4)
 
 
 def check_trajectory(robot: Robot, traj: Trajectory, request: PlanRequest | None = None, *,
@@ -88,15 +88,14 @@ def check_trajectory(robot: Robot, traj: Trajectory, request: PlanRequest | None
     robot : the robot description
     traj : the trajectory (for example ``Trajectory.from_json(reply)``)
     request : its PlanRequest; adds the request's limits, obstacles, start and goal
-    limits : :class:`planner.core.EffectiveLimits` to judge against; default the robot's
+    limits : :class:`omniwheel.planner.limits.EffectiveLimits` to judge against; default the robot's
         physical limits tightened by the request's
     limit_tolerance : relative slack on every limit
     state_tolerance : absolute slack on the dynamics defect (m, rad, m/s, rad/s)
     goal_tolerance : absolute slack on start, end and waypoint conditions
     """
-    from omniwheel.planner.core import limits_for
 
-    model, prop = _model(robot)
+    model, prop = model_for(robot), _fine_propagator(robot)
     if limits is None:
         limits = limits_for(robot, request, 1.0)
     out: list[Violation] = []
@@ -158,8 +157,8 @@ def check_trajectory(robot: Robot, traj: Trajectory, request: PlanRequest | None
         for w_idx, t_side in ((slice(0, -1), grid[:-1]), (slice(1, None), grid[1:])):
             xs = states[w_idx]
             xdot = np.array(model.ode_fn(xs.T, seg_tau.T)).T
-            a = xdot[:, 3:5] + xs[:, 5:6] * (xs[:, 3:5] @ J.T)
-            acc.append(np.linalg.norm(a, axis=1))
+            a = model.body_acceleration(xs[:, 3:6].T, xdot[:, 3:6].T)
+            acc.append(np.linalg.norm(a, axis=0))
         worst("body_acceleration", np.concatenate(acc)[:, None], limits.body_acceleration,
               np.concatenate([grid[:-1], grid[1:]]), index=False)
 

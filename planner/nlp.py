@@ -11,7 +11,6 @@ from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
-
 from omniwheel.plant.compiled import compile_code, compiler
 
 __all__ = ["Nlp", "NlpBuilder"]

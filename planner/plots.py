@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle
-
-from omniwheel.plant.robot import Robot
+from omniwheel.planner.limits import limits_for
 from omniwheel.planner.request import PlanRequest
 from omniwheel.planner.trajectory import Trajectory
+from omniwheel.plant.robot import Robot
 
 __all__ = ["plot_trajectory", "draw_path"]
 
@@ -39,7 +39,6 @@ def draw_path(ax, robot: Robot, traj: Trajectory, request: PlanRequest | None = 
 def plot_trajectory(robot: Robot, traj: Trajectory, path, request: PlanRequest | None = None,
                     limits=None, title: str | None = None) -> None:
     """Path, wheel speeds and wheel torques against their limits, saved to ``path``."""
-    from omniwheel.planner.core import limits_for
 
     limits = limits or limits_for(robot, request)
     fig = Figure(figsize=(12, 5.5), layout="constrained")

@@ -37,9 +37,8 @@ from typing import Literal
 
 import casadi as ca
 import numpy as np
-
-from omniwheel.plant.model import Model
 from omniwheel.planner.nlp import Nlp, NlpBuilder
+from omniwheel.plant.model import Model, rk4, to_world
 
 __all__ = ["Problem", "Shape", "SHOOTING_SUBSTEPS", "COLLOCATION_DEGREE"]
 
@@ -130,14 +129,7 @@ class Problem:
         # -------------------------------------------------------------- dynamics
         extra_points = None
         if shape.transcription == "multiple_shooting":
-            y = xs
-            dt = hs / SHOOTING_SUBSTEPS
-            for _ in range(SHOOTING_SUBSTEPS):
-                k1 = ode(y, us)
-                k2 = ode(y + 0.5 * dt * k1, us)
-                k3 = ode(y + 0.5 * dt * k2, us)
-                k4 = ode(y + dt * k3, us)
-                y = y + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            y = rk4(ode, xs, hs, us, steps=SHOOTING_SUBSTEPS)
             step = ca.Function("rk4", [xs, us, hs], [y]).map(N)
             b.constrain("dynamics", X1 - step(X0, U, H))
         else:
@@ -162,7 +154,7 @@ class Problem:
         if shape.body_speed:
             b.constrain("body_speed", X[3, :] ** 2 + X[4, :] ** 2)
         if shape.body_acceleration:
-            a = f[3:5] + xs[5] * ca.vertcat(-xs[4], xs[3])  # body frame; |a| is frame-free
+            a = model.body_acceleration(xs[3:6], f[3:6])  # body frame; |a| is frame-free
             acc = ca.Function("acc", [xs, us], [ca.sumsqr(a)]).map(N)
             b.constrain("body_acceleration", ca.vertcat(acc(X0, U), acc(X1, U)))
         if shape.obstacle_slots:
@@ -203,8 +195,7 @@ class Problem:
     def _declare_path(self, b: NlpBuilder, shape: Shape):
         x = ca.SX.sym("x", 6)
         px, heading = x[0:2], x[2]
-        c, s = ca.cos(x[2]), ca.sin(x[2])
-        vel_world = ca.vertcat(c * x[3] - s * x[4], s * x[3] + c * x[4])
+        vel_world = to_world(heading, x[3:5])
         if shape.kind == "line":
             geometry = b.parameter("line", 6)  # origin (2), unit direction (2), heading, speed
             g = ca.SX.sym("g", 6)
@@ -225,9 +216,8 @@ class Problem:
             along = ca.dot(vel_world, tangent)
             if shape.rotate:
                 # the body keeps its angle to the radius: sin(phi - theta - delta0) = 0
-                want = ca.vertcat(ca.cos(delta0) * radial[0] - ca.sin(delta0) * radial[1],
-                                  ca.sin(delta0) * radial[0] + ca.cos(delta0) * radial[1])
-                heading_err = want[0] * s - want[1] * c
+                want = to_world(delta0, radial)  # the radius turned by delta0
+                heading_err = want[0] * ca.sin(heading) - want[1] * ca.cos(heading)
             else:
                 heading_err = heading - phi0
         errors = ca.Function("path_errors", [x, g], [ca.vertcat(cross, heading_err,

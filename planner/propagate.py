@@ -9,8 +9,7 @@ from __future__ import annotations
 
 import casadi as ca
 import numpy as np
-
-from omniwheel.plant.model import Model
+from omniwheel.plant.model import Model, rk4
 
 __all__ = ["Propagator"]
 
@@ -32,14 +31,7 @@ class Propagator:
         x = ca.SX.sym("x", 6)
         u = ca.SX.sym("u", model.n)
         h = ca.SX.sym("h")
-        y = x
-        dt = h / substeps
-        for _ in range(substeps):
-            k1 = model.ode_fn(y, u)
-            k2 = model.ode_fn(y + 0.5 * dt * k1, u)
-            k3 = model.ode_fn(y + 0.5 * dt * k2, u)
-            k4 = model.ode_fn(y + dt * k3, u)
-            y = y + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        y = rk4(model.ode_fn, x, h, u, steps=substeps)
         self._steps_per_call = substeps
         self._chunk = ca.Function("segment", [x, u, h], [y]).mapaccum("segments", _CHUNK)
 

@@ -28,17 +28,57 @@ matrix is the Hessian of the kinetic energy and that energy is conserved with ze
 
 from __future__ import annotations
 
-from functools import cached_property
+from functools import cached_property, lru_cache
+from typing import Any, Callable
 
 import casadi as ca
 import numpy as np
 
 from omniwheel.plant.robot import Robot
 
-__all__ = ["J", "Model", "kinematic_matrix"]
+__all__ = ["J", "STOP_TORQUE_FRACTION", "Model", "kinematic_matrix", "model_for", "rk4",
+           "to_body", "to_world"]
 
 #: Rotation by +90 degrees: ``J r`` is ``omega x r`` for unit ``omega`` about the vertical.
 J = np.array([[0.0, -1.0], [1.0, 0.0]])
+
+#: The stop policy: wheels ramp to rest (and setpoints change at most) at the wheel
+#: acceleration this share of the stall torque on every wheel gives along the hardest body
+#: axis (:attr:`Model.stop_deceleration`), so the motors can always follow the ramp.
+STOP_TORQUE_FRACTION = 0.9
+
+_SYMBOLIC = (ca.SX, ca.MX, ca.DM)
+
+
+def to_world(phi: Any, v: Any) -> Any:
+    """Body-frame planar vector ``v = (v1, v2)`` in the world frame: ``R(phi) v``.
+
+    CasADi symbols give a CasADi column; NumPy arrays broadcast (``phi`` of shape (N,) with
+    ``v`` of shape (2, N) rotates N vectors) and give an array of shape (2, ...)."""
+    if isinstance(phi, _SYMBOLIC) or isinstance(v, _SYMBOLIC):
+        c, s = ca.cos(phi), ca.sin(phi)
+        return ca.vertcat(c * v[0] - s * v[1], s * v[0] + c * v[1])
+    c, s = np.cos(phi), np.sin(phi)
+    return np.stack([c * v[0] - s * v[1], s * v[0] + c * v[1]])
+
+
+def to_body(phi: Any, v: Any) -> Any:
+    """World-frame planar vector ``v`` in the body frame at heading ``phi``: ``R(phi)^T v``."""
+    return to_world(-phi, v)
+
+
+def rk4(f: Callable[..., Any], y: Any, h: Any, *args: Any, steps: int = 1) -> Any:
+    """``steps`` classical Runge-Kutta steps of ``y' = f(y, *args)`` over ``h`` in all, with
+    ``args`` held: the one integrator of the project (plant, planner shooting, propagation).
+    Works on CasADi expressions and on NumPy arrays alike."""
+    dt = h / steps
+    for _ in range(steps):
+        k1 = f(y, *args)
+        k2 = f(y + 0.5 * dt * k1, *args)
+        k3 = f(y + 0.5 * dt * k2, *args)
+        k4 = f(y + dt * k3, *args)
+        y = y + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+    return y
 
 
 class Model:
@@ -183,12 +223,25 @@ class Model:
             accel.append(np.max(np.abs(K @ xi_dot)))
         return float(min(accel))
 
+    @cached_property
+    def stop_deceleration(self) -> float:
+        """The stop policy's wheel deceleration [rad/s^2]: :meth:`wheel_acceleration_limit` at
+        :data:`STOP_TORQUE_FRACTION` of the stall torque. The watchdog ramps to rest at it; the
+        MPC's setpoints change at most this fast."""
+        return self.wheel_acceleration_limit(STOP_TORQUE_FRACTION * self.robot.stall_wheel_torque)
+
     @staticmethod
     def pose_rate(pose, xi):
         """World-frame pose rate (x_dot, y_dot, phi_dot), shape (3,)."""
-        phi = pose[2]
-        c, s = ca.cos(phi), ca.sin(phi)
-        return ca.vertcat(c * xi[0] - s * xi[1], s * xi[0] + c * xi[1], xi[2])
+        return ca.vertcat(to_world(pose[2], xi[0:2]), xi[2])
+
+    @staticmethod
+    def body_acceleration(xi, xi_dot):
+        """Acceleration of the body origin in the body frame (2,), from the quasi-velocities
+        and their rates: ``v' + omega J v`` (the frame turns under ``v``)."""
+        if isinstance(xi, _SYMBOLIC) or isinstance(xi_dot, _SYMBOLIC):
+            return ca.vertcat(xi_dot[0] - xi[2] * xi[1], xi_dot[1] + xi[2] * xi[0])
+        return np.stack([xi_dot[0] - xi[2] * xi[1], xi_dot[1] + xi[2] * xi[0]])
 
     # ------------------------------------------------------------------ energy
 
@@ -212,6 +265,13 @@ class Model:
         return T
 
 
+@lru_cache(maxsize=64)
+def model_for(robot: Robot) -> Model:
+    """The one :class:`Model` of ``robot`` (robots are frozen and hashable): built once, shared
+    by the plant, planner, checker, MPC and services."""
+    return Model(robot)
+
+
 def kinematic_matrix(robot: Robot) -> np.ndarray:
     """K of eq. 3 for ``robot``, shape (n, 3): psi_dot = K @ (v1, v2, omega)."""
-    return Model(robot).kinematic_matrix
+    return model_for(robot).kinematic_matrix

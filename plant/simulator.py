@@ -34,7 +34,7 @@ import casadi as ca
 import numpy as np
 
 from omniwheel.plant.compiled import compile_function
-from omniwheel.plant.model import Model
+from omniwheel.plant.model import model_for, rk4
 from omniwheel.plant.motor import MotorParameters, current_rate, friction_torque, motor_torque
 from omniwheel.plant.ops import CASADI
 from omniwheel.plant.pid import RPM_PER_RAD_S, pid_update
@@ -137,7 +137,7 @@ class Plant:
         self.seed = int(seed)
         self.substeps = substeps
         self.n = robot.n_wheels
-        self.model = Model(robot)
+        self.model = model_for(robot)
         self.period = robot.pid.period
         self.layout = _layout(self.n)
         self.size = 6 + 9 * self.n
@@ -227,13 +227,7 @@ class Plant:
                          measured * RPM_PER_RAD_S, CASADI)
         applied = z[L["pending_duty"]] if pid.delay_ticks else out.duty
         y = z[0:6 + 2 * n]
-        h = self.period / self.substeps
-        for _ in range(self.substeps):
-            k1 = self.rate(y, applied, p)
-            k2 = self.rate(y + 0.5 * h * k1, applied, p)
-            k3 = self.rate(y + 0.5 * h * k2, applied, p)
-            k4 = self.rate(y + h * k3, applied, p)
-            y = y + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        y = rk4(self.rate, y, self.period, applied, p, steps=self.substeps)
         z_next = ca.vertcat(y, reading, out.integral, out.error, out.duty, applied, measured,
                             out.saturated)
         return ca.Function("tick", [z, setpoint, noise, p], [z_next],

@@ -25,7 +25,7 @@ import zenoh
 
 from conftest import TWO_LINES, track_at_once
 
-from omniwheel.bridge.client import latest_state, track
+from omniwheel.bridge.client import track
 from omniwheel.bridge.codec import Setpoint, encode_setpoint
 from omniwheel.bridge.demo import SHOWCASE, free_endpoint
 from omniwheel.bridge.net import Keys, open_secure, zenoh_config

@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 from conftest import TWO_LINES, track_at_once
 
 from omniwheel.bridge.client import request_plan, track
-from omniwheel.bridge.codec import Setpoint, State, encode_setpoint, encode_state
+from omniwheel.bridge.codec import Setpoint, encode_setpoint
 from omniwheel.bridge.demo import SHOWCASE
 from omniwheel.bridge.net import Keys, zenoh_config
 from omniwheel.planner import PlanError, check_trajectory, parse_request

@@ -1,0 +1,41 @@
+"""The key space of the wire contract (docs/protocol.md), without Zenoh: the command line
+validates robot ids and builds keys before any session exists."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["DEFAULT_ENDPOINT", "DEFAULT_PREFIX", "Keys"]
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"  # where ``omniwheel router`` listens by default
+DEFAULT_PREFIX = "omniwheel"
+
+
+@dataclass(frozen=True)
+class Keys:
+    """The key space of PROTOCOL.md for robot ``robot_id`` (``*`` matches every robot)."""
+
+    robot_id: str
+    prefix: str = DEFAULT_PREFIX
+
+    def __post_init__(self):
+        bad = set("/*?#$ ") & set(self.robot_id) - ({"*"} if self.robot_id == "*" else set())
+        if not self.robot_id or bad:
+            raise ValueError(f"robot id {self.robot_id!r} must be a non-empty name without "
+                             "/, *, ?, #, $ or spaces")
+
+    def _k(self, name: str) -> str:
+        return f"{self.prefix}/{self.robot_id}/{name}"
+
+    plan = property(lambda self: self._k("plan"))
+    track = property(lambda self: self._k("track"))
+    status = property(lambda self: self._k("status"))
+    setpoint = property(lambda self: self._k("setpoint"))
+    state = property(lambda self: self._k("state"))
+    pose = property(lambda self: self._k("pose"))  # extension: external pose source
+
+    def alive(self, role: str) -> str:
+        return self._k(f"alive/{role}")
+
+    def stats(self, role: str) -> str:  # extension: counters of a process, JSON
+        return self._k(f"stats/{role}")

@@ -1,0 +1,209 @@
+"""One solve of a cached problem: bounds and parameters filled from the setup and limits,
+the initial guess (cold from the setup, warm from the previous solution of the shape), IPOPT,
+and the solution sampled into a trajectory at the request's dt."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from omniwheel.planner.limits import EffectiveLimits
+from omniwheel.planner.problem import Problem, Shape
+from omniwheel.planner.propagate import Propagator
+from omniwheel.planner.request import PlanError
+from omniwheel.planner.setup import Setup
+from omniwheel.planner.trajectory import Control, SolverStats, Trajectory
+from omniwheel.plant.model import Model
+from omniwheel.plant.robot import Robot
+
+__all__ = ["INITIAL_BACKOFF", "TIGHTENINGS", "Solver", "ipopt_options", "tighten"]
+
+_SUCCESS = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
+_INFEASIBLE = {"Infeasible_Problem_Detected"}
+# The NLP enforces its limits at the nodes; between nodes a wheel speed held at its limit can
+# bulge over it by O(h^2). The NLP therefore keeps each limit this much (relative) inside the
+# true one, and tightens further, warm-started, if the check of the result still finds a
+# violation (at most TIGHTENINGS times).
+INITIAL_BACKOFF = {"wheel_speed": 5e-4, "torque_envelope": 5e-4, "body_speed": 5e-4,
+                   "body_acceleration": 5e-4, "wheel_torque": 1e-6, "obstacle": 0.0}
+TIGHTENINGS = 3
+
+
+def ipopt_options(tol: float, max_iter: int, shape: Shape) -> dict:
+    """IPOPT settings, measured on the benchmark problems (BENCHMARKS.md): the monotone
+    barrier update takes a third fewer iterations than the adaptive default, from mu = 1e-2
+    for minimum-time and energy problems and from 1e-4 for tracking (45 -> 23 iterations on
+    the paper's circle); primal feasibility is held to 1e-9 so that limits hold to 1e-6
+    relative."""
+    base = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
+            "ipopt.tol": tol, "ipopt.max_iter": max_iter,
+            "ipopt.acceptable_tol": 1e-5, "ipopt.acceptable_iter": 5,
+            "ipopt.constr_viol_tol": 1e-9, "ipopt.acceptable_constr_viol_tol": 1e-9,
+            "ipopt.mu_strategy": "monotone",
+            "ipopt.mu_init": 1e-4 if shape.objective == "track" else 1e-2,
+            "ipopt.linear_solver": "mumps"}
+    warm = dict(base)
+    warm.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-5,
+                 "ipopt.warm_start_bound_push": 1e-7, "ipopt.warm_start_mult_bound_push": 1e-7,
+                 "ipopt.warm_start_slack_bound_push": 1e-7})
+    return {"cold": base, "warm": warm}
+
+
+class Solver:
+    """Solves the problems of one robot and keeps each shape's last solution (warm starts)."""
+
+    def __init__(self, robot: Robot, model: Model, propagator: Propagator):
+        self.robot = robot
+        self.model = model
+        self.propagator = propagator
+        self._last: dict[Shape, dict] = {}
+
+    def solve(self, problem: Problem, setup: Setup, limits: EffectiveLimits, warm: bool,
+               backoff: dict):
+        nlp = problem.nlp
+        a = nlp.new_arrays()
+        shape = setup.shape
+        N = shape.total_intervals
+        # states: start fixed, phase ends bounded, the rest free
+        lbX = np.full((6, N + 1), -np.inf)
+        ubX = np.full((6, N + 1), np.inf)
+        lbX[:, 0] = ubX[:, 0] = setup.start
+        for (lb, ub), node in zip(setup.bounds_end, problem.node_of_phase_end):
+            lbX[:, node] = np.maximum(lbX[:, node], lb)
+            ubX[:, node] = np.minimum(ubX[:, node], ub)
+        nlp.set_w(a, "lbx", "X", lbX)
+        nlp.set_w(a, "ubx", "X", ubX)
+        tau = limits.wheel_torque * (1 - backoff["wheel_torque"])
+        nlp.set_w(a, "lbx", "U", -tau)
+        nlp.set_w(a, "ubx", "U", tau)
+        if shape.free_time:
+            nlp.set_w(a, "lbx", "T", setup.duration_bounds[0])
+            nlp.set_w(a, "ubx", "T", setup.duration_bounds[1])
+            nlp.set_w(a, "x0", "T", setup.durations_guess)
+        else:
+            nlp.set_p(a, "T", setup.fixed_durations)
+        nlp.set_p(a, "envelope_slope", limits.envelope_slope)
+        nlp.set_p(a, "torque_scale", limits.wheel_torque)
+        nlp.set_g(a, "dynamics", 0.0, 0.0)
+        w = limits.wheel_speed * (1 - backoff["wheel_speed"])
+        nlp.set_g(a, "wheel_speed", -w, w)
+        e = limits.envelope_torque * (1 - backoff["torque_envelope"])
+        nlp.set_g(a, "envelope", -e, e)
+        if shape.body_speed:
+            v = limits.body_speed * (1 - backoff["body_speed"])
+            nlp.set_g(a, "body_speed", -np.inf, v**2)
+        if shape.body_acceleration:
+            acc = limits.body_acceleration * (1 - backoff["body_acceleration"])
+            nlp.set_g(a, "body_acceleration", -np.inf, acc**2)
+        if shape.obstacle_slots:
+            nlp.set_p(a, "obstacle_center", np.column_stack([c for c, r in setup.obstacles]))
+            nlp.set_p(a, "obstacle_clearance",
+                      [r + backoff["obstacle"] if r > 0 else 0.0 for c, r in setup.obstacles])
+            nlp.set_g(a, "obstacle", 0.0, np.inf)
+        for name, value in setup.params.items():
+            if name == "winding":
+                continue
+            nlp.set_p(a, name, value)
+        if shape.path_constrained:
+            nlp.set_g(a, "on_path", 0.0, 0.0)
+        if shape.kind == "circle":
+            nlp.set_g(a, "turn", 0.0, np.inf)
+            nlp.set_g(a, "winding", setup.params["winding"], setup.params["winding"])
+        # initial guess
+        previous = self._last.get(shape) if warm else None
+        if previous is not None:
+            a["x0"] = previous["x"].copy()
+            lam_x, lam_g = previous["lam_x"], previous["lam_g"]
+            # the start moved: blend the displacement into the guess, fading to zero at the
+            # end, so that the warm point is nearly feasible again
+            X = nlp.get(a["x0"], "X").copy()
+            fade = np.linspace(1.0, 0.0, X.shape[1])
+            X += np.outer(setup.start - X[:, 0], fade)
+            nlp.set_w(a, "x0", "X", X)
+            variant = "warm"
+        else:
+            nlp.set_w(a, "x0", "X", setup.guess_X)
+            nlp.set_w(a, "x0", "U", self._guess_torques(setup, problem))
+            if shape.transcription == "collocation":
+                nlp.set_w(a, "x0", "Xc", self._collocation_guess(setup, problem))
+            lam_x = lam_g = None
+            variant = "cold"
+        solver = nlp.solver(variant)
+        kwargs = {k: a[k] for k in ("x0", "lbx", "ubx", "lbg", "ubg", "p")}
+        if lam_x is not None:
+            kwargs.update(lam_x0=lam_x, lam_g0=lam_g)
+        t0 = time.perf_counter()
+        res = solver(**kwargs)
+        elapsed = time.perf_counter() - t0
+        st = solver.stats()
+        status = st.get("return_status", "")
+        if status in _INFEASIBLE:
+            raise PlanError("infeasible", "no trajectory keeps every limit and constraint "
+                                          f"(IPOPT: {status})")
+        if status not in _SUCCESS:
+            raise PlanError("solver_failed", f"the solver stopped with {status} after "
+                                             f"{st.get('iter_count', 0)} iterations")
+        x = np.array(res["x"]).ravel()
+        self._last[shape] = {"x": x, "lam_x": np.array(res["lam_x"]).ravel(),
+                             "lam_g": np.array(res["lam_g"]).ravel()}
+        stats = SolverStats(name="ipopt", iterations=int(st.get("iter_count", 0)),
+                            solve_time=elapsed, transcription=shape.transcription,
+                            intervals=N, warm_start=variant == "warm", return_status=status)
+        solution = {"X": nlp.get(x, "X"), "U": nlp.get(x, "U"),
+                    "T": nlp.get(x, "T").ravel() if shape.free_time else setup.fixed_durations}
+        return solution, stats
+
+    def _guess_torques(self, setup: Setup, problem: Problem) -> np.ndarray:
+        """Inverse dynamics of the guess, least norm: tau = K^+T M (xi_dot - xi_dot_free)."""
+        X = setup.guess_X
+        knots = problem.knot_times(setup.durations_guess)
+        h = np.diff(knots)
+        xi = X[3:6]
+        xi_dot = np.diff(xi, axis=1) / h
+        M, K = self.model.mass_matrix, self.model.kinematic_matrix
+        pinv = np.linalg.pinv(K.T)
+        U = np.zeros((problem.n, problem.shape.total_intervals))
+        for k in range(U.shape[1]):
+            free = np.array(self.model.dynamics_fn(xi[:, k], np.zeros(problem.n))).ravel()
+            U[:, k] = pinv @ (M @ (xi_dot[:, k] - free))
+        return np.clip(U, -0.9 * self.robot.wheel_torque_limit, 0.9 * self.robot.wheel_torque_limit)
+
+    def _collocation_guess(self, setup: Setup, problem: Problem) -> np.ndarray:
+        X = setup.guess_X
+        tau = problem.collocation_tau[1:]
+        cols = []
+        for k in range(X.shape[1] - 1):
+            for tj in tau:
+                cols.append((1 - tj) * X[:, k] + tj * X[:, k + 1])
+        return np.column_stack(cols)
+
+    def sample(self, problem: Problem, setup: Setup, solution: dict, dt: float) -> Trajectory:
+        knots = problem.knot_times(solution["T"])
+        U = solution["U"].T  # (N, n)
+        T = knots[-1]
+        count = int(math.floor(T / dt + 1e-9))
+        times = np.arange(count + 1) * dt
+        if T - times[-1] > 1e-9 * max(1.0, T):
+            times = np.append(times, T)
+        else:
+            times[-1] = T
+        states = self.propagator.sample(setup.start, knots, U, times)
+        states[:, 2] = np.unwrap(states[:, 2])
+        control = Control(knots, U)
+        torque = control.at(times)
+        wheel = states[:, 3:6] @ self.model.kinematic_matrix.T
+        return Trajectory(times, states[:, 0:3], states[:, 3:6], wheel, torque,
+                          control=control)
+
+
+def tighten(backoff: dict, violations) -> bool:
+    """Tighten the back-off of every violated limit; False if a violation is not a limit."""
+    for v in violations:
+        if v.kind == "obstacle":
+            backoff["obstacle"] += 2 * v.size + 1e-6
+        elif v.kind in backoff:
+            backoff[v.kind] = min(0.05, backoff[v.kind] + 2 * v.relative)
+        else:
+            return False
+    return True
