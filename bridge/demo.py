@@ -119,13 +119,13 @@ def run_demo(robot, out: str = "demo.png", endpoint: str | None = None, progress
             session.close()
     finally:
         codes = sup.stop()
-    _plot(robot, reports, out)
+    plot_runs(robot, reports, out)
     print(f"wrote {out}; all processes stopped ({', '.join(f'{k} {v}' for k, v in codes.items())})"
           f"; {time.monotonic() - t_begin:.1f} s in all", flush=True)
     return results
 
 
-def _plot(robot, reports, out) -> None:
+def plot_runs(robot, reports, out) -> None:
     from matplotlib.figure import Figure
     from matplotlib.patches import Circle
 

@@ -1,14 +1,15 @@
-"""The key space of the wire contract (docs/protocol.md), without Zenoh: the command line
-validates robot ids and builds keys before any session exists."""
+"""The key space and rates of the wire contract (docs/protocol.md), without Zenoh: the command
+line validates robot ids and builds keys before any session exists."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["DEFAULT_ENDPOINT", "DEFAULT_PREFIX", "Keys"]
+__all__ = ["DEFAULT_ENDPOINT", "DEFAULT_PREFIX", "Keys", "STATE_PERIOD"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"  # where ``omniwheel router`` listens by default
 DEFAULT_PREFIX = "omniwheel"
+STATE_PERIOD = 0.01  # s between State messages (100 Hz) of the robot's clock
 
 
 @dataclass(frozen=True)

@@ -27,25 +27,36 @@ import json
 import signal
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
 
-from omniwheel.bridge.keys import DEFAULT_ENDPOINT, DEFAULT_PREFIX, Keys
+from omniwheel.bridge.keys import DEFAULT_ENDPOINT, Keys
 
 __all__ = ["DEFAULT_ENDPOINT", "Keys", "first_reply", "install_shutdown",
            "open_client", "open_secure", "open_session", "publisher", "zenoh_config"]
 
 
 
+def check_endpoint(endpoint) -> None:
+    """A Zenoh endpoint ``proto/address`` whose port, where it has one, is 0..65535: a
+    ValueError naming it otherwise (before Zenoh reports it as a failure to listen)."""
+    if not isinstance(endpoint, str) or "/" not in endpoint:
+        raise ValueError(f"not a zenoh endpoint: {endpoint!r} (expected e.g. "
+                         f"tcp/127.0.0.1:7447)")
+    proto, _, address = endpoint.partition("/")
+    if proto in ("tcp", "udp", "tls", "quic", "ws"):
+        port = address.split("#")[0].split("?")[0].rpartition(":")[2]
+        if not (port.isdigit() and int(port) <= 65535):
+            raise ValueError(f"zenoh endpoint {endpoint!r}: the port must be 0..65535, got "
+                             f"{port!r}")
+
+
 def zenoh_config(connect=(), listen=(), config_file: str | None = None,
                  mode: str = "peer") -> zenoh.Config:
     """The session configuration (see the module doc)."""
     for endpoint in (*connect, *listen):
-        if not isinstance(endpoint, str) or "/" not in endpoint:
-            raise ValueError(f"not a zenoh endpoint: {endpoint!r} (expected e.g. "
-                             f"tcp/127.0.0.1:7447)")
+        check_endpoint(endpoint)
     if config_file:
         path = Path(config_file)
         if not path.is_file():

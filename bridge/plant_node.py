@@ -22,28 +22,16 @@ import zenoh
 
 from omniwheel.bridge.codec import (STATE_EXPIRED, STATE_SATURATED, CodecError, DropCounter, State,
                           decode_setpoint, encode_state)
+from omniwheel.bridge.keys import STATE_PERIOD
 from omniwheel.bridge.net import Keys, Trace, payload_bytes, publisher, reply_json
-from omniwheel.plant.model import model_for
 from omniwheel.plant.robot import Robot
 from omniwheel.plant.simulator import Plant
-from omniwheel.plant.watchdog import Watchdog, WatchdogLimits
+from omniwheel.plant.watchdog import watchdog_for
 
-__all__ = ["PlantNode", "make_watchdog"]
+__all__ = ["PlantNode"]
 
 log = logging.getLogger(__name__)
 
-PUBLISH_PERIOD = 0.01  # s of simulated time (100 Hz)
-
-
-def make_watchdog(robot: Robot, ttl_max: float | None = None) -> Watchdog:
-    """The robot's watchdog: its wheel speed clamp, ttl clamp (the robot file's, or the
-    shorter ``ttl_max``) and skew bound from the robot file, the stop policy's ramp
-    (``Model.stop_deceleration``)."""
-    decel = model_for(robot).stop_deceleration
-    clamp = robot.limits.setpoint_ttl if ttl_max is None else min(ttl_max,
-                                                                 robot.limits.setpoint_ttl)
-    return Watchdog(robot.n_wheels, robot.limits.wheel_speed, decel,
-                    WatchdogLimits(clamp, robot.limits.clock_skew))
 
 
 class PlantNode:
@@ -60,7 +48,7 @@ class PlantNode:
         self.rate_factor = rate_factor
         self.plant = Plant(robot, preset, seed=seed)
         self.state = self.plant.initial_state(pose)
-        self.watchdog = make_watchdog(robot)
+        self.watchdog = watchdog_for(robot)
         self.counter = DropCounter()
         self.trace = Trace(f"plant-{robot_id}")
         self.seq = 0
@@ -104,7 +92,7 @@ class PlantNode:
         """Advance one publishing period, one PID tick at a time (a setpoint that arrives
         takes effect on the next tick, as in firmware), and publish the state."""
         period = self.robot.pid.period
-        ticks = max(1, int(round(PUBLISH_PERIOD / period)))
+        ticks = max(1, int(round(STATE_PERIOD / period)))
         engaged = False
         for _ in range(ticks):
             command, off = self.watchdog.command(self.state.t, period)
@@ -132,7 +120,7 @@ class PlantNode:
         next tick, as firmware would."""
         stop = stop or self._stop
         tick = self.robot.pid.period
-        ticks = max(1, int(round(PUBLISH_PERIOD / tick)))
+        ticks = max(1, int(round(STATE_PERIOD / tick)))
         next_wall = time.monotonic()
         t_end = None if duration is None else self.state.t + duration
         engaged = False

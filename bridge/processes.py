@@ -61,8 +61,8 @@ def run_router(args) -> int:
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
-        raise ValueError(f"the router cannot listen on {', '.join(listen)} "
-                         f"({str(exc).split(' at ')[0]}): is the port in use?") from None
+        raise ConnectionError(f"the router cannot listen on {', '.join(listen)} "
+                              f"({str(exc).split(' at ')[0]}): is the port in use?") from None
     stats = None
     if getattr(args, "secure", None):
         from omniwheel.bridge.net import reply_json

@@ -43,6 +43,7 @@ from omniwheel.plant.model import model_for
 from omniwheel.plant.robot import Robot
 from omniwheel.mpc.identify import WheelResponse, identify
 from omniwheel.mpc.prediction import NX, PredictionModel
+from omniwheel.mpc.qp import QpLayout
 from omniwheel.mpc.reference import Reference
 from omniwheel.planner.trajectory import Trajectory
 
@@ -148,7 +149,9 @@ class Mpc:
         self.Q = np.diag([s.position_weight, s.position_weight, s.heading_weight,
                           s.velocity_weight, s.velocity_weight, s.velocity_weight, 0, 0, 0])
         self.R = s.setpoint_weight * np.eye(self.n) + s.consistency_weight * self.null
-        self._build_qp()
+        self.qp = QpLayout(self.N, self.n, self.Q, self.R)
+        self.nz, self.m = self.qp.nz, self.qp.m
+        self.solver = self.qp.osqp(s)
         self._bind_linearise()
         self.reference: Reference | None = None
         self._terminal: list[np.ndarray] = []
@@ -165,11 +168,7 @@ class Mpc:
         """P (upper triangle) and A of the last tick's QP, in the fixed pattern."""
         if self.last_qp is None:
             raise RuntimeError("no tick yet")
-        P = sp.csc_matrix((self.last_qp["P"], self._P_indices, self._P_indptr),
-                          shape=(self.nz, self.nz))
-        A = sp.csc_matrix((self.last_qp["A"], self._A_indices, self._A_indptr),
-                          shape=(self.m, self.nz))
-        return P, A
+        return self.qp.matrices(self.last_qp["P"], self.last_qp["A"])
 
     # ------------------------------------------------------------------ limits
 
@@ -177,101 +176,6 @@ class Mpc:
         """Largest setpoint change per period the motors can follow: the wheel acceleration
         of the stop policy (:attr:`Model.stop_deceleration`)."""
         return model_for(self.robot).stop_deceleration * self.settings.dt
-
-    # ------------------------------------------------------------------ QP pattern
-
-    def _build_qp(self) -> None:
-        """The sparsity pattern, built once.
-
-        Variables ``z = (dX_1 .. dX_N, dr_0 .. dr_N-1)`` with ``dX = (pose, xi)`` (6): the
-        model's ``xi-`` state is the previous stage's ``xi``, so it is not a variable; the
-        dynamics rows link three stages. Rows: dynamics (6N), setpoint bounds (nN), rate
-        (nN). Every stored entry is listed in a fixed order (``self._A_order``), so that the
-        values of a tick are one gather away from OSQP's CSC data.
-        """
-        N, n = self.N, self.n
-        S = 6
-        nx, nu = S * N, n * N
-        self.nz = nx + nu
-        rows, cols = [], []
-
-        def block(r0, c0, h, w):
-            rr, cc = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
-            rows.append((r0 + rr).ravel())
-            cols.append((c0 + cc).ravel())
-
-        for j in range(N):  # identity on dX_{j+1}
-            rows.append(S * j + np.arange(S))
-            cols.append(S * j + np.arange(S))
-        for j in range(1, N):  # -A_j[:6, :6] on dX_j
-            block(S * j, S * (j - 1), S, S)
-        for j in range(2, N):  # -A_j[:6, 6:9] on xi_{j-1}, the velocity part of dX_{j-1}
-            block(S * j, S * (j - 2) + 3, S, 3)
-        for j in range(N):  # -B_j[:6] on dr_j
-            block(S * j, nx + n * j, S, n)
-        m_dyn = S * N
-        rows.append(m_dyn + np.arange(nu))  # setpoint bounds
-        cols.append(nx + np.arange(nu))
-        m_rate = m_dyn + nu
-        rows.append(m_rate + np.arange(nu))  # rate: dr_0, then dr_j - dr_{j-1}
-        cols.append(nx + np.arange(nu))
-        rows.append(m_rate + n + np.arange(nu - n))
-        cols.append(nx + np.arange(nu - n))
-        self.m = m_rate + nu
-        self.m_dyn, self.m_rate = m_dyn, m_rate
-        self._A_perm, self._A_indices, self._A_indptr = _pattern(rows, cols, self.m, self.nz)
-        self._A_fixed = np.concatenate([np.ones(nu), np.ones(nu), -np.ones(nu - n)])
-
-        # cost J = sum dX'Q dX + [dX_N, xi_N-1]' P_N [..] + sum dr'R dr + 2 g'z; OSQP minimises
-        # 1/2 z'Pz + q'z, so its P is twice ours. The terminal block (9x9, from the Riccati
-        # equation of the 9-state model) owns the velocity diagonal of dX_N-1 as well.
-        q6 = np.diag(self.Q)[:S]
-        prow, pcol, self._P_stage = [], [], []
-        for j in range(N - 1):
-            keep = np.arange(S) if j < N - 2 else np.arange(3)  # dX_N-1's xi: terminal's
-            prow.append(S * j + keep)
-            pcol.append(S * j + keep)
-            self._P_stage.append(2 * q6[keep])
-        self._P_stage = np.concatenate(self._P_stage)
-        self._terminal_vars = np.r_[S * (N - 1) + np.arange(S), S * (N - 2) + 3 + np.arange(3)]
-        tr, tc = np.triu_indices(NX)
-        va, vb = self._terminal_vars[tr], self._terminal_vars[tc]
-        self._terminal_entries = (tr, tc)
-        prow.append(np.minimum(va, vb))
-        pcol.append(np.maximum(va, vb))
-        self._terminal_extra = np.zeros(NX)
-        self._terminal_extra[6:9] = np.diag(self.Q)[3:6]  # dX_N-1's velocity stage cost
-        ru, cu = np.triu_indices(n)
-        for j in range(N):
-            prow.append(nx + n * j + ru)
-            pcol.append(nx + n * j + cu)
-        self._P_R = np.tile(2 * self.R[ru, cu], N)
-        self._P_perm, self._P_indices, self._P_indptr = _pattern(prow, pcol, self.nz, self.nz)
-        P0 = self._P_data(np.eye(NX))
-        A0 = self._A_data(np.ones((N, NX, NX)), np.ones((N, NX, n)))  # every entry stored
-        self.solver = osqp.OSQP()
-        st = self.settings
-        self.solver.setup(
-            sp.csc_matrix((P0, self._P_indices, self._P_indptr), shape=(self.nz, self.nz)),
-            np.zeros(self.nz),
-            sp.csc_matrix((A0, self._A_indices, self._A_indptr), shape=(self.m, self.nz)),
-            -np.ones(self.m), np.ones(self.m), verbose=False, warm_starting=True,
-            polishing=False, eps_abs=st.eps_abs, eps_rel=st.eps_rel, max_iter=st.max_iter,
-            rho=st.rho, check_termination=5, adaptive_rho=True,
-            **({"time_limit": st.time_limit} if st.time_limit else {}))
-
-    def _P_data(self, terminal: np.ndarray) -> np.ndarray:
-        tr, tc = self._terminal_entries
-        term = terminal + np.diag(self._terminal_extra)
-        ours = np.concatenate([self._P_stage, 2 * term[tr, tc], self._P_R])
-        return ours[self._P_perm]
-
-    def _A_data(self, A: np.ndarray, B: np.ndarray) -> np.ndarray:
-        """A (N, 9, 9), B (N, 9, n): the model's Jacobians along the horizon."""
-        S = 6
-        ours = np.concatenate([np.ones(S * self.N), -A[1:, :S, :S].ravel(),
-                               -A[2:, :S, 6:9].ravel(), -B[:, :S, :].ravel(), self._A_fixed])
-        return ours[self._A_perm]
 
     def update_solver_settings(self, **kwargs) -> None:
         """Change OSQP settings at run time (max_iter, time_limit, eps_abs, ...)."""
@@ -448,7 +352,7 @@ class Mpc:
         upper = np.concatenate([rhs.ravel(), hi_r, hi_rate.ravel()])
         q = np.zeros(self.nz)
         q[6 * N:] = (2 * s.consistency_weight * (r_ref @ self.null.T)).ravel()
-        Px, Ax = self._P_data(terminal), self._A_data(A, B)
+        Px, Ax = self.qp.P_data(terminal), self.qp.A_data(A, B)
         self.last_qp = {"P": Px, "q": q, "A": Ax, "l": lower, "u": upper}
         bad = ~(lower <= upper)  # also catches NaN
         if np.any(bad) or not (np.all(np.isfinite(Px)) and np.all(np.isfinite(Ax))):
@@ -563,14 +467,3 @@ class Mpc:
         self._predicted = None
         self.solver.warm_start(x=np.zeros(self.nz), y=np.zeros(self.m))
         self.solver.update_settings(rho=self.settings.rho)  # undo the adaptation
-
-
-def _pattern(rows, cols, m, n):
-    """CSC pattern of the listed entries, and for each CSC position the index of its entry in
-    the list (so that ``values[perm]`` is the CSC data of values given in list order)."""
-    rows, cols = np.concatenate(rows), np.concatenate(cols)
-    tagged = sp.coo_matrix((np.arange(1, rows.size + 1, dtype=float), (rows, cols)),
-                           shape=(m, n)).tocsc()
-    if tagged.nnz != rows.size:
-        raise AssertionError("duplicate entries in a QP pattern")
-    return tagged.data.astype(int) - 1, tagged.indices.copy(), tagged.indptr.copy()

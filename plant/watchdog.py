@@ -32,6 +32,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from omniwheel.plant.model import model_for
+from omniwheel.plant.robot import Robot
+
 __all__ = ["Watchdog", "WatchdogLimits"]
 
 
@@ -179,3 +182,14 @@ class Watchdog:
     def engaged(self) -> bool:
         with self._lock:
             return self._engaged
+
+
+def watchdog_for(robot: Robot, ttl_max: float | None = None) -> Watchdog:
+    """The robot's watchdog: its wheel speed clamp, ttl clamp (the robot file's, or the
+    shorter ``ttl_max``) and skew bound from the robot file, the stop policy's ramp
+    (``Model.stop_deceleration``)."""
+    decel = model_for(robot).stop_deceleration
+    clamp = robot.limits.setpoint_ttl if ttl_max is None else min(ttl_max,
+                                                                 robot.limits.setpoint_ttl)
+    return Watchdog(robot.n_wheels, robot.limits.wheel_speed, decel,
+                    WatchdogLimits(clamp, robot.limits.clock_skew))

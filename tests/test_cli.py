@@ -1,4 +1,4 @@
-"""The command line: JSON keys, human output, one-line errors with exit status 2."""
+"""The command line: JSON keys, human output, one-line errors with distinct exit statuses."""
 
 from __future__ import annotations
 
@@ -62,8 +62,8 @@ def test_tune_pid_json_keys(capsys, tmp_path):
     assert plot.stat().st_size > 10_000
 
 
-def _one_line_error(proc, *words):
-    assert proc.returncode == 2
+def _one_line_error(proc, *words, status=2):
+    assert proc.returncode == status, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr
     assert "Traceback" not in proc.stderr
@@ -124,23 +124,31 @@ def test_plan_errors_print_the_error_object():
                                                  "field": "task.radius"}}
     proc = run("plan", '{"task": {"type": "pose", "goal": [1, 0, 0]}, "obstacles": '
                        '[{"type": "circle", "center": [1, 0], "radius": 0.3}]}')
-    _one_line_error(proc, '"code": "infeasible"', '"field": "task.goal"')
+    _one_line_error(proc, '"code": "infeasible"', '"field": "task.goal"', status=3)
     _one_line_error(run("plan", "no-such-file.json"), "cannot read request file")
     _one_line_error(run("plan", "{not json"), "invalid_request")
 
 
-@pytest.mark.parametrize("args, words", [
-    (["plant", "--rate-factor", "-1"], ["--rate-factor", "positive"]),
-    (["mpc", "--id", "a/b"], ["--id"]),
-    (["planner", "--connect", "nonsense"], ["not a zenoh endpoint"]),
-    (["plant", "--zenoh-config", "/nonexistent.json5"], ["zenoh config file not found"]),
-    (["robot-bridge", "serial", "--port", "/dev/omniwheel-none"], ["cannot open serial port"]),
-    (["plant", "--serial", "/dev/omniwheel-none"], ["cannot open serial port"]),
-    (["up", "--robot", "/nonexistent.toml"], ["not found"]),
-    (["track", "{", "--connect", "tcp/127.0.0.1:1"], ["invalid_request"]),
+@pytest.mark.parametrize("args, words, status", [
+    (["plant", "--rate-factor", "-1"], ["--rate-factor", "positive"], 2),
+    (["mpc", "--id", "a/b"], ["--id"], 2),
+    (["planner", "--connect", "nonsense"], ["not a zenoh endpoint"], 2),
+    (["router", "--listen", "tcp/127.0.0.1:99999"], ["port must be 0..65535", "99999"], 2),
+    (["plant", "--zenoh-config", "/nonexistent.json5"], ["zenoh config file not found"], 2),
+    (["robot-bridge", "serial", "--port", "/dev/omniwheel-none"], ["cannot open serial port"], 4),
+    (["plant", "--serial", "/dev/omniwheel-none"], ["cannot open serial port"], 4),
+    (["plant", "--serial", "/dev/x", "--baud", "fast"], ["--baud", "baud rate"], 2),
+    (["up", "--robot", "/nonexistent.toml"], ["not found"], 2),
+    (["up", "--log-dir", "/nonexistent-dir"], ["--log-dir", "no such directory"], 2),
+    (["track", "{", "--connect", "tcp/127.0.0.1:1"], ["invalid_request"], 2),
+    (["plan", "{}", "--plot", "/nonexistent-dir/p.png"], ["--plot", "no such directory"], 2),
+    (["plan", "{}", "--plot", "plan.xyz"], ["--plot", "unknown image type .xyz"], 2),
+    (["demo", "--out", "demo"], ["--out", "unknown image type (no extension)"], 2),
+    (["robot", "shwo"], ["invalid choice: 'shwo'"], 2),
+    (["frobnicate"], ["invalid choice: 'frobnicate'"], 2),
 ])
-def test_service_commands_refuse_bad_arguments_in_one_line(args, words):
-    _one_line_error(run(*args), *words)
+def test_commands_refuse_bad_arguments_in_one_line(args, words, status):
+    _one_line_error(run(*args), *words, status=status)
 
 
 def test_track_without_a_router_says_so_in_one_line():
@@ -148,10 +156,13 @@ def test_track_without_a_router_says_so_in_one_line():
 
     endpoint = free_endpoint()  # nothing listens there
     proc = run("track", '{"task": {"type": "pose", "goal": [1, 0, 0]}}', "--connect", endpoint)
-    assert proc.returncode == 1
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
-    assert "no zenoh router" in lines[0] and endpoint in lines[0]
+    _one_line_error(proc, "no zenoh router", endpoint, status=4)
+    # with --json the error is the protocol's error object, on stdout, and stderr is quiet
+    proc = run("track", '{"task": {"type": "pose", "goal": [1, 0, 0]}}', "--connect", endpoint,
+               "--json")
+    assert proc.returncode == 4 and proc.stderr == ""
+    err = json.loads(proc.stdout)["error"]
+    assert err["code"] == "unavailable" and endpoint in err["message"]
 
 
 @pytest.mark.slow
@@ -188,3 +199,80 @@ def test_up_then_track_then_ctrl_c(tmp_path):
         start = time.monotonic()
         assert up.wait(timeout=10) == 0
         assert time.monotonic() - start < 5.0  # the supervisor, then each child within 1 s
+
+
+def test_a_busy_router_port_is_one_line_exit_4():
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        proc = run("router", "--listen", f"tcp/127.0.0.1:{port}")
+    _one_line_error(proc, "cannot listen", f"127.0.0.1:{port}", "in use", status=4)
+
+
+def test_version_and_verbosity():
+    from omniwheel import __version__
+
+    proc = run("--version")
+    assert proc.returncode == 0 and proc.stdout.strip() == f"omniwheel {__version__}"
+    assert __version__.count(".") == 2
+    import logging
+
+    assert main(["-vv", "robot", "show", "--json"]) == 0
+    assert logging.getLogger().getEffectiveLevel() == logging.DEBUG
+    assert main(["-q", "robot", "show", "--json"]) == 0
+    assert logging.getLogger().getEffectiveLevel() == logging.ERROR
+
+
+def test_a_closed_pipe_is_quiet_exit_141():
+    # the reader takes 10 bytes of a long plan and leaves: no traceback, status 141
+    proc = subprocess.run(
+        f"{' '.join(_exe())} plan '{PLAN_LONG}' --json | "
+        f"{sys.executable} -c 'import sys; sys.stdin.buffer.read(10)'; "
+        "echo status=${PIPESTATUS[0]}", shell=True, executable="/bin/bash",
+        capture_output=True, text=True, timeout=120)
+    assert "status=141" in proc.stdout, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stderr and "Error" not in proc.stderr, proc.stderr
+
+
+PLAN_LONG = '{"task": {"type": "pose", "goal": [3, 0.5, 0]}, "dt": 0.001}'
+
+
+def _all_parsers(parser):
+    import argparse
+
+    yield parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                yield from _all_parsers(sub)
+
+
+def test_every_option_has_help_and_the_top_level_help_reads_plainly():
+    import argparse
+
+    from omniwheel.bridge.cli import build_parser
+
+    parser = build_parser()
+    missing = [f"{p.prog} {a.option_strings or a.dest}" for p in _all_parsers(parser)
+               for a in p._actions
+               if not isinstance(a, argparse._SubParsersAction) and not a.help]
+    assert not missing, missing
+    text = parser.format_help()
+    assert "``" not in text and ":func:" not in text  # no reStructuredText
+    assert "exit status" in text and "141" in text
+
+
+def test_in_process_commands_never_load_zenoh():
+    code = ("import sys, io, contextlib\n"
+            "from omniwheel.bridge.cli import main\n"
+            "with contextlib.redirect_stdout(io.StringIO()):\n"
+            "    assert main(['robot', 'show']) == 0\n"
+            f"    assert main(['plan', {PLAN!r}, '--json']) == 0\n"
+            "print(sorted(m for m in ('zenoh', 'serial', 'cryptography') if m in sys.modules))\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[]"

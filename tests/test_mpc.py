@@ -90,8 +90,8 @@ def test_sparsity_pattern_never_changes(robot, response, planner):
     traj = planner.plan({"task": {"type": "circle", "radius": 0.65, "speed": 1.0,
                                   "rotate": True}})
     mpc.set_trajectory(traj, 0.0)
-    indices, indptr = mpc._A_indices.copy(), mpc._A_indptr.copy()
-    p_indices, p_indptr = mpc._P_indices.copy(), mpc._P_indptr.copy()
+    indices, indptr = mpc.qp.A_indices.copy(), mpc.qp.A_indptr.copy()
+    p_indices, p_indptr = mpc.qp.P_indices.copy(), mpc.qp.P_indptr.copy()
     rng = np.random.default_rng(0)
     for k in range(40):
         t = 0.1 * k

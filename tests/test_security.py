@@ -266,7 +266,7 @@ def test_anonymous_and_wrong_password_sessions_are_refused(secured, tmp_path):
     with pytest.raises(zenoh.ZError):
         zenoh.open(zenoh_config([endpoint], mode="client"))
     out = _cli("track", "--connect", endpoint, "--id", "r1", "--no-progress", "{}")
-    assert out.returncode == 1 and "refused an unauthenticated session" in out.stderr
+    assert out.returncode == 4 and "refused an unauthenticated session" in out.stderr
     other = tmp_path / "other"  # same names, other passwords
     init_deployment(other, ids=["r1", "r2"], endpoint=endpoint)
     with pytest.raises(SecurityError, match="refused operator-r1: wrong password"):

@@ -15,9 +15,10 @@ import serial
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from omniwheel.bridge.serial_link import (DEVICE_TIMEOUT, TYPE_SETPOINT, TYPE_TELEMETRY, FirmwareEmulator,
-                                FrameParser, crc16, decode_telemetry_payload, encode_frame,
-                                setpoint_payload)
+from omniwheel.bridge.firmware import FirmwareEmulator
+from omniwheel.bridge.serial_frames import (DEVICE_TIMEOUT, TYPE_SETPOINT, TYPE_TELEMETRY,
+                                            FrameParser, crc16, decode_telemetry_payload,
+                                            encode_frame, setpoint_payload)
 
 
 def test_crc_is_ccitt_false():
@@ -278,7 +279,8 @@ def test_the_device_clamps_the_ttl_to_its_timeout(robot):
 
 
 def test_a_sequence_frame_plays_out_by_the_device_clock(robot):
-    from omniwheel.bridge.serial_link import TYPE_SEQUENCE, decode_sequence_payload, sequence_payload
+    from omniwheel.bridge.serial_frames import (TYPE_SEQUENCE, decode_sequence_payload,
+                                                sequence_payload)
 
     rows = np.array([[2.0] * 4, [3.0] * 4, [4.0] * 4])
     payload = sequence_payload(np.ones(4), rows, 0.02, 1.0)

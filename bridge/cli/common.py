@@ -1,0 +1,259 @@
+"""What every command shares: exit codes, the one-line error, JSON output, argument types and
+the option groups (robot file, JSON, progress, Zenoh session). Nothing here imports Zenoh,
+NumPy or CasADi: building the parser stays cheap."""
+
+from __future__ import annotations
+
+import argparse
+import enum
+import json
+import math
+import os
+import sys
+from pathlib import Path
+from typing import Any, NoReturn
+
+from omniwheel.bridge.keys import DEFAULT_ENDPOINT, DEFAULT_PREFIX, Keys
+
+__all__ = ["CliError", "ExitCode", "UsageError", "CliParser", "add_json", "add_progress",
+           "add_robot", "add_zenoh", "emit", "load_robot", "plot_path", "positive_float",
+           "positive_int", "rate_factor", "read_request_argument", "robot_id", "seed"]
+
+
+class ExitCode(enum.IntEnum):
+    """The exit status of every command (docs/cli.md)."""
+
+    OK = 0
+    #: a run that ended, but not ``done``: degraded (tolerances missed), aborted, cancelled
+    RUN_FAILED = 1
+    #: a bad argument, robot file or request (the command did nothing)
+    USAGE = 2
+    #: the request is valid but no trajectory exists for it, or the solver failed
+    INFEASIBLE = 3
+    #: a router, service, port or device could not be reached or opened
+    UNAVAILABLE = 4
+    INTERRUPTED = 130
+    #: stdout was closed early (``| head``)
+    BROKEN_PIPE = 141
+
+
+class CliError(Exception):
+    """A failure a user can act on: printed as one line (or as the protocol's error object
+    with ``--json``), no traceback. ``code`` is the error object's code."""
+
+    def __init__(self, message: str, exit_code: ExitCode, code: str, field: str | None = None):
+        super().__init__(message)
+        self.exit_code = exit_code
+        self.code = code
+        self.field = field
+
+    def to_json(self) -> dict:
+        err: dict[str, Any] = {"code": self.code, "message": str(self)}
+        if self.field:
+            err["field"] = self.field
+        return {"error": err}
+
+
+class UsageError(CliError):
+    """A bad argument or file: exit status 2."""
+
+    def __init__(self, message: str, field: str | None = None):
+        super().__init__(message, ExitCode.USAGE, "invalid_argument", field)
+
+
+class Unavailable(CliError):
+    """A router, service, port or device that cannot be reached or opened: exit status 4."""
+
+    def __init__(self, message: str):
+        super().__init__(message, ExitCode.UNAVAILABLE, "unavailable")
+
+
+class CliParser(argparse.ArgumentParser):
+    """One line on a bad argument, exit status 2, and the usage only when asked."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(ExitCode.USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def emit(obj, as_json: bool, text: str) -> None:
+    if as_json:
+        json.dump(obj, sys.stdout, indent=2, allow_nan=False)
+        sys.stdout.write("\n")
+    else:
+        sys.stdout.write(text.rstrip("\n") + "\n")
+
+
+def load_robot(path):
+    from omniwheel.plant.robot import load_robot as load
+
+    return load(path)
+
+
+def read_request_argument(text: str) -> str:
+    """REQUEST as given on the command line: ``-`` (stdin), inline JSON, or a file path."""
+    if text == "-":
+        return sys.stdin.read()
+    if text.lstrip().startswith("{"):
+        return text
+    try:
+        with open(text, encoding="utf-8") as f:
+            return f.read()
+    except OSError as exc:
+        raise UsageError(f"cannot read request file {text!r}: {exc.strerror}") from None
+
+
+# ----------------------------------------------------------------------------- types
+
+
+def _integer_at_least(minimum: int, what: str):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < minimum:
+            raise argparse.ArgumentTypeError(f"must be a {what} integer, got {text!r}")
+        return value
+    return parse
+
+
+positive_int = _integer_at_least(1, "positive")
+seed = _integer_at_least(0, "non-negative")
+
+
+def positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+rate_factor = positive_float
+
+
+def robot_id(text: str) -> str:
+    try:
+        Keys(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def baud(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive baud rate, got {text!r}")
+    return value
+
+
+def niceness(text: str) -> int | None:
+    if text == "off":
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"takes an integer -20..19 or 'off', got "
+                                         f"{text!r}") from None
+    if not -20 <= value <= 19:
+        raise argparse.ArgumentTypeError(f"takes an integer -20..19 or 'off', got {value}")
+    return value
+
+
+#: what matplotlib writes (its Agg canvas), without importing it to build the parser
+PLOT_FORMATS = ("png", "pdf", "svg", "svgz", "eps", "ps", "jpg", "jpeg", "tif", "tiff", "webp",
+                "pgf", "raw", "rgba")
+
+
+def plot_path(text: str) -> str:
+    """A plot file: a known image extension in a directory that exists and can be written,
+    checked before any work is done."""
+    path = Path(text)
+    ext = path.suffix.lower().lstrip(".")
+    if ext not in PLOT_FORMATS:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: unknown image type {('.' + ext) if ext else '(no extension)'}; "
+            f"use one of .{', .'.join(PLOT_FORMATS[:4])}, ...")
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r}: no such directory {str(folder)!r}")
+    if not os.access(folder, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise argparse.ArgumentTypeError(f"{text!r}: not writable")
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a directory")
+    return text
+
+
+def existing_directory(text: str) -> str:
+    if not Path(text).is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r}: no such directory")
+    if not os.access(text, os.W_OK):
+        raise argparse.ArgumentTypeError(f"{text!r}: not writable")
+    return text
+
+
+# ----------------------------------------------------------------------------- option groups
+
+
+def add_robot(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot", metavar="FILE", help="robot TOML file (default: the paper's "
+                                                   "prototype, docs/robot-file.md)")
+
+
+def add_json(p: argparse.ArgumentParser, what: str = "print JSON (keys: docs/cli.md); "
+                                                    "errors too, as the protocol's error "
+                                                    "object") -> None:
+    p.add_argument("--json", action="store_true", help=what)
+
+
+def add_progress(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+
+
+def add_zenoh(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--connect", metavar="ENDPOINT", action="append", default=[],
+                   help=f"endpoint to connect to (repeatable; default {DEFAULT_ENDPOINT})")
+    g.add_argument("--listen", metavar="ENDPOINT", action="append", default=[],
+                   help="endpoint to listen on (repeatable)")
+    g.add_argument("--zenoh-config", metavar="FILE.json5",
+                   help="a zenoh configuration file, taken as it is")
+    g.add_argument("--prefix", default=DEFAULT_PREFIX, help="key prefix (default omniwheel)")
+    g.add_argument("--secure", metavar="DIR",
+                   help="open the session with this process' credentials from a deployment "
+                        "written by `omniwheel secure init DIR` (docs/security.md)")
+    g.add_argument("--insecure", action="store_true",
+                   help="allow listening on a non-loopback address without --secure (anyone "
+                        "who reaches it can drive the robots)")
+
+
+def add_nice(p: argparse.ArgumentParser) -> None:
+    """A control loop: its niceness, and one BLAS thread (set in ``main``)."""
+    p.set_defaults(control_loop=True)
+    p.add_argument("--nice", type=niceness, default=-10, metavar="N",
+                   help="niceness of this control process (default -10: ahead of other work "
+                        "on a busy machine; needs root or CAP_SYS_NICE, else a warning; 'off' "
+                        "leaves it)")
+
+
+#: PlanError codes (docs/protocol.md) -> exit status
+_PLAN_EXIT = {"invalid_request": ExitCode.USAGE, "infeasible": ExitCode.INFEASIBLE,
+              "solver_failed": ExitCode.INFEASIBLE, "busy": ExitCode.UNAVAILABLE,
+              "timeout": ExitCode.UNAVAILABLE}
+
+
+class PlanFailure(CliError):
+    """A PlanError (the protocol's error object, kept exactly) as a command's failure."""
+
+    def __init__(self, err):
+        super().__init__(json.dumps(err.to_json()), _PLAN_EXIT.get(err.code, ExitCode.USAGE),
+                         err.code, err.field)
+        self.document = err.to_json()
+
+    def to_json(self) -> dict:
+        return self.document

@@ -1,0 +1,147 @@
+"""The commands that run in this process and never touch Zenoh: ``robot show``, ``tune pid``,
+``plan`` and ``experiments paper``."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from omniwheel.bridge.cli.common import (PlanFailure, UsageError, add_json, add_progress,
+                                         add_robot, emit, load_robot, plot_path, positive_int,
+                                         read_request_argument, seed)
+
+__all__ = ["register"]
+
+
+def cmd_robot_show(args) -> int:
+    from omniwheel.plant.report import robot_summary, robot_summary_text
+
+    summary = robot_summary(load_robot(args.robot))
+    emit(summary, args.json, robot_summary_text(summary))
+    return 0
+
+
+def cmd_tune_pid(args) -> int:
+    from omniwheel.plant.report import tuning_report, tuning_report_text
+
+    robot = load_robot(args.robot)
+    report = tuning_report(robot, args.preset, args.seed, progress=not args.no_progress)
+    if args.plot:
+        from omniwheel.plant.plots import plot_step_responses
+
+        plot_step_responses(robot, args.preset, args.plot, seed=args.seed)
+    emit(report, args.json, tuning_report_text(report))
+    return 0
+
+
+def cmd_plan(args) -> int:
+    from omniwheel.planner import Planner, PlanError, parse_request
+    from omniwheel.planner.report import plan_summary_text
+
+    robot = load_robot(args.robot)
+    try:
+        request = parse_request(read_request_argument(args.request))
+        planner = Planner(robot)
+        traj = planner.plan(request)
+    except PlanError as err:
+        raise PlanFailure(err) from None
+    limits = planner.limits(request)
+    if args.plot:
+        from omniwheel.planner.plots import plot_trajectory
+
+        plot_trajectory(robot, traj, args.plot, request, limits)
+    if args.json:
+        json.dump(traj.to_json(), sys.stdout, allow_nan=False)
+        sys.stdout.write("\n")
+    else:
+        print(plan_summary_text(traj, request, robot, limits))
+    return 0
+
+
+def cmd_experiments_paper(args) -> int:
+    from omniwheel.mpc.experiments import markdown_table, plot_figures, run_paper_experiments
+
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"--out {args.out}: cannot create it ({exc.strerror})") from None
+    robot = load_robot(args.robot)
+    seeds = tuple(range(args.seeds))
+    results = run_paper_experiments(robot, seeds=seeds, progress=not args.no_progress)
+    summaries = [r.summary() for r in results]
+    table = markdown_table(summaries)
+    files = plot_figures(results, robot, out)
+    (out / "paper_experiments.md").write_text(
+        f"# The paper's experiments, {len(seeds)} seeds of the realistic plant\n\n"
+        "Errors against the planned trajectory; worst over the seeds.\n\n" + table + "\n")
+    (out / "paper_experiments.json").write_text(json.dumps(summaries, indent=2))
+    if args.json:
+        json.dump(summaries, sys.stdout, indent=2, allow_nan=False)
+        sys.stdout.write("\n")
+    else:
+        print(table)
+        print(f"\nwrote {', '.join(str(f) for f in files)}, {out / 'paper_experiments.md'}")
+    return 0
+
+
+def register(sub, parser_class) -> None:
+    robot = sub.add_parser("robot", help="inspect a robot description",
+                           description="Inspect a robot description.")
+    robot_sub = robot.add_subparsers(dest="robot_command", required=True, metavar="COMMAND",
+                                     parser_class=parser_class)
+    show = robot_sub.add_parser("show", help="description, kinematic matrix and limits",
+                                description="The robot's description and what follows from "
+                                            "it: eq. 6's kinematic matrix, eq. 5's mass "
+                                            "matrix, limits, motor and PID.")
+    add_robot(show)
+    add_json(show)
+    show.set_defaults(func=cmd_robot_show)
+
+    tune = sub.add_parser("tune", help="controller tuning",
+                          description="Controller tuning.")
+    tune_sub = tune.add_subparsers(dest="tune_command", required=True, metavar="COMMAND",
+                                   parser_class=parser_class)
+    pid = tune_sub.add_parser("pid", help="Ziegler-Nichols and the paper's 52,111-run grid",
+                              description="The paper's PID tuning redone: Ziegler-Nichols on "
+                                          "the ideal wheel in the air, then the 52,111-run "
+                                          "grid search.")
+    add_robot(pid)
+    pid.add_argument("--preset", choices=("ideal", "realistic"), default="realistic",
+                     help="wheel rig of the grid (default: realistic, like the paper's bench)")
+    pid.add_argument("--seed", type=seed, default=0, help="measurement-noise seed (default 0)")
+    pid.add_argument("--plot", metavar="FILE.png", type=plot_path,
+                     help="plot the Figure 7 step responses")
+    add_progress(pid)
+    add_json(pid)
+    pid.set_defaults(func=cmd_tune_pid)
+
+    plan = sub.add_parser("plan", help="plan a trajectory in-process (a PlanRequest)",
+                          description="Plan a trajectory in this process. REQUEST is a "
+                                      "PlanRequest (docs/protocol.md).")
+    plan.add_argument("request", metavar="REQUEST",
+                      help="a PlanRequest: a JSON file, - for stdin, or inline JSON")
+    add_robot(plan)
+    plan.add_argument("--plot", metavar="FILE.png", type=plot_path,
+                      help="plot the path, wheel speeds and torques")
+    add_json(plan, "print the PlanReply JSON (an error: the protocol's error object)")
+    plan.set_defaults(func=cmd_plan)
+
+    exp = sub.add_parser("experiments", help="the paper's experiments in simulation",
+                         description="The paper's experiments in simulation.")
+    exp_sub = exp.add_subparsers(dest="experiments_command", required=True, metavar="COMMAND",
+                                 parser_class=parser_class)
+    paper = exp_sub.add_parser("paper", help="13 lines and two circles, open and closed loop",
+                               description="The paper's 13 lines and two circles, open loop "
+                                           "(as the paper ran them) and closed loop (the "
+                                           "MPC), on seeds of the realistic plant.")
+    add_robot(paper)
+    paper.add_argument("--out", metavar="DIR", default="experiments",
+                       help="directory for the figures and the table (default ./experiments, "
+                            "created)")
+    paper.add_argument("--seeds", type=positive_int, default=3,
+                       help="realistic-plant seeds per scenario (default 3)")
+    add_progress(paper)
+    add_json(paper)
+    paper.set_defaults(func=cmd_experiments_paper)

@@ -1,0 +1,240 @@
+"""The long-running processes: ``router``, ``plant`` (or its firmware on a serial port),
+``planner``, ``mpc``, ``robot-bridge serial`` and ``up`` (all of them as child processes)."""
+
+from __future__ import annotations
+
+import functools
+import sys
+
+from omniwheel.bridge.cli.common import (Unavailable, UsageError, add_nice, add_robot, add_zenoh,
+                                         baud, existing_directory, load_robot, positive_int,
+                                         rate_factor, robot_id, seed)
+
+__all__ = ["register", "session_errors"]
+
+
+def session_errors(fn):
+    """A service's or client's session failures as one line: a bad endpoint or config file is
+    a usage error (2); a router, port or device that cannot be reached or opened, exit 4."""
+    @functools.wraps(fn)
+    def run(args):
+        import zenoh
+
+        from omniwheel.plant.robot import RobotFileError
+
+        try:
+            return fn(args)
+        except RobotFileError:
+            raise
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        except (OSError, zenoh.ZError) as exc:  # ConnectionError is an OSError
+            raise Unavailable(str(exc).splitlines()[0] if str(exc) else repr(exc)) from None
+    return run
+
+
+def _open_serial(device: str, rate: int):
+    import serial
+
+    try:
+        return serial.Serial(device, baudrate=rate, timeout=0)
+    except (serial.SerialException, OSError) as exc:
+        raise Unavailable(f"cannot open serial port {device}: {exc}") from None
+
+
+@session_errors
+def cmd_router(args) -> int:
+    from omniwheel.bridge.processes import run_router
+
+    return run_router(args)
+
+
+@session_errors
+def cmd_plant(args) -> int:
+    robot = load_robot(args.robot)
+    if args.serial:
+        return _firmware(args, robot)
+    from omniwheel.bridge.processes import run_plant
+
+    return run_plant(args, robot)
+
+
+def _firmware(args, robot) -> int:
+    from omniwheel.bridge.firmware import FirmwareEmulator
+    from omniwheel.bridge.net import install_shutdown
+    from omniwheel.bridge.processes import hardware_priority
+
+    hardware_priority(args.nice)
+    port = _open_serial(args.serial, args.baud)
+    stop = install_shutdown()
+    emu = FirmwareEmulator(port, robot, args.preset, args.seed, args.rate_factor)
+    print(f"omniwheel plant: firmware emulation on {args.serial}", flush=True)
+    try:
+        emu.run(stop)
+    finally:
+        port.close()
+    return 0
+
+
+@session_errors
+def cmd_planner(args) -> int:
+    from omniwheel.bridge.processes import run_planner
+
+    return run_planner(args, load_robot(args.robot))
+
+
+@session_errors
+def cmd_mpc(args) -> int:
+    from omniwheel.bridge.processes import run_mpc
+
+    return run_mpc(args, load_robot(args.robot))
+
+
+@session_errors
+def cmd_robot_bridge(args) -> int:
+    from omniwheel.bridge.net import install_shutdown, open_session
+    from omniwheel.bridge.processes import raise_priority
+    from omniwheel.bridge.serial_link import RobotBridge
+
+    raise_priority(args.nice)
+    robot = load_robot(args.robot)
+    port = _open_serial(args.port, args.baud)
+    stop = install_shutdown()
+    try:
+        session = open_session(args)
+    except BaseException:
+        port.close()
+        raise
+    bridge = RobotBridge(session, port, robot, args.id, args.prefix,
+                         external_pose=args.pose == "external")
+    print(f"omniwheel robot-bridge {args.id} on {args.port}", flush=True)
+    try:
+        bridge.run(stop)
+    finally:
+        bridge.close()
+        port.close()
+        session.close()
+    return 0
+
+
+@session_errors
+def cmd_up(args) -> int:
+    from omniwheel.bridge.keys import DEFAULT_ENDPOINT
+    from omniwheel.bridge.net import install_shutdown
+    from omniwheel.bridge.processes import Supervisor
+
+    load_robot(args.robot)  # a bad robot file is reported here, not by four children
+    ids = args.id or ["r1"]
+    if args.secure:
+        from omniwheel.bridge.security import load_deployment
+
+        dep = load_deployment(args.secure)
+        missing = [rid for rid in ids if rid not in dep.ids]
+        if missing:
+            raise UsageError(f"--id {missing[0]}: the deployment {dep.root} has robots "
+                             f"{', '.join(dep.ids)}; add it with `omniwheel secure init "
+                             f"{dep.root} --id {missing[0]}`")
+        endpoint = (args.listen or [dep.endpoint])[0]
+        dep.router_config([endpoint])  # a wrong scheme or certificate: said here, once
+    else:
+        from omniwheel.bridge.net import check_exposure, zenoh_config
+
+        endpoint = (args.listen or [DEFAULT_ENDPOINT])[0]
+        check_exposure(zenoh_config(listen=[endpoint], mode="router"), args.insecure)
+    stop = install_shutdown()
+    sup = Supervisor(endpoint, ids=ids, robot_file=args.robot,
+                     preset=args.preset, rate_factor=args.rate_factor, prefix=args.prefix,
+                     log_dir=args.log_dir, secure=args.secure, insecure=args.insecure)
+    try:
+        sup.start()
+    except RuntimeError as exc:
+        raise Unavailable(str(exc)) from None
+    print(f"omniwheel up on {endpoint}" + (f", secured by {args.secure}" if args.secure else "")
+          + f": {', '.join(sup.children)}; Ctrl-C stops", flush=True)
+    try:
+        while not stop.wait(0.2):
+            for name, proc in sup.children.items():
+                if proc.poll() is not None:
+                    print(f"omniwheel up: {name} exited ({proc.returncode}); stopping",
+                          file=sys.stderr)
+                    stop.set()
+    finally:
+        sup.stop()
+    return 0
+
+
+def register(sub, parser_class) -> None:
+    def service(name, help_text, description, func, robot=True, robot_id_default="r1",
+                role=None):
+        p = sub.add_parser(name, help=help_text, description=description)
+        if robot:
+            add_robot(p)
+        if robot_id_default is not None:
+            p.add_argument("--id", type=robot_id, default=robot_id_default,
+                           help=f"robot id (default {robot_id_default})")
+        add_zenoh(p)
+        p.set_defaults(func=func, role=role)
+        return p
+
+    service("router", "a Zenoh router (default on tcp/127.0.0.1:7447)",
+            "A Zenoh router: the rendezvous of every process (with --secure, the deployment's "
+            "access control).", cmd_router, robot=False, robot_id_default=None)
+    pl = service("plant", "the simulated robot as a process (or its firmware, --serial)",
+                 "The simulated robot: PID-controlled wheels on eq. 5, receiving Setpoint and "
+                 "publishing State at 100 Hz, like the real robot would.", cmd_plant,
+                 role="robot")
+    pl.add_argument("--preset", choices=("realistic", "ideal"), default="realistic",
+                    help="realistic (friction, noise, encoder, motor spread) or ideal "
+                         "(default realistic)")
+    pl.add_argument("--seed", type=seed, default=0,
+                    help="the simulated robot's seed: its motor spread and noise (default 0)")
+    pl.add_argument("--rate-factor", type=rate_factor, default=1.0,
+                    help="simulated seconds per wall second (default 1)")
+    pl.add_argument("--serial", metavar="DEV", help="emulate the firmware on serial port DEV "
+                                                    "instead of publishing on Zenoh")
+    pl.add_argument("--baud", type=baud, default=115200, help="with --serial: baud rate "
+                                                              "(default 115200)")
+    add_nice(pl)
+    pn = service("planner", "the PlanRequest service",
+                 "The PlanRequest service: plans for one robot id, or for all (*).",
+                 cmd_planner, robot_id_default="*", role="planner")
+    pn.add_argument("--workers", type=positive_int, default=2,
+                    help="requests planned at once (default 2; more wait in a queue of 256, then 'busy')")
+    mp = service("mpc", "the tracking service (TrackRequest) of one robot",
+                 "The tracking service of one robot: plans a TrackRequest's trajectory and "
+                 "tracks it with the MPC, sending wheel-speed setpoints.", cmd_mpc,
+                 role="controller")
+    add_nice(mp)
+    mp.add_argument("--rate-factor", type=rate_factor, default=1.0,
+                    help="the robot's clock seconds per wall second: the plant's --rate-factor "
+                         "(default 1; the state gate judges stamps by it)")
+    rb = sub.add_parser("robot-bridge", help="a real robot on Zenoh",
+                        description="A real robot on Zenoh.")
+    rb_sub = rb.add_subparsers(dest="bridge_kind", required=True, metavar="LINK",
+                               parser_class=parser_class)
+    ser = rb_sub.add_parser("serial", help="over a serial link (frame format: docs/serial.md)",
+                            description="A robot whose motor controller speaks the serial "
+                                        "frames of docs/serial.md.")
+    ser.add_argument("--port", metavar="DEV", required=True, help="serial device")
+    ser.add_argument("--baud", type=baud, default=115200, help="baud rate (default 115200)")
+    ser.add_argument("--pose", choices=("odometry", "external"), default="odometry",
+                     help="pose from wheel odometry, or from <prefix>/<id>/pose (mocap)")
+    add_robot(ser)
+    ser.add_argument("--id", type=robot_id, default="r1", help="robot id (default r1)")
+    add_nice(ser)
+    add_zenoh(ser)
+    ser.set_defaults(func=cmd_robot_bridge, role="robot")
+    up = sub.add_parser("up", help="router, plant, planner and MPC as child processes",
+                        description="Router, plant, planner and MPC as child processes on "
+                                    "this machine, stopped together.")
+    add_robot(up)
+    up.add_argument("--id", type=robot_id, action="append",
+                    help="robot id (repeatable: one plant and MPC each; default r1)")
+    up.add_argument("--preset", choices=("realistic", "ideal"), default="realistic",
+                    help="the simulated robots' preset (default realistic)")
+    up.add_argument("--rate-factor", type=rate_factor, default=1.0,
+                    help="simulated seconds per wall second (default 1)")
+    up.add_argument("--log-dir", metavar="DIR", type=existing_directory,
+                    help="write each child's output there (an existing directory)")
+    add_zenoh(up)
+    up.set_defaults(func=cmd_up, role="observer")
