@@ -9,7 +9,6 @@ path from its State stream.
 from __future__ import annotations
 
 import json
-import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -18,16 +17,15 @@ import numpy as np
 import zenoh
 
 from omniwheel.bridge.codec import CodecError, decode_state
+from omniwheel.bridge.messages import status_problem
 from omniwheel.bridge.net import Keys, first_reply, payload_bytes
 from omniwheel.mpc.tracking import RunState, StateGate
 from omniwheel.planner import PlanError, Trajectory
 
 _FINAL = {s.value for s in RunState if s.final}
-_STATES = {s.value for s in RunState}
-_NUMBERS = ("t", "position_error", "heading_error", "rms_position_error", "max_heading_error")
 STATUS_SILENCE = 1.0  # s without a status: ask the MPC for the run's outcome
 
-__all__ = ["RunReport", "latest_state", "request_plan", "run_outcome", "track", "valid_status"]
+__all__ = ["RunReport", "latest_state", "request_plan", "run_outcome", "track"]
 
 
 @dataclass
@@ -44,28 +42,6 @@ class RunReport:
     @property
     def ok(self) -> bool:
         return self.final.get("state") == "done"
-
-
-def valid_status(doc) -> str | None:
-    """None if ``doc`` is a well-formed TrackStatus, else what is wrong with it."""
-    if not isinstance(doc, dict):
-        return "not an object"
-    if not isinstance(doc.get("run"), str):
-        return "run"
-    if doc.get("state") not in _STATES:
-        return "state"
-    for name in _NUMBERS:
-        if name in doc:
-            v = doc[name]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                return name
-    if doc["state"] in _FINAL and not all(
-            isinstance(doc.get(k), (int, float)) for k in ("rms_position_error",
-                                                          "max_heading_error")):
-        return "final metrics"
-    if "reason" in doc and not isinstance(doc["reason"], str):
-        return "reason"
-    return None
 
 
 def _error(reply) -> PlanError:
@@ -125,7 +101,7 @@ def run_outcome(session: zenoh.Session, keys: Keys, run: str, timeout: float = 1
         doc = json.loads(reply.ok.payload.to_bytes()).get("runs", {}).get(run)
     except (ValueError, AttributeError, TypeError, zenoh.ZError):
         return None
-    return doc if valid_status(doc) is None and doc.get("state") in _FINAL else None
+    return doc if status_problem(doc) is None and doc.get("state") in _FINAL else None
 
 
 def track(session: zenoh.Session, keys: Keys, request: dict, wheels: int,
@@ -161,7 +137,7 @@ def track(session: zenoh.Session, keys: Keys, request: dict, wheels: int,
         except (ValueError, UnicodeDecodeError, RecursionError):
             drop("status:malformed")
             return
-        problem = valid_status(doc)
+        problem = status_problem(doc)
         if problem is not None:
             drop(f"status:{problem}")
             return

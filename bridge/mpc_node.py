@@ -7,7 +7,7 @@
   the extension ``t0``: the robot-clock time the run starts at. Cancel is answered in the
   query's own callback, never behind other work. A request while a run is active or being
   prepared gets ``busy`` unless it says ``"preempt": true``. Preparation is capped
-  (``MAX_REQUEST_BYTES``, ``MAX_DURATION``, ``PREPARE_TIMEOUT``) and runs on a worker
+  (``messages.MAX_REQUEST_BYTES``, ``MAX_DURATION``, ``PREPARE_TIMEOUT``) and runs on a worker
   thread that takes the controller's lock only between ticks.
 - runs one MPC tick on the believed state sample due at the MPC's period (50 Hz: every
   second sample of the plant's 100 Hz; :class:`mpc.tracking.StateGate` drops implausible
@@ -35,6 +35,7 @@ import time
 import uuid
 
 import numpy as np
+from msgspec import UNSET
 import zenoh
 
 from omniwheel.bridge.client import request_plan
@@ -42,7 +43,9 @@ from omniwheel.bridge.codec import SETPOINT_STOP, CodecError, DropCounter, Setpo
     encode_setpoint
 from omniwheel.bridge.net import GcPauses, Keys, Trace, payload_bytes, publisher, reply_error, reply_json
 from omniwheel.mpc.controller import Mpc, MpcSettings
-from omniwheel.mpc.tracking import RunState, StateGate, TrackRun, parse_tolerances
+from omniwheel.bridge.messages import (TrackRequestMessage,
+                                       decode_track_request, tolerances_of)
+from omniwheel.mpc.tracking import RunState, StateGate, TrackRun
 from omniwheel.plant.robot import Robot
 from omniwheel.planner import PlanError, Trajectory, parse_request
 
@@ -56,7 +59,6 @@ STATE_TIMEOUT = 0.3  # s of wall time without a believed state: the plant is sil
 LOOP_LATE = 0.3  # s without a pass of the control loop: the MPC itself was late
 NO_PROGRESS = 0.3  # m behind the reference: abort
 START_TOLERANCE = (0.1, 0.2)  # m, rad between a given trajectory's start and the robot
-MAX_REQUEST_BYTES = 4 << 20  # a TrackRequest's payload
 MAX_DURATION = 120.0  # s of trajectory one run may last
 PREPARE_TIMEOUT = 5.0  # s of wall time a track request's preparation may take
 FRESH = 0.015  # s: a state that arrived this close to the fastest delivery is fresh
@@ -163,8 +165,8 @@ class MpcNode:
         """Answer at once what needs no work (malformed, cancel, busy); hand the rest to the
         worker."""
         try:
-            doc = self._read_request(payload_bytes(query))
-            if doc.get("cancel") is True:
+            msg = decode_track_request(payload_bytes(query))
+            if msg.cancel:
                 run = self._abort("cancelled")
                 reply_json(query, self.keys.track, {"version": 1, "run": run, "accepted": True,
                                                     "cancelled": True})
@@ -173,11 +175,11 @@ class MpcNode:
                 with self._lock:
                     active = self._run is not None
                 if (self._preparing or self._pending is not None
-                        or (active and doc.get("preempt") is not True)):
+                        or (active and not msg.preempt)):
                     raise PlanError("busy", "a run is active or being prepared; cancel it, or "
                                             "send the request with \"preempt\": true")
                 self._preparing = True
-                self._pending = (query, doc)
+                self._pending = (query, msg)
                 self._work.notify()
                 return  # the worker replies
         except PlanError as err:
@@ -187,28 +189,6 @@ class MpcNode:
             reply_error(query, "solver_failed", f"internal error: {exc}")
         query.drop()
 
-    @staticmethod
-    def _read_request(data: bytes) -> dict:
-        if len(data) > MAX_REQUEST_BYTES:
-            raise PlanError("invalid_request", f"a TrackRequest is at most {MAX_REQUEST_BYTES} "
-                                               f"bytes, got {len(data)}")
-        try:
-            doc = json.loads(data.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
-            raise PlanError("invalid_request", f"malformed JSON: {exc}") from None
-        if not isinstance(doc, dict):
-            raise PlanError("invalid_request", "a TrackRequest is a JSON object")
-        unknown = set(doc) - {"version", "plan", "trajectory", "cancel", "preempt", "tolerances"}
-        if unknown:
-            raise PlanError("invalid_request", "unknown field", sorted(unknown)[0])
-        if doc.get("version", 1) != 1:
-            raise PlanError("invalid_request", f"unsupported version {doc.get('version')!r}",
-                            "version")
-        for flag in ("cancel", "preempt"):
-            if flag in doc and not isinstance(doc[flag], bool):
-                raise PlanError("invalid_request", f"{flag} must be true or false", flag)
-        return doc
-
     # ------------------------------------------------------------------ requests
 
     def _request_loop(self) -> None:
@@ -217,10 +197,10 @@ class MpcNode:
                 if self._pending is None:
                     self._work.wait(timeout=0.2)
                     continue
-                query, doc = self._pending
+                query, msg = self._pending
                 self._pending = None
             try:
-                self._serve_track(query, doc)
+                self._serve_track(query, msg)
             except PlanError as err:
                 reply_error(query, err.code, err.message, err.field)
             except Exception as exc:
@@ -234,23 +214,19 @@ class MpcNode:
                 except Exception:
                     pass
 
-    def _serve_track(self, query, doc: dict) -> None:
-        if ("plan" in doc) == ("trajectory" in doc):
+    def _serve_track(self, query, msg: TrackRequestMessage) -> None:
+        if (msg.plan is UNSET) == (msg.trajectory is UNSET):
             raise PlanError("invalid_request", "a TrackRequest holds exactly one of plan, "
                                                "trajectory or cancel", "plan")
-        try:
-            tolerances = parse_tolerances(doc.get("tolerances"))
-        except ValueError as exc:
-            field = str(exc).split(":")[0]
-            raise PlanError("invalid_request", str(exc), field) from None
+        tolerances = tolerances_of(msg)
         state = self._current_state()
         if state is None:
             raise PlanError("infeasible", "no state from the robot: is the plant running?")
-        if "plan" in doc:
-            traj = self._plan(doc["plan"], state)
+        if msg.plan is not UNSET:
+            traj = self._plan(msg.plan, state)
         else:
             try:
-                traj = Trajectory.from_json(doc["trajectory"])
+                traj = Trajectory.from_json(msg.trajectory)
             except ValueError as exc:
                 raise PlanError("invalid_request", str(exc), "trajectory") from None
             if traj.n_wheels != self.robot.n_wheels:

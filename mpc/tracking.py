@@ -23,7 +23,7 @@ from enum import Enum
 
 import numpy as np
 
-__all__ = ["RunState", "StateGate", "Tolerances", "TrackRun", "parse_tolerances"]
+__all__ = ["RunState", "StateGate", "Tolerances", "TrackRun"]
 
 
 class RunState(str, Enum):
@@ -49,33 +49,6 @@ class Tolerances:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"tolerances.{name} must be a positive number, got {value!r}")
-
-
-def parse_tolerances(doc) -> Tolerances:
-    """A TrackRequest's ``tolerances`` object: ``rms_position_error`` [m] and
-    ``max_heading_error`` [rad] or ``max_heading_error_deg``; ValueError names the field."""
-    if doc is None:
-        return Tolerances()
-    if not isinstance(doc, dict):
-        raise ValueError("tolerances: must be an object")
-    known = {"rms_position_error", "max_heading_error", "max_heading_error_deg"}
-    unknown = sorted(set(doc) - known)
-    if unknown:
-        raise ValueError(f"tolerances.{unknown[0]}: unknown field")
-    if "max_heading_error" in doc and "max_heading_error_deg" in doc:
-        raise ValueError("tolerances.max_heading_error_deg: give the heading in rad or in deg, "
-                         "not both")
-    values = {}
-    for name in known:
-        if name in doc:
-            v = doc[name]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
-                    or v <= 0:
-                raise ValueError(f"tolerances.{name}: must be a positive number, got {v!r}")
-            values[name] = float(v)
-    if "max_heading_error_deg" in values:
-        values["max_heading_error"] = math.radians(values.pop("max_heading_error_deg"))
-    return Tolerances(**values)
 
 
 @dataclass

@@ -2,18 +2,25 @@
 
 Every problem raises :class:`PlanError` with ``code = "invalid_request"`` and ``field`` naming
 the offending entry in dotted form (``task.radius``, ``obstacles[1].center``), so a service can
-answer with PROTOCOL.md's error object. Checks that need the robot (limits that would loosen
+answer with the protocol's error object. Checks that need the robot (limits that would loosen
 the robot's own, a start inside an obstacle) are in :func:`validate_against_robot`.
 
-Optional fields beyond PROTOCOL.md (allowed by its versioning rule) are marked "extension".
+Optional fields beyond version 1 of the contract (allowed by its versioning rule) are marked
+"extension". What the wire accepts is the message model's (``planner/messages.py``); this module
+turns a decoded message into the typed request and adds the checks across fields.
 """
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from typing import Literal, Union
+
+from msgspec import UNSET
+
+from omniwheel.planner.messages import (MAX_OBSTACLES, MAX_WAYPOINTS,
+                                        CircleMessage, LineMessage, MessageError, PlanRequestMessage,
+                                        PoseMessage, TaskMessage, decode)
 
 __all__ = [
     "CircleTask",
@@ -33,17 +40,13 @@ __all__ = [
 
 ErrorCode = Literal["invalid_request", "infeasible", "solver_failed", "timeout", "busy"]
 
-MAX_WAYPOINTS = 50
-MAX_OBSTACLES = 32
 MAX_SAMPLES = 200_000  # duration / dt
-MAX_INTERVALS = 400
-MAX_LAPS = 20
 Objective = Literal["time", "energy", "track"]
 Transcription = Literal["multiple_shooting", "collocation"]
 
 
 class PlanError(Exception):
-    """A request that cannot be served, as PROTOCOL.md's error object."""
+    """A request that cannot be served, as the protocol's error object (docs/protocol.md)."""
 
     def __init__(self, code: ErrorCode, message: str, field: str | None = None):
         self.code = code
@@ -140,7 +143,7 @@ class PlanRequest:
     version: int = 1
 
     def to_json(self) -> dict:
-        """Back to PROTOCOL.md's JSON (with every default written out)."""
+        """Back to the protocol's JSON (with every default written out)."""
         task = {k: v for k, v in self.task.__dict__.items() if v is not None}
         if isinstance(self.task, PoseTask):
             task["goal"] = list(self.task.goal)
@@ -165,192 +168,55 @@ class PlanRequest:
 # ----------------------------------------------------------------------------- parsing
 
 
-def _number(value, where: str, *, positive=False, non_negative=False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise _invalid(where, f"must be a number, got {type(value).__name__}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise _invalid(where, f"must be finite, got {value}")
-    if positive and value <= 0:
-        raise _invalid(where, f"must be positive, got {value}")
-    if non_negative and value < 0:
-        raise _invalid(where, f"must be non-negative, got {value}")
-    return value
-
-
-def _vector(value, size, where: str) -> tuple[float, ...]:
-    if not isinstance(value, list):
-        raise _invalid(where, f"must be an array of {size} numbers")
-    if len(value) != size:
-        raise _invalid(where, f"must have {size} entries, got {len(value)}")
-    return tuple(_number(v, f"{where}[{i}]") for i, v in enumerate(value))
-
-
-def _object(value, where: str | None, allowed: set[str]) -> dict:
-    if not isinstance(value, dict):
-        raise _invalid(where, f"must be an object, got {type(value).__name__}")
-    for key in value:
-        if key not in allowed:
-            name = f"{where}.{key}" if where else key
-            raise _invalid(name, f"unknown field (expected one of: {', '.join(sorted(allowed))})")
-    return value
-
-
-def _require(obj: dict, key: str, where: str):
-    if key not in obj:
-        raise _invalid(where, "missing required field")
-    return obj[key]
-
-
-def _bool(value, where: str) -> bool:
-    if not isinstance(value, bool):
-        raise _invalid(where, f"must be true or false, got {type(value).__name__}")
-    return value
-
-
-def _optional_duration(t: dict, where: str) -> float | None:
-    if "duration" not in t or t["duration"] is None:
-        return None
-    return _number(t["duration"], f"{where}.duration", positive=True)
-
-
-def _parse_task(t) -> Task:
-    t = _object(t, "task", {"type", "heading_deg", "speed", "duration", "radius", "rotate",
-                            "laps", "clockwise", "goal", "points"})
-    kind = _require(t, "type", "task.type")
-    fields = {
-        "line": {"type", "heading_deg", "speed", "duration"},
-        "circle": {"type", "radius", "speed", "rotate", "laps", "clockwise"},
-        "pose": {"type", "goal", "duration"},
-        "waypoints": {"type", "points", "duration"},
-    }
-    if kind not in fields:
-        raise _invalid("task.type", f"unknown task type {kind!r} (expected one of: "
-                                    f"{', '.join(fields)})")
-    for key in t:
-        if key not in fields[kind]:
-            raise _invalid(f"task.{key}", f"not a field of a {kind} task")
-    if kind == "line":
-        return LineTask(
-            heading_deg=_number(_require(t, "heading_deg", "task.heading_deg"),
-                                "task.heading_deg"),
-            speed=_number(_require(t, "speed", "task.speed"), "task.speed", positive=True),
-            duration=_number(_require(t, "duration", "task.duration"), "task.duration",
-                             positive=True),
-        )
-    if kind == "circle":
-        laps = _number(t.get("laps", 1.0), "task.laps", positive=True)
-        if laps > MAX_LAPS:
-            raise _invalid("task.laps", f"at most {MAX_LAPS} laps, got {laps}")
-        return CircleTask(
-            radius=_number(_require(t, "radius", "task.radius"), "task.radius", positive=True),
-            speed=_number(_require(t, "speed", "task.speed"), "task.speed", positive=True),
-            rotate=_bool(_require(t, "rotate", "task.rotate"), "task.rotate"),
-            laps=laps,
-            clockwise=_bool(t.get("clockwise", False), "task.clockwise"),
-        )
-    if kind == "pose":
-        return PoseTask(goal=_vector(_require(t, "goal", "task.goal"), 3, "task.goal"),
-                        duration=_optional_duration(t, "task"))
-    points = _require(t, "points", "task.points")
-    if not isinstance(points, list) or not points:
-        raise _invalid("task.points", "must be a non-empty array of [x, y] or [x, y, phi]")
-    if len(points) > MAX_WAYPOINTS:
-        raise _invalid("task.points", f"at most {MAX_WAYPOINTS} waypoints, got {len(points)}")
-    parsed = []
-    for i, p in enumerate(points):
-        where = f"task.points[{i}]"
-        if not isinstance(p, list) or len(p) not in (2, 3):
-            raise _invalid(where, "must be [x, y] or [x, y, phi]")
-        parsed.append(_vector(p, len(p), where))
-    return WaypointsTask(points=tuple(parsed), duration=_optional_duration(t, "task"))
-
-
 def parse_request(data) -> PlanRequest:
-    """Parse a PlanRequest from JSON text, bytes or an already decoded object.
+    """Parse a PlanRequest from JSON text, bytes or an already decoded object, through its
+    message model (:class:`omniwheel.planner.messages.PlanRequestMessage`).
 
     Raises
     ------
     PlanError
         ``invalid_request`` naming the field.
     """
-    if isinstance(data, (bytes, bytearray)):
-        try:
-            data = data.decode("utf-8")
-        except UnicodeDecodeError:
-            raise _invalid(None, "request is not UTF-8 text") from None
-    if isinstance(data, str):
-        try:
-            data = json.loads(data, parse_constant=_reject_constant)
-        except PlanError:
-            raise
-        except (json.JSONDecodeError, RecursionError) as exc:
-            raise _invalid(None, f"malformed JSON: {exc}") from None
-    top = _object(data, None, {"version", "start", "task", "objective", "obstacles", "limits",
-                               "dt", "intervals", "transcription", "margin"})
-    version = top.get("version", 1)
-    if version != 1 or isinstance(version, bool):
-        raise _invalid("version", f"unsupported version {version!r} (this service speaks 1)")
-    task = _parse_task(_require(top, "task", "task"))
-
-    start = _object(top.get("start", {}), "start", {"pose", "velocity"})
-    pose = _vector(start.get("pose", [0, 0, 0]), 3, "start.pose")
-    velocity = _vector(start.get("velocity", [0, 0, 0]), 3, "start.velocity")
-
+    try:
+        msg = decode(data, PlanRequestMessage)
+    except MessageError as exc:
+        raise _invalid(exc.field, exc.message) from None
+    task = _task(msg.task)
     default_objective = "track" if task.type in ("line", "circle") else "time"
-    objective = top.get("objective", default_objective)
-    if objective not in ("time", "energy", "track"):
-        raise _invalid("objective", f"must be 'time', 'energy' or 'track', got {objective!r}")
+    objective = default_objective if msg.objective is UNSET else msg.objective
     if objective == "track" and task.type not in ("line", "circle"):
         raise _invalid("objective", f"'track' follows a line or circle; a {task.type} task has "
                                     "no nominal path (use 'time' or 'energy')")
-
-    raw_obstacles = top.get("obstacles", [])
-    if not isinstance(raw_obstacles, list):
-        raise _invalid("obstacles", "must be an array")
-    if len(raw_obstacles) > MAX_OBSTACLES:
-        raise _invalid("obstacles", f"at most {MAX_OBSTACLES} obstacles, got {len(raw_obstacles)}")
-    if raw_obstacles and task.type not in ("pose", "waypoints"):
-        raise _invalid("obstacles", f"obstacles are avoided on pose and waypoints tasks; a "
-                                    f"{task.type} task follows a fixed path")
-    obstacles = []
-    for i, o in enumerate(raw_obstacles):
-        where = f"obstacles[{i}]"
-        o = _object(o, where, {"type", "center", "radius"})
-        if o.get("type", "circle") != "circle":
-            raise _invalid(f"{where}.type", f"unknown obstacle type {o.get('type')!r} "
-                                            "(expected 'circle')")
-        obstacles.append(Obstacle(_vector(_require(o, "center", f"{where}.center"), 2,
-                                          f"{where}.center"),
-                                  _number(_require(o, "radius", f"{where}.radius"),
-                                          f"{where}.radius", positive=True)))
-
-    lim = _object(top.get("limits", {}), "limits",
-                  {"wheel_speed", "wheel_torque", "body_speed", "body_acceleration"})
-    limits = Limits(**{k: _number(v, f"limits.{k}", positive=True) for k, v in lim.items()})
-
-    dt = _number(top.get("dt", 0.01), "dt", positive=True)
-    intervals = top.get("intervals", 100)
-    if isinstance(intervals, bool) or not isinstance(intervals, int) or not (
-        4 <= intervals <= MAX_INTERVALS
-    ):
-        raise _invalid("intervals", f"must be an integer in 4..{MAX_INTERVALS}, got {intervals!r}")
-    transcription = top.get("transcription", "multiple_shooting")
-    if transcription not in ("multiple_shooting", "collocation"):
-        raise _invalid("transcription", "must be 'multiple_shooting' or 'collocation', "
-                                        f"got {transcription!r}")
-    margin = _number(top.get("margin", 0.05), "margin", non_negative=True)
-    request = PlanRequest(task=task, start_pose=pose, start_velocity=velocity,
-                          objective=objective, obstacles=tuple(obstacles), limits=limits, dt=dt,
-                          intervals=intervals, transcription=transcription, margin=margin)
+    obstacles = tuple(Obstacle((float(o.center[0]), float(o.center[1])), float(o.radius))
+                      for o in msg.obstacles)
+    lim = msg.limits
+    limits = Limits(*(None if v is UNSET else float(v) for v in
+                      (lim.wheel_speed, lim.wheel_torque, lim.body_speed, lim.body_acceleration)))
+    request = PlanRequest(task=task, start_pose=_floats(msg.start.pose),
+                          start_velocity=_floats(msg.start.velocity), objective=objective,
+                          obstacles=obstacles, limits=limits, dt=float(msg.dt),
+                          intervals=msg.intervals, transcription=msg.transcription,
+                          margin=float(msg.margin))
     nominal = nominal_duration(task)
-    if nominal is not None and nominal / dt > MAX_SAMPLES:
-        raise _invalid("dt", f"{nominal:g} s at dt = {dt:g} s is more than {MAX_SAMPLES} samples")
+    if nominal is not None and nominal / request.dt > MAX_SAMPLES:
+        raise _invalid("dt", f"{nominal:g} s at dt = {request.dt:g} s is more than {MAX_SAMPLES} "
+                             "samples")
     return request
 
 
-def _reject_constant(name):
-    raise _invalid(None, f"malformed JSON: {name} is not a number")
+def _floats(values) -> tuple[float, ...]:
+    return tuple(float(v) for v in values)
+
+
+def _task(t: TaskMessage) -> Task:
+    if isinstance(t, LineMessage):
+        return LineTask(float(t.heading_deg), float(t.speed), float(t.duration))
+    if isinstance(t, CircleMessage):
+        return CircleTask(float(t.radius), float(t.speed), t.rotate, float(t.laps), t.clockwise)
+    duration = None if t.duration is None else float(t.duration)
+    if isinstance(t, PoseMessage):
+        return PoseTask(_floats(t.goal), duration)  # type: ignore[arg-type]
+    return WaypointsTask(tuple(_floats(p) for p in t.points), duration)
 
 
 def nominal_duration(task: Task) -> float | None:

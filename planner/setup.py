@@ -240,11 +240,14 @@ class TaskSetup:
             end_phi = phi0 + (sense * 2 * math.pi * task.laps if task.rotate else 0.0)
             rotate = task.rotate
         N = request.intervals
+        # obstacles on a fixed path: the plan keeps clear of them where it may leave the path
+        # (the track objective); on the path (time, energy) one in the way is infeasible
+        obstacles, slots = self._obstacle_slots(request, [start[:2]])
         shape = Shape(kind="line" if isinstance(task, LineTask) else "circle",
                       objective=request.objective, transcription=request.transcription,
                       intervals=(N,), body_speed=limits.body_speed is not None,
                       body_acceleration=limits.body_acceleration is not None,
-                      rotate=rotate, path_constrained=path_constrained)
+                      rotate=rotate, path_constrained=path_constrained, obstacle_slots=slots)
         lb, ub = np.full(6, -np.inf), np.full(6, np.inf)
         if path_constrained or isinstance(task, LineTask):  # every objective completes the
             lb[:3] = ub[:3] = [*end_xy, end_phi]  # length; a circle its laps ("winding")
@@ -267,7 +270,8 @@ class TaskSetup:
         if request.objective == "time":
             durations = durations * 1.3
         X = self._path_guess(task, shape, start, params, speed, durations[0], path_constrained)
-        return Setup(shape, start, [(lb, ub)], durations, fixed, X, params, notes, status, [])
+        return Setup(shape, start, [(lb, ub)], durations, fixed, X, params, notes, status,
+                     obstacles)
 
     def _path_guess(self, task, shape, start, params, speed, T, rest_to_rest):
         N = shape.total_intervals

@@ -12,11 +12,12 @@ held between samples.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+
+from omniwheel.planner.messages import MessageError, PlanReplyMessage, decode
 
 __all__ = ["Control", "SolverStats", "Trajectory"]
 
@@ -126,63 +127,48 @@ class Trajectory:
     @classmethod
     def from_json(cls, data) -> "Trajectory":
         """Parse a PlanReply (text or decoded). Raises ``ValueError`` naming the bad field."""
-        if isinstance(data, (str, bytes, bytearray)):
-            try:
-                data = json.loads(data)
-            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-                raise ValueError(f"trajectory: malformed JSON: {exc}") from None
-        if not isinstance(data, dict):
-            raise ValueError("trajectory: must be a JSON object")
-        if data.get("version", 1) != 1:
-            raise ValueError(f"version: unsupported {data.get('version')!r}")
-        t = _array(data, "t", 1)
+        try:
+            msg = decode(data, PlanReplyMessage)
+        except MessageError as exc:
+            if exc.field is None:  # not an object, or not JSON
+                what = exc.message if exc.message.startswith("malformed") else \
+                    "must be a JSON object"
+                raise ValueError(f"trajectory: {what}") from None
+            raise ValueError(str(exc)) from None
+        t = _array(msg.t, "t", 1)
         m = t.size
         if m < 2 or np.any(np.diff(t) <= 0):
             raise ValueError("t: must hold at least 2 strictly increasing times")
-        pose = _array(data, "pose", 2, (m, 3))
-        velocity = _array(data, "velocity", 2, (m, 3))
-        wheel_speed = _array(data, "wheel_speed", 2, (m, None))
-        wheel_torque = _array(data, "wheel_torque", 2, wheel_speed.shape)
-        status = data.get("status", "optimal")
-        if status not in ("optimal", "limited"):
-            raise ValueError(f"status: must be 'optimal' or 'limited', got {status!r}")
-        notes = data.get("notes", [])
-        if not isinstance(notes, list) or not all(isinstance(s, str) for s in notes):
-            raise ValueError("notes: must be an array of strings")
+        pose = _array(msg.pose, "pose", 2, (m, 3))
+        velocity = _array(msg.velocity, "velocity", 2, (m, 3))
+        wheel_speed = _array(msg.wheel_speed, "wheel_speed", 2, (m, None))
+        wheel_torque = _array(msg.wheel_torque, "wheel_torque", 2, wheel_speed.shape)
         solver = None
-        if isinstance(data.get("solver"), dict):
+        if isinstance(msg.solver, dict):
             known = SolverStats.__dataclass_fields__
-            s = data["solver"]
             try:
-                solver = SolverStats(**{k: v for k, v in s.items() if k in known})
+                solver = SolverStats(**{k: v for k, v in msg.solver.items() if k in known})
             except TypeError as exc:
                 raise ValueError(f"solver: {exc}") from None
         control = None
-        if data.get("control") is not None:
-            c = data["control"]
-            if not isinstance(c, dict):
-                raise ValueError("control: must be an object")
-            ct = _array(c, "t", 1, where="control.t")
-            torque = _array(c, "wheel_torque", 2, (ct.size - 1, wheel_speed.shape[1]),
-                            where="control.wheel_torque")
+        if msg.control is not None:
+            ct = _array(msg.control.t, "control.t", 1)
+            torque = _array(msg.control.wheel_torque, "control.wheel_torque", 2,
+                            (ct.size - 1, wheel_speed.shape[1]))
             if ct.size < 2 or np.any(np.diff(ct) <= 0):
                 raise ValueError("control.t: must be strictly increasing")
             control = Control(ct, torque)
-        known_keys = {"version", "status", "duration", "t", "pose", "velocity", "wheel_speed",
-                      "wheel_torque", "notes", "solver", "control"}
-        extra = {k: v for k, v in data.items() if k not in known_keys}
-        return cls(t, pose, velocity, wheel_speed, wheel_torque, status, tuple(notes), solver,
-                   control, extra)
+        extra = {"timing": msg.timing} if msg.timing is not None else {}
+        return cls(t, pose, velocity, wheel_speed, wheel_torque, msg.status, tuple(msg.notes),
+                   solver, control, extra)
 
 
-def _array(data: dict, key: str, ndim: int, shape=None, where: str | None = None) -> np.ndarray:
-    where = where or key
-    if key not in data:
-        raise ValueError(f"{where}: missing required field")
+def _array(values, where: str, ndim: int, shape=None) -> np.ndarray:
+    """A decoded array as NumPy, of ``ndim`` dimensions, ``shape`` (None: any) and finite."""
     try:
-        a = np.array(data[key], dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{where}: must be an array of numbers") from None
+        a = np.array(values, dtype=float)
+    except ValueError:  # ragged rows
+        raise ValueError(f"{where}: must be a {ndim}-d array") from None
     if a.ndim != ndim or (ndim == 2 and a.shape[0] == 0):
         raise ValueError(f"{where}: must be a {ndim}-d array")
     if shape is not None:
@@ -192,10 +178,3 @@ def _array(data: dict, key: str, ndim: int, shape=None, where: str | None = None
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{where}: must be finite")
     return a
-
-
-def is_close(a: Trajectory, b: Trajectory) -> bool:
-    """Same samples and status (a helper for round-trip tests)."""
-    return (a.status == b.status and a.notes == b.notes and math.isclose(a.duration, b.duration)
-            and all(np.array_equal(getattr(a, k), getattr(b, k))
-                    for k in ("t", "pose", "velocity", "wheel_speed", "wheel_torque")))

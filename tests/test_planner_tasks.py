@@ -193,3 +193,23 @@ def test_structure_is_built_once_per_shape(planner):
     planner.plan(request)
     second = planner.plan({"task": {"type": "pose", "goal": [-0.5, 0.4, -1.0]}})
     assert second.solver.build_time == 0.0
+
+
+@pytest.mark.slow
+def test_the_protocols_example_plans_around_its_obstacle(planner, robot):
+    # the PlanRequest example of the wire contract: a circle with rotation past an obstacle
+    # (refused as invalid before issue 11: obstacles were only taken on pose and waypoints)
+    request = parse_request({
+        "version": 1, "start": {"pose": [0, 0, 0], "velocity": [0, 0, 0]},
+        "task": {"type": "circle", "radius": 0.65, "speed": 1.0, "rotate": True, "laps": 1},
+        "objective": "track", "obstacles": [{"type": "circle", "center": [1.0, 0.0],
+                                             "radius": 0.3}],
+        "limits": {"wheel_speed": 30.0, "wheel_torque": 0.5}, "dt": 0.01})
+    traj = planner.plan(request)
+    assert not check_trajectory(robot, traj, request)
+    gap = np.min(np.hypot(traj.pose[:, 0] - 1.0, traj.pose[:, 1])) - 0.3 \
+        - robot.body.footprint_radius
+    # the margin is kept at the NLP's nodes (between them the path may sag by O(h^2), here
+    # 4e-5 m); the nominal circle would pass 0.027 m inside it
+    assert gap >= request.margin - 1e-3
+    assert abs(traj.pose[-1, 2] - 2 * math.pi) < 1e-6  # one lap, one turn

@@ -7,7 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from omniwheel.mpc.tracking import RunState, StateGate, Tolerances, TrackRun, parse_tolerances
+from omniwheel.bridge.messages import decode_track_request, tolerances_of
+from omniwheel.mpc.tracking import RunState, StateGate, Tolerances, TrackRun
+from omniwheel.planner import PlanError
 
 
 def test_a_run_within_its_tolerances_is_done():
@@ -55,14 +57,17 @@ def test_status_is_due_every_period_and_skips_missed_ones():
     ({"max_heading_error": 0.1, "max_heading_error_deg": 1}, "tolerances.max_heading_error_deg"),
 ])
 def test_bad_tolerances_name_the_field(doc, field):
-    with pytest.raises(ValueError) as info:
-        parse_tolerances(doc)
-    assert str(info.value).split(":")[0] == field
+    with pytest.raises(PlanError) as info:
+        decode_track_request({"plan": {}, "tolerances": doc})
+    assert info.value.code == "invalid_request" and info.value.field == field
+    assert info.value.message.split(":")[0] == field
 
 
 def test_tolerances_in_degrees_and_defaults():
-    assert parse_tolerances(None) == Tolerances(0.01, math.radians(0.5))
-    t = parse_tolerances({"rms_position_error": 0.02, "max_heading_error_deg": 2.0})
+    assert tolerances_of(decode_track_request(b'{"plan": {}}')) == Tolerances(0.01,
+                                                                            math.radians(0.5))
+    t = tolerances_of(decode_track_request(
+        {"plan": {}, "tolerances": {"rms_position_error": 0.02, "max_heading_error_deg": 2.0}}))
     assert t.max_heading_error == pytest.approx(math.radians(2.0))
 
 
