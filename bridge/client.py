@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from typing import Any
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -120,10 +121,12 @@ def track(session: zenoh.Session, keys: Keys, request: dict, wheels: int,
         request["start"] = {"pose": [float(v) for v in state.pose],
                             "velocity": [float(v) for v in state.velocity]}
     traj = request_plan(session, keys, request)
-    finals, lock = [], threading.Lock()
-    path_t, path = [], []
+    finals: list[dict] = []
+    lock = threading.Lock()
+    path_t: list[float] = []
+    path: list[np.ndarray] = []
     done = threading.Event()
-    run_box = {"id": None, "last": None, "heard": time.monotonic()}
+    run_box: dict[str, Any] = {"id": None, "last": None, "heard": time.monotonic()}
     dropped: dict = {}
     gate = StateGate.for_robot(robot) if robot is not None else None
 
@@ -174,7 +177,7 @@ def track(session: zenoh.Session, keys: Keys, request: dict, wheels: int,
         if tolerances is not None:
             body["tolerances"] = tolerances
         for r in session.get(keys.track, payload=json.dumps(body).encode(), timeout=30.0):
-            if r.err is not None:
+            if r.ok is None:
                 raise _error(r)
             try:
                 reply = json.loads(r.ok.payload.to_bytes())

@@ -20,7 +20,7 @@ from omniwheel.planner import PlanError
 
 __all__ = ["SHOWCASE", "free_endpoint", "run_demo"]
 
-SHOWCASE = [
+SHOWCASE: list[tuple[str, dict]] = [
     ("circle with rotation (paper, Figure 10)",
      {"task": {"type": "circle", "radius": 0.65, "speed": 1.0, "rotate": True}}),
     ("slalom between posts with a half turn",
@@ -126,38 +126,34 @@ def run_demo(robot, out: str = "demo.png", endpoint: str | None = None, progress
 
 
 def plot_runs(robot, reports, out) -> None:
+    """One column per tracked run: the plan and the robot's path (over Zenoh) with start,
+    goal, obstacles, footprints and travel direction; below it the position and heading
+    errors over the run."""
     from matplotlib.figure import Figure
-    from matplotlib.patches import Circle
 
+    from omniwheel.planner.plots import draw_errors, draw_path
     from omniwheel.planner.request import parse_request
 
-    fig = Figure(figsize=(12, 5.5), layout="constrained")
+    fig = Figure(figsize=(6 * len(reports), 7.5), layout="constrained")
+    grid = fig.add_gridspec(2, len(reports), height_ratios=(3, 1))
     for i, (title, request, report) in enumerate(reports):
-        ax = fig.add_subplot(1, len(reports), i + 1)
-        req = parse_request({**request, "start": {"pose": list(report.trajectory.pose[0])}})
-        for o in req.obstacles:
-            ax.add_patch(Circle(o.center, o.radius, color="0.5", alpha=0.6))
-            ax.add_patch(Circle(o.center, o.radius + robot.body.footprint_radius, fill=False,
-                                ls="--", color="0.5", lw=0.8))
-        ref = report.trajectory.pose
-        ax.plot(ref[:, 0], ref[:, 1], "k--", lw=1, label="plan")
-        if len(report.path):
-            keep = (report.path_t >= report.t0) & (
-                report.path_t <= report.t0 + report.trajectory.duration + 0.05)
-            p = report.path[keep]
-            ax.plot(p[:, 0], p[:, 1], "C0", lw=1.5, label="robot (over Zenoh)")
-            for k in np.linspace(0, len(p) - 1, 8).round().astype(int) if len(p) else []:
-                x, y, phi = p[k]
-                ax.add_patch(Circle((x, y), robot.body.footprint_radius, fill=False, color="C0",
-                                    lw=0.5, alpha=0.6))
-                ax.arrow(x, y, 0.18 * np.cos(phi), 0.18 * np.sin(phi), color="C0",
-                         width=0.004, head_width=0.03, length_includes_head=True)
+        ax = fig.add_subplot(grid[0, i])
+        traj = report.trajectory
+        req = parse_request({**request, "start": {"pose": list(traj.pose[0])}})
+        ax.plot(traj.pose[:, 0], traj.pose[:, 1], "k--", lw=1, label="plan")
+        keep = (report.path_t >= report.t0) & (report.path_t <= report.t0 + traj.duration
+                                               + 0.05) if len(report.path) else []
+        if len(report.path) and np.any(keep):
+            draw_path(ax, robot, traj, req, label="robot (over Zenoh)", pose=report.path[keep])
+        else:
+            draw_path(ax, robot, traj, req, label="plan (no states received)", color="0.3")
         f = report.final
-        ax.set_title(f"{title}\n{f.get('state')}: RMS {1e3 * f.get('rms_position_error', 0):.1f}"
-                     f" mm, max heading {math.degrees(f.get('max_heading_error', 0)):.2f} deg",
+        ax.set_title(f"{title}\n{f.get('state')}: RMS {1e3 * (f.get('rms_position_error') or 0):.1f}"
+                     f" mm, max heading {math.degrees(f.get('max_heading_error') or 0):.2f} deg",
                      fontsize=9)
-        ax.set_aspect("equal")
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
-        ax.legend(fontsize=8, loc="best")
+        ax.legend(fontsize=7, loc="best")
+        err = fig.add_subplot(grid[1, i])
+        if len(report.path):
+            draw_errors(err, traj, report.path_t, report.path, report.t0)
+        err.set_title("tracking error against the plan", fontsize=8)
     fig.savefig(out, dpi=110)

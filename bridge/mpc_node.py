@@ -33,16 +33,17 @@ import threading
 from collections import Counter, deque
 import time
 import uuid
+from typing import Any
 
 import numpy as np
 from msgspec import UNSET
 import zenoh
 
 from omniwheel.bridge.client import request_plan
-from omniwheel.bridge.codec import SETPOINT_STOP, CodecError, DropCounter, Setpoint, decode_state, \
-    encode_setpoint
+from omniwheel.bridge.codec import (SETPOINT_STOP, CodecError, DropCounter, Setpoint, State,
+                                    decode_state, encode_setpoint)
 from omniwheel.bridge.net import GcPauses, Keys, Trace, payload_bytes, publisher, reply_error, reply_json
-from omniwheel.mpc.controller import Mpc, MpcSettings
+from omniwheel.mpc.controller import Mpc, MpcSettings, TickMode
 from omniwheel.bridge.messages import (TrackRequestMessage,
                                        decode_track_request, tolerances_of)
 from omniwheel.mpc.tracking import RunState, StateGate, TrackRun
@@ -79,14 +80,14 @@ class MpcNode:
         self.gate = StateGate.for_robot(robot, clock_rate)
         self._lock = threading.Lock()
         self._new_state = threading.Condition(self._lock)
-        self._latest = None  # (State, wall time) of the latest believed state
-        self._consumed_seq = None
+        self._latest: tuple[State, float] | None = None  # latest believed state, wall time
+        self._consumed_seq: int | None = None
         self._run: TrackRun | None = None
         self._preparing = False
         self._plant_alive = False
         self._stop = threading.Event()
         self._seq = 0
-        self._pending = None  # (query, doc) for the worker
+        self._pending: tuple[Any, TrackRequestMessage] | None = None  # for the worker
         self._work = threading.Condition()
         self.finished: deque = deque(maxlen=FINISHED_KEPT)
         self.late_ticks = 0
@@ -94,7 +95,7 @@ class MpcNode:
         self.delays: deque = deque(maxlen=5000)  # s, measured state-to-setpoint delay
         self._offsets: deque = deque(maxlen=200)  # wall - stamp / rate of believed states
         self.send_gaps: deque = deque(maxlen=5000)  # s of wall time between a run's setpoints
-        self._last_send = None
+        self._last_send: float | None = None
         self.tick_walls: deque = deque(maxlen=5000)  # s of wall time per tick of a run
         self.gc_pauses = GcPauses()
         self.trace = Trace(f"mpc-{robot_id}")
@@ -300,6 +301,7 @@ class MpcNode:
             self._abort(f"preempted by run {run_id}", rest=False)
         self._fresh_state()
         with self._lock:
+            assert self._latest is not None  # _fresh_state waited for one
             latest = self._latest[0]
             t0 = latest.stamp + self.dt
             lim = self.mpc.wheel_limit
@@ -347,9 +349,11 @@ class MpcNode:
             if self._run is not run:
                 return
             tick = self.mpc.tick(state.stamp, state.pose, state.velocity)
-            ref_pose, _ = self.mpc.reference.states([state.stamp])
-            plan = self.mpc._accepted["r"] if tick.mode == "mpc" else None
-        self.modes[tick.mode] += 1
+            reference = self.mpc.reference
+            assert reference is not None  # the run's trajectory is installed
+            ref_pose, _ = reference.states([state.stamp])
+            plan = self.mpc.planned_setpoints if tick.mode is TickMode.MPC else None
+        self.modes[tick.mode.value] += 1
         self.tick_walls.append(time.perf_counter() - w0)
         due = run.next_tick
         missed = math.floor((state.stamp - due) / self.dt + 1e-9)

@@ -28,10 +28,14 @@ import signal
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import zenoh
 
 from omniwheel.bridge.keys import DEFAULT_ENDPOINT, Keys
+
+if TYPE_CHECKING:
+    from omniwheel.bridge.security import Deployment, Identity
 
 __all__ = ["DEFAULT_ENDPOINT", "Keys", "first_reply", "install_shutdown",
            "open_client", "open_secure", "open_session", "publisher", "zenoh_config"]
@@ -126,7 +130,7 @@ def identity_of(args):
     return Identity(role, None if robot == "*" else robot)
 
 
-def secure_config(args, identity=None) -> tuple[zenoh.Config, object, object]:
+def secure_config(args, identity=None) -> tuple[zenoh.Config, Deployment, Identity]:
     """(config, deployment, identity) of a secured session (``args.secure``)."""
     from omniwheel.bridge.security import SecurityError, load_deployment
 

@@ -15,6 +15,7 @@ import logging
 import queue
 import threading
 import time
+from typing import Any
 import traceback
 
 import zenoh
@@ -39,7 +40,7 @@ class PlannerNode:
         self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
         self._stop = threading.Event()
         self._lock = threading.Lock()
-        self.stats = {"received": 0, "answered": 0, "errors": {}, "busy": 0}
+        self.stats: dict[str, Any] = {"received": 0, "answered": 0, "errors": {}, "busy": 0}
         self._workers = [threading.Thread(target=self._work, name=f"planner-{i}", daemon=True)
                          for i in range(workers)]
         for w in self._workers:

@@ -88,18 +88,6 @@ class PlantNode:
                **self.counter.snapshot()}
         reply_json(query, self.keys.stats("plant"), doc)
 
-    def step(self) -> None:
-        """Advance one publishing period, one PID tick at a time (a setpoint that arrives
-        takes effect on the next tick, as in firmware), and publish the state."""
-        period = self.robot.pid.period
-        ticks = max(1, int(round(STATE_PERIOD / period)))
-        engaged = False
-        for _ in range(ticks):
-            command, off = self.watchdog.command(self.state.t, period)
-            engaged |= off
-            self.state = self.plant.step(self.state, command, period)
-        self.publish(engaged)
-
     def publish(self, engaged: bool) -> None:
         flags = (STATE_EXPIRED if engaged else 0) | (
             STATE_SATURATED if np.any(self.state.saturated) else 0)

@@ -232,11 +232,13 @@ class Supervisor:
 
     def spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
         cmd = [sys.executable, "-m", "omniwheel", *argv]
-        out = subprocess.DEVNULL
-        if self.log_dir:
-            out = open(os.path.join(self.log_dir, f"{name}.log"), "w")
-        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT,
-                                start_new_session=True)
+        if self.log_dir:  # the child writes to its own copy of the descriptor
+            with open(os.path.join(self.log_dir, f"{name}.log"), "w") as log_file:
+                proc = subprocess.Popen(cmd, stdout=log_file, stderr=subprocess.STDOUT,
+                                        start_new_session=True)
+        else:
+            proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
+                                    start_new_session=True)
         self.children[name] = proc
         return proc
 

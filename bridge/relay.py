@@ -36,7 +36,7 @@ class LossyRelay:
                                        lambda s: self._state_pub.put(payload_bytes(s))),
             session.declare_subscriber(self.inn.setpoint, self._on_setpoint),
         ]
-        self._tokens = {}
+        self._tokens: dict = {}
         self._live = session.liveliness().declare_subscriber(
             f"{outer}/{robot_id}/alive/*", self._on_live, history=True)
         self._plan = session.declare_queryable(self.inn.plan, self._on_plan)
@@ -67,7 +67,7 @@ class LossyRelay:
                                               timeout=30.0):
                     if reply.ok is not None:
                         q.reply(q.key_expr, reply.ok.payload)
-                    else:
+                    elif reply.err is not None:
                         q.reply_err(reply.err.payload)
                     break
             finally:

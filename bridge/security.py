@@ -164,7 +164,7 @@ class Identity:
             raise SecurityError(f"role {self.role} is bound to a robot id: give one")
         if not ROLES[self.role]["bound"]:
             object.__setattr__(self, "robot", None)
-        elif not _ID.match(self.robot):
+        elif not _ID.match(self.robot or ""):
             raise SecurityError(f"robot id {self.robot!r}: letters, digits, '_', '.', '-' only")
 
     @property
@@ -504,7 +504,10 @@ def _init_tls(root: Path, identities, hosts, days: int, force: bool, rotate: set
         _write_public(ca_path, ca.public_bytes(serialization.Encoding.PEM).decode())
         written += ["tls/ca.pem", "tls/ca.key"]
     else:
-        ca_key = serialization.load_pem_private_key(ca_key_path.read_bytes(), None)
+        loaded = serialization.load_pem_private_key(ca_key_path.read_bytes(), None)
+        if not isinstance(loaded, ec.EllipticCurvePrivateKey):
+            raise SecurityError(f"{ca_key_path}: not the EC key `secure init` writes")
+        ca_key = loaded
         ca = x509.load_pem_x509_certificate(ca_path.read_bytes())
 
     def issue(cn: str, server: bool, stem: str, replace: bool) -> None:
@@ -526,7 +529,7 @@ def _init_tls(root: Path, identities, hosts, days: int, force: bool, rotate: set
             names = ["localhost", *hosts]
             _, ep_host, _ = endpoint_host(endpoint)
             names.append(ep_host)
-            alt = []
+            alt: list[x509.GeneralName] = []
             for h in dict.fromkeys(names):
                 try:
                     alt.append(x509.IPAddress(ipaddress.ip_address(h)))

@@ -42,8 +42,8 @@ class RobotBridge:
         self.counter = DropCounter()
         self.external_pose = external_pose
         self.pose = np.zeros(3)
-        self._external = None
-        self._last_stamp = None
+        self._external: np.ndarray | None = None
+        self._last_stamp: float | None = None
         self._seq_out = 0
         self._seq_state = 0
         self._write_lock = threading.Lock()
@@ -71,7 +71,7 @@ class RobotBridge:
             return
         self.counter.accept("setpoint")
         speeds, rows = sp.wheel_speed, sp.sequence
-        if rows is not None and len(rows) and last > sp.stamp:
+        if rows is not None and len(rows) and last is not None and last > sp.stamp:
             # frames carry no stamp, so the device times rows from arrival: drop the rows
             # already due by its clock
             due = np.vstack([speeds, rows])[min(int((last - sp.stamp) / sp.step + 1e-9),

@@ -30,6 +30,7 @@ constraints, no softening needed.
 from __future__ import annotations
 
 import contextlib
+import enum
 import math
 import time
 from dataclasses import dataclass, field
@@ -39,6 +40,7 @@ import osqp
 import scipy.linalg
 import scipy.sparse as sp
 
+from omniwheel.plant.compiled import bind_buffers
 from omniwheel.plant.model import model_for
 from omniwheel.plant.robot import Robot
 from omniwheel.mpc.identify import WheelResponse, identify
@@ -47,7 +49,7 @@ from omniwheel.mpc.qp import QpLayout
 from omniwheel.mpc.reference import Reference
 from omniwheel.planner.trajectory import Trajectory
 
-__all__ = ["Mpc", "MpcSettings", "MpcTick"]
+__all__ = ["Mpc", "MpcSettings", "MpcTick", "TickMode"]
 
 TERMINAL_EVERY = 5  # periods between the precomputed terminal costs (0.1 s at 50 Hz)
 _ACCEPTED = {osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE}
@@ -107,13 +109,26 @@ class MpcSettings:
                 raise ValueError(f"{name} must be positive and finite, got {value!r}")
 
 
+class TickMode(str, enum.Enum):
+    """Where a tick's setpoints came from."""
+
+    MPC = "mpc"  # this tick's accepted QP solution
+    FALLBACK = "fallback"  # the previous solution, shifted (at most ``fallback_s``)
+    FEEDFORWARD = "feedforward"  # the plan's own feedforward (at most ``feedforward_s``)
+    REST = "rest"  # ramping the wheels to rest
+    IDLE = "idle"  # no trajectory
+
+    def __str__(self) -> str:
+        return self.value
+
+
 @dataclass
 class MpcTick:
     """What one tick decided. ``setpoints`` is what goes out (rad/s, shape (n,))."""
 
     t: float
     setpoints: np.ndarray
-    mode: str  # "mpc" | "fallback" | "feedforward" | "rest" | "idle"
+    mode: TickMode
     status: str  # OSQP status text
     reason: str = ""
     iterations: int = 0
@@ -164,6 +179,12 @@ class Mpc:
         self._solved = False  # a solution since the trajectory was set
         self.last_qp: dict | None = None
 
+    @property
+    def planned_setpoints(self) -> np.ndarray | None:
+        """The setpoints (N, n) [rad/s] of the last accepted solution over the horizon, or
+        None before the run's first."""
+        return None if self._accepted is None else self._accepted["r"]
+
     def qp_matrices(self) -> tuple[sp.csc_matrix, sp.csc_matrix]:
         """P (upper triangle) and A of the last tick's QP, in the fixed pattern."""
         if self.last_qp is None:
@@ -200,7 +221,7 @@ class Mpc:
         count = int(math.ceil(reference.duration / dt)) + 2
         knots = np.arange(0, count, TERMINAL_EVERY)
         times = (knots[:, None] + N - 1 + np.array([0, 1])) * dt  # each knot's last stage
-        terminal = []
+        terminal: list[np.ndarray] = []
         for s in range(0, len(knots), N):  # a chunk of knots per buffer use
             rows = slice(s, min(s + N, len(knots)))
             x_ref, r_ref = self._knot_inputs(reference, times[rows])
@@ -255,6 +276,7 @@ class Mpc:
         """Reference states at ``times`` (m,) and the feedforward setpoints (m-1, n) that
         take the model from each to the next."""
         dt = self.settings.dt
+        assert self.reference is not None  # only while a trajectory is tracked
         pose, xi = self.reference.states(np.r_[times[0] - dt, times])
         pose, xi_prev, xi = pose[1:], xi[:-1], xi[1:]
         x_ref = np.hstack([pose, xi, xi_prev])
@@ -287,12 +309,8 @@ class Mpc:
         N, n = self.N, self.n
         flat = [np.zeros(NX * N), np.zeros(n * N), np.zeros(NX * N), np.zeros(NX * NX * N),
                 np.zeros(NX * n * N), np.zeros(3 * N)]
-        buf, self._lin_eval = self.model.linearise.buffer()
-        buf.set_arg(0, memoryview(flat[0]))
-        buf.set_arg(1, memoryview(flat[1]))
-        buf.set_arg(2, memoryview(flat[5]))
-        for i in range(3):
-            buf.set_res(i, memoryview(flat[2 + i]))
+        buf, self._lin_eval = bind_buffers(self.model.linearise, (flat[0], flat[1], flat[5]),
+                                           flat[2:5])
         self._lin_buffer, self._lin_flat = buf, flat  # keep the memory alive
         self._lin_x = flat[0].reshape((NX, N), order="F")
         self._lin_r = flat[1].reshape((n, N), order="F")
@@ -396,7 +414,7 @@ class Mpc:
         # is the linearisation's, exactly
         self._predicted = (F[0] + A[0] @ dx0 + B[0] @ (self._last_sent - r_ref[0]))[3:6]
         timings["total"] = time.perf_counter() - t_start
-        return MpcTick(t, r_abs[0].copy(), "mpc", status, "", result.info.iter, timings)
+        return MpcTick(t, r_abs[0].copy(), TickMode.MPC, status, "", result.info.iter, timings)
 
     def _observe(self, velocity: np.ndarray) -> None:
         """Offset-free action: integrate the one-period prediction error of the body velocity
@@ -428,7 +446,7 @@ class Mpc:
                         self._last_sent + self.rate_limit)
             self._last_sent = r.copy()
             timings["total"] = time.perf_counter() - t_start
-            return MpcTick(t, r, "fallback", status,
+            return MpcTick(t, r, TickMode.FALLBACK, status,
                            f"{reason}; following the previous solution ({age:.3f} s old)",
                            iterations, timings)
         if self._solved and self.reference is not None \
@@ -437,7 +455,7 @@ class Mpc:
             r = np.clip(r_ff, -self.wheel_limit, self.wheel_limit)
             self._last_sent = r.copy()
             timings["total"] = time.perf_counter() - t_start
-            return MpcTick(t, r, "feedforward", status,
+            return MpcTick(t, r, TickMode.FEEDFORWARD, status,
                            f"{reason}; following the plan's feedforward ({age:.3f} s since "
                            "the last solution)", iterations, timings)
         tick = self._rest(t, f"{reason}; no valid solution for {age:.3f} s: bringing the "
@@ -448,8 +466,8 @@ class Mpc:
     def _rest(self, t, reason, t_start) -> MpcTick:
         step = np.clip(-self._last_sent, -self.stop_rate, self.stop_rate)
         self._last_sent = self._last_sent + step
-        return MpcTick(t, self._last_sent.copy(), "rest" if self.reference is not None
-                       else "idle", "", reason,
+        return MpcTick(t, self._last_sent.copy(), TickMode.REST if self.reference is not None
+                       else TickMode.IDLE, "", reason,
                        timings={"total": time.perf_counter() - t_start})
 
     def stop(self) -> None:

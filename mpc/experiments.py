@@ -20,11 +20,11 @@ from pathlib import Path
 import numpy as np
 
 from omniwheel.plant.robot import Robot
-from omniwheel.mpc.controller import Mpc, MpcSettings
+from omniwheel.mpc.controller import Mpc, MpcSettings, TickMode
 from omniwheel.mpc.scenario import RunResult, run_closed_loop, run_open_loop
 from omniwheel.planner.core import Planner
 from omniwheel.planner.nominal import nominal_path
-from omniwheel.planner.request import parse_request
+from omniwheel.planner.request import CircleTask, LineTask, parse_request
 
 __all__ = ["SCENARIOS", "ExperimentResult", "markdown_table", "run_paper_experiments"]
 
@@ -61,7 +61,7 @@ class ExperimentResult:
             "mpc": {"solve_time_median_s": float(np.nanmedian(total)),
                     "solve_time_p99_s": float(np.nanpercentile(total, 99)),
                     "ticks": len(ticks),
-                    "failures": sum(1 for tk in ticks if tk.mode != "mpc")},
+                    "failures": sum(1 for tk in ticks if tk.mode is not TickMode.MPC)},
         }
 
 
@@ -113,7 +113,7 @@ def markdown_table(summaries: list[dict]) -> str:
 # ----------------------------------------------------------------------------- figures
 
 
-def _band(ax, runs: list[RunResult], color: str, label: str) -> None:
+def _band(ax, runs: list[RunResult], color: str, label: str | None) -> None:
     """Mean path over the runs with its pointwise 95 % band across them (t distribution),
     drawn across the path."""
     from scipy import stats
@@ -137,6 +137,7 @@ def _band(ax, runs: list[RunResult], color: str, label: str) -> None:
 def _theory(name: str, t: np.ndarray) -> np.ndarray:
     """The paper's theoretical trajectory (instant start), sampled at t."""
     request = parse_request(SCENARIOS[name])
+    assert isinstance(request.task, (LineTask, CircleTask))  # the paper's manoeuvres
     return nominal_path(request.task, request.start_pose, t)
 
 

@@ -47,7 +47,7 @@ class PredictionModel:
         lin = ca.Function("linearise", [x, r, d], [f, ca.densify(ca.jacobian(f, x)),
                                                     ca.densify(ca.jacobian(f, r))])
         self.linearise = compile_function(
-            ca.Function("mpc_linearise", [x, r, d], lin(x, r, d)).map(horizon))
+            ca.Function("mpc_linearise", [x, r, d], lin.call([x, r, d])).map(horizon))
         self.horizon = horizon
 
     def step(self, x, r, d=0):

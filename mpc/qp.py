@@ -66,13 +66,15 @@ class QpLayout:
         # 1/2 z'Pz + q'z, so its P is twice ours. The terminal block (9x9, from the Riccati
         # equation of the 9-state model) owns the velocity diagonal of dX_N-1 as well.
         q6 = np.diag(Q)[:S]
-        prow, pcol, self._P_stage = [], [], []
+        prow: list[np.ndarray] = []
+        pcol: list[np.ndarray] = []
+        stage: list[np.ndarray] = []
         for j in range(N - 1):
             keep = np.arange(S) if j < N - 2 else np.arange(3)  # dX_N-1's xi: terminal's
             prow.append(S * j + keep)
             pcol.append(S * j + keep)
-            self._P_stage.append(2 * q6[keep])
-        self._P_stage = np.concatenate(self._P_stage)
+            stage.append(2 * q6[keep])
+        self._P_stage = np.concatenate(stage)
         self._terminal_vars = np.r_[S * (N - 1) + np.arange(S), S * (N - 2) + 3 + np.arange(3)]
         tr, tc = np.triu_indices(NX)
         va, vb = self._terminal_vars[tr], self._terminal_vars[tc]

@@ -14,6 +14,7 @@ tangent), stepped from rest at t = 0, updated at the MPC's rate.
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass, field
 
@@ -21,13 +22,13 @@ import numpy as np
 
 from omniwheel.plant.robot import Robot
 from omniwheel.plant.simulator import Plant
-from omniwheel.mpc.controller import Mpc, MpcSettings
+from omniwheel.mpc.controller import Mpc, MpcSettings, TickMode
 from omniwheel.planner.core import Planner
 from omniwheel.planner.nominal import nominal_twist
 from omniwheel.planner.request import PlanRequest, parse_request
 from omniwheel.planner.trajectory import Trajectory
 
-__all__ = ["Fault", "RunResult", "run_closed_loop", "run_open_loop"]
+__all__ = ["Fault", "RunMode", "RunResult", "run_closed_loop", "run_open_loop"]
 
 
 @dataclass(frozen=True)
@@ -40,13 +41,23 @@ class Fault:
     duration: float
 
 
+class RunMode(str, enum.Enum):
+    """How a run was driven: the MPC (closed loop) or the nominal eq. 6 speeds (open loop)."""
+
+    CLOSED_LOOP = "closed_loop"
+    OPEN_LOOP = "open_loop"
+
+    def __str__(self) -> str:
+        return self.value
+
+
 @dataclass
 class RunResult:
     """One run. Arrays over the control ticks: t (m,), pose (m, 3) measured after each tick,
     reference pose (m, 3), setpoints (m, n)."""
 
     name: str
-    mode: str  # "closed_loop" | "open_loop"
+    mode: RunMode
     seed: int
     t: np.ndarray
     pose: np.ndarray
@@ -77,7 +88,7 @@ class RunResult:
         return {"solve_time_median_s": float(np.nanmedian(total)) if total.size else None,
                 "solve_time_p99_s": float(np.nanpercentile(total, 99)) if total.size else None,
                 "ticks": len(self.ticks),
-                "failures": sum(1 for tk in self.ticks if tk.mode != "mpc")}
+                "failures": sum(1 for tk in self.ticks if tk.mode is not TickMode.MPC)}
 
 
 def _record(plant, state, dt, reference_at, setpoint_of, duration, fault, delay: float = 0.0):
@@ -141,12 +152,15 @@ def run_closed_loop(robot: Robot, request, *, seed: int = 0, preset: str = "real
         ticks.append(tick)
         return tick.setpoints
 
+    reference = mpc.reference
+    assert reference is not None  # set_trajectory above
+
     def reference_at(t):
-        return mpc.reference.states([t])[0][0]
+        return reference.states([t])[0][0]
 
     t, pose, vel, ref, sp = _record(plant, state, dt, reference_at, setpoint_of,
                                     traj.duration + extra_time, fault, delay)
-    return RunResult(name or request.task.type, "closed_loop", seed, t, pose, vel, ref, sp,
+    return RunResult(name or request.task.type, RunMode.CLOSED_LOOP, seed, t, pose, vel, ref, sp,
                      ticks, traj)
 
 
@@ -173,5 +187,5 @@ def run_open_loop(robot: Robot, request, *, seed: int = 0, preset: str = "realis
 
     t, pose, vel, ref, sp = _record(plant, state, dt, reference_at, setpoint_of, traj.duration,
                                     fault)
-    return RunResult(name or request.task.type, "open_loop", seed, t, pose, vel, ref, sp, [],
+    return RunResult(name or request.task.type, RunMode.OPEN_LOOP, seed, t, pose, vel, ref, sp, [],
                      traj)

@@ -127,9 +127,9 @@ def check_trajectory(robot: Robot, traj: Trajectory, request: PlanRequest | None
                              detail=f"state component {int(np.argmax(np.abs(diff[k])))}"))
     kin = np.abs(traj.wheel_speed - traj.velocity @ K.T)
     if kin.max() > state_tolerance * max(1.0, np.abs(traj.wheel_speed).max()):
-        j = np.unravel_index(np.argmax(kin), kin.shape)
-        out.append(Violation("kinematics", float(kin[j]), state_tolerance, float(traj.t[j[0]]),
-                             int(j[1])))
+        at = np.unravel_index(np.argmax(kin), kin.shape)
+        out.append(Violation("kinematics", float(kin[at]), state_tolerance,
+                             float(traj.t[at[0]]), int(at[1])))
 
     # ---- limits on the re-integrated motion, both sides of every segment
     psi = states[:, 3:6] @ K.T  # (G, n)
@@ -169,9 +169,10 @@ def check_trajectory(robot: Robot, traj: Trajectory, request: PlanRequest | None
     reach = robot.body.footprint_radius
     for i, o in enumerate(request.obstacles):
         depth = o.radius + reach - np.linalg.norm(states[:, 0:2] - np.array(o.center), axis=1)
-        j = int(np.argmax(depth))
-        if depth[j] > goal_tolerance * 1e-3:
-            out.append(Violation("obstacle", float(depth[j]), o.radius + reach, float(grid[j]), i))
+        deepest = int(np.argmax(depth))
+        if depth[deepest] > goal_tolerance * 1e-3:
+            out.append(Violation("obstacle", float(depth[deepest]), o.radius + reach,
+                                 float(grid[deepest]), i))
     start = np.r_[request.start_pose, request.start_velocity]
     d0 = np.abs(x0 - start)
     d0[2] = abs(math.remainder(x0[2] - start[2], 2 * math.pi))
@@ -185,13 +186,13 @@ def check_trajectory(robot: Robot, traj: Trajectory, request: PlanRequest | None
         out.append(Violation("end", float(np.max(np.abs(end[3:6]))), goal_tolerance,
                              float(grid[-1]), detail="not at rest"))
     if isinstance(task, PoseTask):
-        miss = max(np.linalg.norm(end[0:2] - task.goal[0:2]),
+        miss = max(float(np.linalg.norm(end[0:2] - np.array(task.goal[0:2]))),
                    abs(math.remainder(end[2] - task.goal[2], 2 * math.pi)))
         if miss > goal_tolerance:
             out.append(Violation("end", float(miss), goal_tolerance, float(grid[-1]),
                                  detail="goal pose missed"))
     if isinstance(task, WaypointsTask):
-        j0 = 0
+        j0: int = 0
         for i, p in enumerate(task.points):
             # the miss of a waypoint with a heading is judged on both at once: the nearest
             # position alone may come while the robot still turns towards that heading
@@ -199,11 +200,11 @@ def check_trajectory(robot: Robot, traj: Trajectory, request: PlanRequest | None
             if len(p) == 3:
                 turn = np.remainder(states[j0:, 2] - p[2] + math.pi, 2 * math.pi) - math.pi
                 miss_at = np.maximum(miss_at, np.abs(turn))
-            j = j0 + int(np.argmin(miss_at))
-            miss = float(miss_at[j - j0])
+            nearest = j0 + int(np.argmin(miss_at))
+            miss = float(miss_at[nearest - j0])
             if miss > goal_tolerance:
-                out.append(Violation("waypoint", miss, goal_tolerance, float(grid[j]), i))
-            j0 = j
+                out.append(Violation("waypoint", miss, goal_tolerance, float(grid[nearest]), i))
+            j0 = nearest
         last = task.points[-1]
         if np.linalg.norm(end[0:2] - np.array(last[:2])) > goal_tolerance:
             out.append(Violation("end", float(np.linalg.norm(end[0:2] - np.array(last[:2]))),

@@ -45,15 +45,15 @@ def polyline(start, goal, centers, radii) -> np.ndarray:
     radii = np.asarray(radii, float).reshape(-1)
     if _segment_clear(start, goal, centers, radii):
         return np.array([start, goal])
-    nodes = [start, goal]
+    found = [start, goal]
     ring = _INFLATE / math.cos(math.pi / _SIDES)  # polygon edges stay outside the circle
     for c, r in zip(centers, radii):
         for k in range(_SIDES):
             a = 2 * math.pi * k / _SIDES
             q = c + r * ring * np.array([math.cos(a), math.sin(a)])
             if all(np.linalg.norm(q - c2) >= r2 for c2, r2 in zip(centers, radii)):
-                nodes.append(q)
-    nodes = np.array(nodes)
+                found.append(q)
+    nodes = np.array(found)
     m = len(nodes)
     rows, cols, vals = [], [], []
     for i in range(m):

@@ -2,12 +2,14 @@
 
 The structure (which variables, which constraints) is built once per problem shape; every
 request then only fills bounds, parameters and the initial guess by group name. That is the
-"set up once, update data, solve" pattern with IPOPT (or Fatrop) through CasADi's nlpsol.
+"set up once, update data, solve" pattern with IPOPT through CasADi's nlpsol.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -42,7 +44,7 @@ class NlpBuilder:
     _ng: int = 0
     _np: int = 0
 
-    sym_type: type = ca.MX
+    sym_type: Any = ca.MX
 
     def variable(self, name: str, rows: int, cols: int = 1):
         """A block of decision variables, stored column-major (one column per stage)."""
@@ -93,7 +95,7 @@ class Nlp:
         self.solver_name = solver
         self.options = options
         self._solvers: dict[str, ca.Function] = {}
-        self._compiled_path = None
+        self._compiled_path: Path | bool | None = None
         self.compiled = compiler() is not None
         self.nw, self.ng, self.np = builder._nw, builder._ng, builder._np
 

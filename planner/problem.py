@@ -187,10 +187,10 @@ class Problem:
     def _path_errors(self, b: NlpBuilder, shape: Shape):
         """Path geometry parameters and the function (cross, heading, speed errors) of a node
         (declared once per problem, shared by the tracking cost and the path constraints)."""
-        if getattr(self, "_path_cache", None) is not None:
-            return self._path_cache
-        self._path_cache = self._declare_path(b, shape)
-        return self._path_cache
+        cached = getattr(self, "_path_cache", None)
+        if cached is None:
+            cached = self._path_cache = self._declare_path(b, shape)
+        return cached
 
     def _declare_path(self, b: NlpBuilder, shape: Shape):
         x = ca.SX.sym("x", 6)

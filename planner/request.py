@@ -182,8 +182,8 @@ def parse_request(data) -> PlanRequest:
     except MessageError as exc:
         raise _invalid(exc.field, exc.message) from None
     task = _task(msg.task)
-    default_objective = "track" if task.type in ("line", "circle") else "time"
-    objective = default_objective if msg.objective is UNSET else msg.objective
+    default_objective: Objective = "track" if task.type in ("line", "circle") else "time"
+    objective: Objective = default_objective if msg.objective is UNSET else msg.objective
     if objective == "track" and task.type not in ("line", "circle"):
         raise _invalid("objective", f"'track' follows a line or circle; a {task.type} task has "
                                     "no nominal path (use 'time' or 'energy')")
@@ -192,8 +192,8 @@ def parse_request(data) -> PlanRequest:
     lim = msg.limits
     limits = Limits(*(None if v is UNSET else float(v) for v in
                       (lim.wheel_speed, lim.wheel_torque, lim.body_speed, lim.body_acceleration)))
-    request = PlanRequest(task=task, start_pose=_floats(msg.start.pose),
-                          start_velocity=_floats(msg.start.velocity), objective=objective,
+    request = PlanRequest(task=task, start_pose=_vec3(msg.start.pose),
+                          start_velocity=_vec3(msg.start.velocity), objective=objective,
                           obstacles=obstacles, limits=limits, dt=float(msg.dt),
                           intervals=msg.intervals, transcription=msg.transcription,
                           margin=float(msg.margin))
@@ -208,6 +208,10 @@ def _floats(values) -> tuple[float, ...]:
     return tuple(float(v) for v in values)
 
 
+def _vec3(v) -> tuple[float, float, float]:
+    return float(v[0]), float(v[1]), float(v[2])
+
+
 def _task(t: TaskMessage) -> Task:
     if isinstance(t, LineMessage):
         return LineTask(float(t.heading_deg), float(t.speed), float(t.duration))
@@ -215,7 +219,7 @@ def _task(t: TaskMessage) -> Task:
         return CircleTask(float(t.radius), float(t.speed), t.rotate, float(t.laps), t.clockwise)
     duration = None if t.duration is None else float(t.duration)
     if isinstance(t, PoseMessage):
-        return PoseTask(_floats(t.goal), duration)  # type: ignore[arg-type]
+        return PoseTask(_vec3(t.goal), duration)
     return WaypointsTask(tuple(_floats(p) for p in t.points), duration)
 
 

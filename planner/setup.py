@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Literal
 
 import numpy as np
 from omniwheel.planner import guess as guesslib
@@ -43,7 +43,7 @@ class Setup:
     guess_X: np.ndarray  # (6, N+1)
     params: dict
     notes: list
-    status: str
+    status: Literal["optimal", "limited"]
     obstacles: list  # (center, clearance) in slots
     duration_bounds: tuple[float, float] = (MIN_DURATION, MAX_DURATION)
 
@@ -75,7 +75,7 @@ class TaskSetup:
             hard = o.radius + reach
             margin = request.margin
             for j, g in enumerate(goals):
-                gap = np.linalg.norm(g - c) - hard
+                gap = float(np.linalg.norm(g - c)) - hard
                 if gap < 0:
                     field = "task.goal" if isinstance(request.task, PoseTask) else \
                         f"task.points[{j - 1}]"
@@ -90,10 +90,9 @@ class TaskSetup:
 
     def _setup_points(self, request: PlanRequest, limits: EffectiveLimits, start) -> Setup:
         task = request.task
-        if isinstance(task, PoseTask):
-            points = [task.goal]
-        else:
-            points = list(task.points)
+        assert isinstance(task, (PoseTask, WaypointsTask))
+        points: list[tuple[float, ...]] = [task.goal] if isinstance(task, PoseTask) else \
+            list(task.points)
         goals_xy = [start[:2]] + [np.array(p[:2], float) for p in points]
         obstacles, slots = self._obstacle_slots(request, goals_xy)
         phases = len(points)
@@ -140,7 +139,7 @@ class TaskSetup:
                 phi_prev = hd
         fixed = None
         if request.objective == "energy":
-            total = task.duration if task.duration is not None else None
+            total = task.duration
             if total is None:
                 t_min = self.minimum_time(_as_time_request(request))
                 total = 1.5 * t_min
@@ -195,8 +194,9 @@ class TaskSetup:
 
     def _setup_path(self, request: PlanRequest, limits: EffectiveLimits, start) -> Setup:
         task = request.task
+        assert isinstance(task, (LineTask, CircleTask))
         notes: list[str] = []
-        status = "optimal"
+        status: Literal["optimal", "limited"] = "optimal"
         speed = task.speed
         usage, binding = self._steady_usage(task, speed, start, limits)
         if usage > 1.0:
@@ -227,6 +227,7 @@ class TaskSetup:
             end_phi = phi0
             rotate = False
         else:
+            assert isinstance(task, CircleTask)
             sense = -1.0 if task.clockwise else 1.0
             t0 = np.array([math.cos(phi0), math.sin(phi0)])
             centre = p0 + sense * task.radius * np.array([-t0[1], t0[0]])
@@ -326,7 +327,7 @@ class TaskSetup:
             free = np.array(model.dynamics_fn(xi, np.zeros(model.n))).ravel()
             Q = model.mass_matrix @ (xi_dot - free)
             use["wheel_torque"] = self._torque_share(K, Q, psi, limits)
-            name = max(use, key=use.get)
+            name = max(use, key=lambda k: use[k])
             if use[name] > worst:
                 worst, which = use[name], name
         return worst, which
@@ -353,8 +354,9 @@ def path_timing(request: PlanRequest, traj: Trajectory, setup: Setup) -> dict:
     """How long a line or circle plan takes to start from rest to its (planned) speed and to
     stop from it, against the task's nominal duration: the PlanReply extension ``timing``.
     ``stop`` is null where the plan ends moving (the ``track`` objective)."""
-    geometry = setup.params.get("line", setup.params.get("circle"))
-    speed = float(geometry[5] if "line" in setup.params else geometry[3])
+    line = "line" in setup.params
+    geometry = setup.params["line" if line else "circle"]
+    speed = float(geometry[5] if line else geometry[3])
     v = np.hypot(traj.velocity[:, 0], traj.velocity[:, 1])
     at_speed = np.flatnonzero(v >= 0.98 * speed)
     start = float(traj.t[at_speed[0]] - traj.t[0]) if at_speed.size else traj.duration
@@ -362,7 +364,7 @@ def path_timing(request: PlanRequest, traj: Trajectory, setup: Setup) -> dict:
     if request.objective != "track":
         stop = float(traj.t[-1] - traj.t[at_speed[-1]]) if at_speed.size else traj.duration
     return {"start": start, "stop": stop, "speed": speed,
-            "nominal_duration": float(nominal_duration(request.task))}
+            "nominal_duration": float(nominal_duration(request.task) or 0.0)}
 
 
 def _nearest_angle(target: float, reference: float) -> float:

@@ -26,7 +26,7 @@ Status = Literal["optimal", "limited"]
 
 @dataclass(frozen=True)
 class SolverStats:
-    name: str  # "ipopt", "fatrop"
+    name: str  # the NLP solver: "ipopt"
     iterations: int
     solve_time: float  # s, inside the solver
     build_time: float = 0.0  # s, building the problem structure (0 when cached)

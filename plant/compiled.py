@@ -55,7 +55,7 @@ def compile_code(name: str, code: str, optimisation: str = "-O2") -> Path | None
     if cc is None:
         return None
     flags = (optimisation, *_FLAGS)
-    key = hashlib.sha256((code + cc + " ".join(flags) + ca.__version__).encode()).hexdigest()
+    key = hashlib.sha256((code + cc + " ".join(flags) + ca.CasadiMeta.version()).encode()).hexdigest()
     directory = cache_dir()
     library = directory / f"{name}-{key[:24]}.so"
     if not library.exists():
@@ -90,3 +90,15 @@ def _build(cc: str, flags: tuple, code: str, library: Path) -> None:
         subprocess.run([cc, *flags, "-o", str(target), str(source), "-lm"], check=True,
                        capture_output=True, timeout=300)
         os.replace(target, library)  # atomic: concurrent builders never see a partial file
+
+
+def bind_buffers(f, args, results):
+    """Bind NumPy arrays (float64, contiguous) to ``f``'s arguments and results through
+    CasADi's buffer interface: the returned callable evaluates ``f`` in place, no copies.
+    Returns ``(buffer, evaluate)``; keep ``buffer`` and the arrays alive while evaluating."""
+    buffer, evaluate = f.buffer()
+    for i, a in enumerate(args):
+        buffer.set_arg(i, memoryview(a))
+    for i, a in enumerate(results):
+        buffer.set_res(i, memoryview(a))
+    return buffer, evaluate

@@ -15,11 +15,15 @@ stall torque, torque-speed envelope) are solved from these same functions, not r
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from omniwheel.plant.ops import NUMPY, Ops
 from omniwheel.plant.robot import Motor
+
+#: a per-wheel number: a float, an array of shape (n,) or a CasADi expression
+Value = Any
 
 __all__ = [
     "MotorParameters",
@@ -42,10 +46,10 @@ class MotorParameters:
     realistic preset.
     """
 
-    resistance: np.ndarray  # R [Ohm]
-    inductance: np.ndarray  # L [H]
-    torque_constant: np.ndarray  # C_m [N m/A]
-    back_emf_constant: np.ndarray  # C_e [V s/rad]
+    resistance: Value  # R [Ohm]
+    inductance: Value  # L [H]
+    torque_constant: Value  # C_m [N m/A]
+    back_emf_constant: Value  # C_e [V s/rad]
     gear_ratio: float
     gear_efficiency: float
     supply_voltage: float

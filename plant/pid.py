@@ -15,7 +15,7 @@ beyond the PWM range and the error pushes it further out. The law is written onc
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 from omniwheel.plant.ops import NUMPY, Ops
 
@@ -26,10 +26,10 @@ RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
 
 
 class PidOutput(NamedTuple):
-    duty: object  # [-1, 1]
-    integral: object  # S_k [r/min sample]
-    error: object  # e_k [r/min]
-    saturated: object  # bool (1.0/0.0 in CasADi): |u_k| >= pwm_max
+    duty: Any  # [-1, 1]; NumPy arrays or CasADi expressions, as the inputs
+    integral: Any  # S_k [r/min sample]
+    error: Any  # e_k [r/min]
+    saturated: Any  # bool (1.0/0.0 in CasADi): |u_k| >= pwm_max
 
 
 def pid_update(kp, ki, kd, pwm_max, integral, prev_error, setpoint_rpm, measured_rpm,

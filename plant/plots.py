@@ -21,6 +21,7 @@ def plot_step_responses(robot: Robot, preset: str, path, seed: int = 0) -> None:
     t_set, sigma = settling(log.t, log.speed_rpm, SETPOINT_RPM)
     fig = Figure(figsize=(8, 4.5), layout="constrained")
     ax = fig.add_subplot()
+    assert log.tick_speed_rpm is not None  # keep_trace
     tick_t = (np.arange(log.tick_speed_rpm.shape[1]) + 1) * rig.period
     band = 0.02 * SETPOINT_RPM
     ax.axhspan(SETPOINT_RPM - band, SETPOINT_RPM + band, color="0.9", label="2 % band")

@@ -12,6 +12,8 @@ the convention that makes the default robot reproduce the paper's eq. 6.
 
 from __future__ import annotations
 
+import enum
+
 import dataclasses
 import math
 import sys
@@ -49,6 +51,18 @@ DEFAULT_ROBOT = "kilin2017"
 
 _PARALLEL_TOL = 1e-9
 _RANK_TOL = 1e-9
+
+
+class Preset(str, enum.Enum):
+    """How real a simulated robot is. ``ideal``: the paper's model as written.
+    ``realistic``: plus gearbox friction, a per-wheel spread of motor parameters, encoder
+    quantisation and speed noise (the robot file's ``realism`` table)."""
+
+    IDEAL = "ideal"
+    REALISTIC = "realistic"
+
+    def __str__(self) -> str:
+        return self.value
 
 
 class RobotFileError(ValueError):

@@ -26,31 +26,22 @@ interface, with no conversion per call. Randomness (measurement noise) is a func
 
 from __future__ import annotations
 
-import enum
 import math
 import threading
 from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from omniwheel.plant.compiled import compile_function
+from omniwheel.plant.compiled import bind_buffers, compile_function
 from omniwheel.plant.model import model_for, rk4
 from omniwheel.plant.motor import MotorParameters, current_rate, friction_torque, motor_torque
 from omniwheel.plant.ops import CASADI
 from omniwheel.plant.pid import RPM_PER_RAD_S, pid_update
-from omniwheel.plant.robot import Robot
+from omniwheel.plant.robot import Preset, Robot
 
 __all__ = ["Plant", "PlantState", "Preset", "Simulator"]
 
 _NOISE_BLOCK = 1024  # ticks of noise drawn together (a function of seed and block index)
-
-
-class Preset(str, enum.Enum):
-    """``ideal``: the paper's model as written. ``realistic``: plus gearbox friction, a
-    per-wheel spread of motor parameters, encoder quantisation and speed noise."""
-
-    IDEAL = "ideal"
-    REALISTIC = "realistic"
 
 
 # Layout of the flat state vector: name -> size (n: number of wheels).
@@ -240,10 +231,8 @@ class Plant:
         self._noise = np.zeros(self.n)
         self._p = np.asfortranarray(self.params).ravel(order="F").copy()
         self._z_next = np.zeros(self.size)
-        self._buffer, self._evaluate = f.buffer()
-        for i, arg in enumerate((self._z, self._setpoint, self._noise, self._p)):
-            self._buffer.set_arg(i, memoryview(arg))
-        self._buffer.set_res(0, memoryview(self._z_next))
+        self._buffer, self._evaluate = bind_buffers(
+            f, (self._z, self._setpoint, self._noise, self._p), (self._z_next,))
         self._lock = threading.Lock()
 
     def _run(self, state: PlantState, setpoints, count: int, record: bool):
@@ -263,7 +252,7 @@ class Plant:
                 self._noise[:] = noise[:, k]
                 self._evaluate()
                 self._z[:] = self._z_next
-                if record:
+                if rows is not None:
                     rows[k] = self._z_next
             x = self._z_next.copy()
         return PlantState(state.t + count * self.period, state.tick + count, x), rows

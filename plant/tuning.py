@@ -105,6 +105,7 @@ def _oscillation(rig: WheelRig, kp: float, duration: float = 2.0):
     scaled down until no variable reaches its limit, as the ZN procedure requires."""
     log = step_response(rig.without_imperfections(), kp, 0.0, 0.0, setpoint_rpm=0.01,
                         duration=duration, keep_trace=True)
+    assert log.duty is not None and log.tick_speed_rpm is not None  # keep_trace
     if np.max(np.abs(log.duty)) >= 1.0:
         raise RuntimeError("the ZN test step saturated the PWM; use a smaller step")
     return log.tick_speed_rpm[0]

@@ -17,7 +17,6 @@ over the last tick (quantised to ``counts_per_rev`` in the realistic preset) plu
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Literal
 
 import casadi as ca
 import numpy as np
@@ -26,11 +25,10 @@ import scipy.linalg
 from omniwheel.plant.motor import MotorParameters, current_rate, friction_torque, motor_torque
 from omniwheel.plant.ops import CASADI, NUMPY, Ops
 from omniwheel.plant.pid import RPM_PER_RAD_S, pid_update
-from omniwheel.plant.robot import Robot
+from omniwheel.plant.robot import Preset, Robot
 
 __all__ = ["StepLog", "WheelRig", "settling", "step_response"]
 
-Preset = Literal["ideal", "realistic"]
 
 
 @dataclass(frozen=True)
@@ -49,12 +47,13 @@ class WheelRig:
     delay_ticks: int
 
     @classmethod
-    def from_robot(cls, robot: Robot, preset: Preset = "realistic", wheel: int = 0) -> "WheelRig":
+    def from_robot(cls, robot: Robot, preset: Preset | str = Preset.REALISTIC,
+                   wheel: int = 0) -> "WheelRig":
         """The rig for wheel ``wheel`` of ``robot``; ``ideal`` drops friction, quantisation and
         noise (the paper's Simulink model), ``realistic`` keeps the robot file's values."""
-        if preset not in ("ideal", "realistic"):
+        if preset not in tuple(Preset):
             raise ValueError(f"preset must be 'ideal' or 'realistic', got {preset!r}")
-        real = preset == "realistic"
+        real = Preset(preset) is Preset.REALISTIC
         rz = robot.realism
         return cls(
             motor=MotorParameters.from_motor(robot.motor),
@@ -172,7 +171,7 @@ def step_response(rig: WheelRig, kp, ki, kd, setpoint_rpm: float = 170.0,
             applied = out.duty
         coulomb = rig.coulomb_torque(x[1])
         x = Ad @ x + Bd[:, :1] * applied + Bd[:, 1:] * coulomb
-        if keep_trace:
+        if duty_trace is not None and speed_trace is not None:
             duty_trace[:, k] = applied
             speed_trace[:, k] = x[1] * RPM_PER_RAD_S
     reading = read(x[2])

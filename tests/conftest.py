@@ -70,10 +70,6 @@ def plan_limits(robot, planner):
 # ----------------------------------------------------------------------------- services
 
 
-def pytest_collection_modifyitems(config, items):
-    """Service tests start real processes: keep each module's tests in file order."""
-
-
 @pytest.fixture(scope="module")
 def free_endpoint():
     from omniwheel.bridge.demo import free_endpoint as pick

@@ -46,9 +46,6 @@ BAD = [
      "task.rotate"),
     ("goal too short", {"task": {"type": "pose", "goal": [1, 0]}}, "task.goal"),
     ("bad waypoint", {"task": {"type": "waypoints", "points": [[1, 2, 3, 4]]}}, "task.points[0]"),
-    ("obstacles on a line", {"task": {"type": "line", "heading_deg": 0, "speed": 0.5,
-                                      "duration": 1}, "obstacles": [
-        {"type": "circle", "center": [1, 1], "radius": 0.1}]}, "obstacles"),
     ("obstacle radius", _with(obstacles=[{"type": "circle", "center": [1, 1], "radius": 0}]),
      "obstacles[0].radius"),
     ("obstacle type", _with(obstacles=[{"type": "box", "center": [1, 1], "radius": 1}]),

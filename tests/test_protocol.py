@@ -164,12 +164,11 @@ def test_protocol_examples_parse():
         "limits": {"wheel_speed": 30.0, "wheel_torque": 0.5},
         "dt": 0.01,
     }
-    with pytest.raises(PlanError) as info:  # obstacles are for pose and waypoints tasks
-        parse_request(example)
-    assert info.value.code == "invalid_request" and info.value.field == "obstacles"
-    del example["obstacles"]
+    # accepted as the contract defines it (before issue 11 the obstacles of this very example
+    # were refused: the planner took them on pose and waypoints tasks only)
     req = parse_request(json.dumps(example))
     assert req.task.radius == 0.65 and req.limits.wheel_torque == 0.5
+    assert req.obstacles[0].center == (1.0, 0.0) and req.obstacles[0].radius == 0.3
     reply = {"version": 1, "status": "optimal", "duration": 0.01, "t": [0.0, 0.01],
              "pose": [[0, 0, 0], [0.0001, 0, 0]], "velocity": [[0, 0, 0], [0.01, 0, 0]],
              "wheel_speed": [[0, 0, 0, 0], [0.2, -0.2, -0.2, 0.2]],

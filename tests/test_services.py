@@ -7,6 +7,7 @@ an event with a timeout.
 from __future__ import annotations
 
 import json
+import time
 import math
 import threading
 
@@ -164,15 +165,35 @@ def test_a_peer_asking_right_after_it_opened_gets_its_plan(deployment, free_endp
         assert abs(traj.pose[-1, 0] - (0.2 + 0.05 * i)) < 1e-3
 
 
-@settings(max_examples=1500, deadline=None, derandomize=True,
-          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
-@given(setpoint=_bad_setpoints(), state=bad_bytes)
-def test_malformed_streams_are_dropped_and_counted(deployment, client_session, setpoint, state):
+def test_malformed_streams_are_dropped_and_counted(deployment, client_session):
     keys = Keys("r2")
-    client_session.put(keys.setpoint, setpoint)
-    client_session.put(keys.state, state)
-    client_session.put(keys.status, state)  # TrackStatus readers must shrug this off too
-    client_session.put(keys.pose, state)
+    plant0 = stats(client_session, keys, "plant")["dropped_total"]
+    mpc0 = stats(client_session, keys, "mpc")["dropped_total"]
+    sent = []
+
+    @settings(max_examples=1500, deadline=None, derandomize=True,
+              suppress_health_check=[HealthCheck.function_scoped_fixture,
+                                     HealthCheck.too_slow])
+    @given(setpoint=_bad_setpoints(), state=bad_bytes)
+    def send(setpoint, state):
+        client_session.put(keys.setpoint, setpoint)
+        client_session.put(keys.state, state)
+        client_session.put(keys.status, state)  # TrackStatus readers must shrug this off too
+        client_session.put(keys.pose, state)
+        sent.append(setpoint)
+
+    send()
+    assert len(sent) >= 1000
+    # the counters catch up with the last messages within moments
+    deadline = time.monotonic() + 10.0
+    while True:
+        plant = stats(client_session, keys, "plant")["dropped_total"] - plant0
+        mpc = stats(client_session, keys, "mpc")["dropped_total"] - mpc0
+        if (plant >= len(sent) and mpc >= 1000) or time.monotonic() > deadline:
+            break
+        time.sleep(0.2)
+    assert plant >= len(sent)  # every malformed setpoint was counted
+    assert mpc >= 1000  # and the malformed states the MPC saw
 
 
 @settings(max_examples=150, deadline=None, derandomize=True,
@@ -194,10 +215,6 @@ def test_malformed_queries_get_error_objects(deployment, client_session, payload
 
 def test_after_the_garbage_every_service_still_answers(deployment, client_session, robot):
     keys = Keys("r2")
-    plant = stats(client_session, keys, "plant")
-    mpc = stats(client_session, keys, "mpc")
-    assert plant["dropped_total"] >= 1500  # every malformed setpoint was counted
-    assert mpc["dropped_total"] >= 1000  # and the malformed states the MPC saw
     planner = stats(client_session, keys, "planner")
     assert planner["errors"].get("invalid_request", 0) >= 100
     request = {"task": {"type": "line", "heading_deg": 30, "speed": 0.5, "duration": 2.0}}

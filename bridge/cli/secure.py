@@ -4,6 +4,7 @@ deployment (docs/security.md)."""
 from __future__ import annotations
 
 import json
+from typing import Any
 
 from omniwheel.bridge.cli.common import UsageError, add_json, positive_int, robot_id
 
@@ -42,7 +43,7 @@ def cmd_secure_show(args) -> int:
         dep = load_deployment(args.dir)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    rows = []
+    rows: list[dict[str, Any]] = []
     for ident in identities_for(dep.ids):
         path = dep.root / "credentials" / f"{ident.name}.json"
         rows.append({"name": ident.name, "role": ident.role, "robot": ident.robot,

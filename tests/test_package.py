@@ -1,0 +1,105 @@
+"""The distribution: one import root whose public names import and are documented, a wheel
+that installs and runs on its own, and a codebase mypy finds clean."""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import os
+import subprocess
+import sys
+import sysconfig
+import venv
+from pathlib import Path
+
+import pytest
+
+import omniwheel
+
+ROOT = Path(__file__).resolve().parents[1]
+FOLDERS = ("plant", "planner", "mpc", "bridge")
+
+
+def test_every_public_name_imports_and_is_documented():
+    api = (ROOT / "docs" / "api.md").read_text()
+    for name in omniwheel.__all__:
+        if name == "__version__":
+            continue
+        value = getattr(omniwheel, name)  # loads on first use
+        assert value is getattr(importlib.import_module(omniwheel._EXPORTS[name]), name)
+        doc = inspect.getdoc(value)
+        assert doc and len(doc) > 20, f"omniwheel.{name} has no docstring"
+        assert f"`{name}`" in api, f"omniwheel.{name} is missing from docs/api.md"
+    assert sorted(dir(omniwheel)) == sorted(set(dir(omniwheel)))
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        omniwheel.nope  # noqa: B018
+
+
+def test_import_omniwheel_stays_cheap():
+    # the names load on first use: importing the root (and --version) loads no solver
+    code = "import sys, omniwheel; print(sorted(m for m in ('casadi', 'zenoh', 'numpy') " \
+           "if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+@pytest.mark.slow
+def test_the_built_wheel_installs_and_runs(tmp_path):
+    """``pip wheel`` the project, install it (no editable finder, no source tree on the path)
+    into a fresh venv that borrows only the third-party packages, and run the command."""
+    wheels = tmp_path / "wheels"
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps",
+                    "-q", "-w", str(wheels), str(ROOT)], check=True, timeout=300,
+                   capture_output=True)
+    (wheel,) = wheels.glob("omniwheel-*.whl")
+    env_dir = tmp_path / "fresh"
+    venv.EnvBuilder(with_pip=True).create(env_dir)
+    py = env_dir / "bin" / "python"
+    subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-deps", "--no-index",
+                    str(wheel)], check=True, timeout=300, capture_output=True)
+    site = subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()"
+                           "['purelib'])"], capture_output=True, text=True, check=True
+                          ).stdout.strip()
+    # the third-party packages of this venv, after the wheel's own (no .pth of ours is read)
+    (Path(site) / "_borrowed.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    installed = Path(site) / "omniwheel"
+    assert (installed / "py.typed").is_file()
+    assert (installed / "plant" / "robots" / "kilin2017.toml").is_file()
+    assert not any((Path(site) / f).exists() for f in FOLDERS)  # no top-level plant, mpc...
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    cli = env_dir / "bin" / "omniwheel"
+
+    def run(*args):
+        return subprocess.run([str(cli), *args], capture_output=True, text=True, timeout=300,
+                              cwd=tmp_path, env=env)
+
+    version = run("--version")
+    assert version.returncode == 0 and version.stdout.strip() == f"omniwheel {omniwheel.__version__}"
+    where = subprocess.run([str(py), "-c", "import omniwheel.plant.model as m; print(m.__file__)"],
+                           capture_output=True, text=True, cwd=tmp_path, env=env, check=True)
+    assert where.stdout.strip().startswith(site)  # the wheel's copy, not this checkout
+    show = run("robot", "show", "--json")
+    assert show.returncode == 0, show.stderr
+    assert '"wheels": 4' in show.stdout
+    plan = run("plan", '{"task": {"type": "pose", "goal": [0.5, 0.2, 0.3]}}', "--json")
+    assert plan.returncode == 0, plan.stderr
+    assert '"status": "optimal"' in plan.stdout
+
+
+@pytest.mark.slow
+def test_mypy_finds_the_package_clean(tmp_path):
+    # mypy cannot follow setuptools' package-dir mapping: give it the installed layout
+    tree = tmp_path / "omniwheel"
+    tree.mkdir()
+    for name in FOLDERS:
+        (tree / name).symlink_to(ROOT / name)
+    for name in ("__init__.py", "__main__.py", "py.typed"):
+        (tree / name).symlink_to(ROOT / "omniwheel" / name)
+    cache = Path(os.environ.get("OMNIWHEEL_CACHE", tmp_path)) / "mypy"
+    out = subprocess.run([sys.executable, "-m", "mypy", "--config-file",
+                          str(ROOT / "pyproject.toml"), "--cache-dir", str(cache),
+                          "-p", "omniwheel"], capture_output=True, text=True, cwd=tmp_path,
+                         timeout=600)
+    assert out.returncode == 0, out.stdout[-4000:]
+    assert "Success: no issues found" in out.stdout
