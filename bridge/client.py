@@ -113,7 +113,7 @@ def track(session: zenoh.Session, keys: Keys, request: dict, wheels: int,
     Status messages that are malformed are dropped and counted, never trusted; a final status
     missed (a router restart, say) is asked of the MPC. With ``robot``, robot states are
     passed through :class:`mpc.tracking.StateGate` before they enter the recorded path.
-    Raises :class:`planner.PlanError` with PROTOCOL.md's codes (``timeout`` when a service
+    Raises :class:`planner.PlanError` with the protocol's codes (``timeout`` when a service
     does not answer)."""
     request = dict(request)
     state = latest_state(session, keys, wheels, timeout=10.0, at_rest="start" not in request)

@@ -1,6 +1,6 @@
 """The binary streams of docs/protocol.md: little-endian, packed, no padding.
 
-Setpoint (commander -> robot), version 1 (PROTOCOL.md, accepted exactly as defined there)::
+Setpoint (commander -> robot), version 1 (docs/protocol.md, accepted exactly as version 1 defines it)::
 
     u8 version | u8 n | u16 flags | u32 seq | f64 stamp | f32 ttl | n x f32 wheel_speed
     flags bit 0: stop now
@@ -132,7 +132,7 @@ def _check_u(value: int, bits: int, name: str) -> int:
 
 
 def encode_setpoint(sp: Setpoint) -> bytes:
-    """Version 1 without a sequence (exactly PROTOCOL.md's layout), version 2 with one."""
+    """Version 1 without a sequence (exactly version 1's layout), version 2 with one."""
     speeds = np.asarray(sp.wheel_speed, dtype="<f4").reshape(-1)
     if not 1 <= speeds.size <= MAX_WHEELS:
         raise ValueError(f"a setpoint carries 1..{MAX_WHEELS} wheels, got {speeds.size}")

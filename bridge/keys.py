@@ -14,7 +14,7 @@ STATE_PERIOD = 0.01  # s between State messages (100 Hz) of the robot's clock
 
 @dataclass(frozen=True)
 class Keys:
-    """The key space of PROTOCOL.md for robot ``robot_id`` (``*`` matches every robot)."""
+    """The key space of the wire contract (docs/protocol.md) for robot ``robot_id`` (``*`` matches every robot)."""
 
     robot_id: str
     prefix: str = DEFAULT_PREFIX

@@ -3,8 +3,8 @@
 Declares ``<prefix>/<id>/plan`` (one robot, or ``*`` for all). The Zenoh callback only queues
 the query; a pool of worker threads, each with its own :class:`planner.Planner`, solves and
 replies, so requests never block the transport or each other's queueing. Errors are
-PROTOCOL.md's error objects (``invalid_request``, ``infeasible``, ``solver_failed``,
-``busy`` when the queue is full); no request, however bad, takes the service down or changes
+the protocol's error objects (docs/protocol.md: ``invalid_request``, ``infeasible``,
+``solver_failed``, ``busy`` when the queue is full); no request, however bad, takes the service down or changes
 its later answers (each worker's only memory is its cache of problem structures).
 """
 

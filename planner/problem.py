@@ -39,6 +39,7 @@ import casadi as ca
 import numpy as np
 from omniwheel.planner.nlp import Nlp, NlpBuilder
 from omniwheel.plant.model import Model, rk4, to_world
+from omniwheel.plant.motor import MotorParameters, torque_per_amp
 
 __all__ = ["Problem", "Shape", "SHOOTING_SUBSTEPS", "COLLOCATION_DEGREE"]
 
@@ -173,9 +174,10 @@ class Problem:
         if shape.objective == "time":
             objective = ca.sum1(T) + REGULARISATION * reg
         elif shape.objective == "energy":
-            m = robot.motor
-            gain = m.gear_efficiency * m.gear_ratio * m.torque_constant
-            copper = ca.sum2(H * ca.sum1(U**2)) * m.resistance / gain**2  # sum R I^2 dt [J]
+            m = MotorParameters.from_motor(robot.motor)
+            gain = float(torque_per_amp(m))  # the wheel torque U is gain times the current
+            resistance = float(m.resistance)
+            copper = ca.sum2(H * ca.sum1(U**2)) * (resistance / gain**2)  # sum R I^2 dt [J]
             objective = copper + REGULARISATION * reg
         else:
             objective = self._tracking(b, X, H, N, shape) + TRACK_WEIGHTS["torque"] * reg

@@ -101,7 +101,7 @@ class Trajectory:
     # ------------------------------------------------------------------ JSON
 
     def to_json(self) -> dict:
-        """PlanReply (PROTOCOL.md) with this project's extensions (``notes``, ``control``)."""
+        """PlanReply (docs/protocol.md) with this project's extensions (``notes``, ``control``)."""
         reply = {
             "version": 1,
             "status": self.status,

@@ -230,6 +230,11 @@ class Model:
         MPC's setpoints change at most this fast."""
         return self.wheel_acceleration_limit(STOP_TORQUE_FRACTION * self.robot.stall_wheel_torque)
 
+    #: the frame rotations and the integrator, as methods of the one model object as well
+    to_world = staticmethod(to_world)
+    to_body = staticmethod(to_body)
+    integrate = staticmethod(rk4)
+
     @staticmethod
     def pose_rate(pose, xi):
         """World-frame pose rate (x_dot, y_dot, phi_dot), shape (3,)."""

@@ -28,6 +28,7 @@ Value = Any
 __all__ = [
     "MotorParameters",
     "current_rate",
+    "torque_per_amp",
     "drive_envelope",
     "friction_torque",
     "motor_torque",
@@ -76,9 +77,15 @@ def current_rate(p: MotorParameters, duty, current, wheel_speed):
     )
 
 
+def torque_per_amp(p: MotorParameters):
+    """Wheel torque per armature current [N m/A]: eta N C_m (gear efficiency, ratio, torque
+    constant)."""
+    return p.gear_efficiency * p.gear_ratio * p.torque_constant
+
+
 def motor_torque(p: MotorParameters, current):
     """Torque the motor puts on the wheel axle through the gear [N m] (elementwise)."""
-    return p.gear_efficiency * p.gear_ratio * p.torque_constant * current
+    return torque_per_amp(p) * current
 
 
 def friction_torque(wheel_speed, coulomb, viscous, smoothing, ops: Ops = NUMPY):

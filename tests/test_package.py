@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib
 import inspect
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -48,9 +49,13 @@ def test_import_omniwheel_stays_cheap():
 def test_the_built_wheel_installs_and_runs(tmp_path):
     """``pip wheel`` the project, install it (no editable finder, no source tree on the path)
     into a fresh venv that borrows only the third-party packages, and run the command."""
+    source = tmp_path / "src"  # a build writes build/ and *.egg-info: not into the checkout
+    shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(
+        ".venv", ".git", "build", "*.egg-info", "__pycache__", ".hypothesis", ".mypy_cache",
+        "results", ".pytest_cache"))
     wheels = tmp_path / "wheels"
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps",
-                    "-q", "-w", str(wheels), str(ROOT)], check=True, timeout=300,
+                    "-q", "-w", str(wheels), str(source)], check=True, timeout=300,
                    capture_output=True)
     (wheel,) = wheels.glob("omniwheel-*.whl")
     env_dir = tmp_path / "fresh"

@@ -1,4 +1,4 @@
-"""PROTOCOL.md conformance: binary layouts byte by byte, JSON schemas, error codes."""
+"""Wire-contract (docs/protocol.md) conformance: binary layouts byte by byte, JSON schemas, error codes."""
 
 from __future__ import annotations
 
@@ -45,7 +45,7 @@ def test_setpoint_version_2_layout_byte_by_byte():
     back = decode_setpoint(data, wheels=4)
     np.testing.assert_array_equal(back.sequence, rows)
     assert back.step == pytest.approx(0.02) and back.seq == 7 and not back.stop
-    # without a sequence the encoder writes version 1, exactly PROTOCOL.md's layout
+    # without a sequence the encoder writes version 1, exactly version 1's layout
     assert encode_setpoint(Setpoint(sp.wheel_speed, 12.5, 0.22, 7))[0] == 1
 
 
@@ -154,7 +154,7 @@ def test_keys_follow_the_protocol():
 
 
 def test_protocol_examples_parse():
-    """The PlanRequest of PROTOCOL.md, verbatim, and a PlanReply of the planner."""
+    """The PlanRequest of the contract (docs/protocol.md), verbatim, and a PlanReply of the planner."""
     example = {
         "version": 1,
         "start": {"pose": [0, 0, 0], "velocity": [0, 0, 0]},
