@@ -131,7 +131,7 @@ def plot_runs(robot, reports, out) -> None:
     errors over the run."""
     from matplotlib.figure import Figure
 
-    from omniwheel.planner.plots import draw_errors, draw_path
+    from omniwheel.planner.plots import below, draw_errors, draw_path
     from omniwheel.planner.request import parse_request
 
     fig = Figure(figsize=(6 * len(reports), 7.5), layout="constrained")
@@ -151,7 +151,7 @@ def plot_runs(robot, reports, out) -> None:
         ax.set_title(f"{title}\n{f.get('state')}: RMS {1e3 * (f.get('rms_position_error') or 0):.1f}"
                      f" mm, max heading {math.degrees(f.get('max_heading_error') or 0):.2f} deg",
                      fontsize=9)
-        ax.legend(fontsize=7, loc="best")
+        below(ax)
         err = fig.add_subplot(grid[1, i])
         if len(report.path):
             draw_errors(err, traj, report.path_t, report.path, report.t0)

@@ -17,7 +17,7 @@ from omniwheel.planner.request import PlanRequest, PoseTask, WaypointsTask
 from omniwheel.planner.trajectory import Trajectory
 from omniwheel.plant.robot import Robot
 
-__all__ = ["draw_errors", "draw_path", "draw_scene", "plot_trajectory", "wheel_style"]
+__all__ = ["below", "draw_errors", "draw_path", "draw_scene", "plot_trajectory", "wheel_style"]
 
 _WHEEL_STYLES = ("-", "--", "-.", ":")
 
@@ -76,12 +76,18 @@ def draw_path(ax, robot: Robot, traj: Trajectory, request: PlanRequest | None = 
     for n, i in enumerate(idx):
         x, y, phi = p[i]
         ax.add_patch(Circle((x, y), reach, fill=False, color=color, lw=0.6, alpha=0.6,
-                            label=f"footprint ({label})" if n == 0 else None))
+                            label="footprint and heading" if n == 0 else None))
         ax.arrow(x, y, 0.8 * reach * math.cos(phi), 0.8 * reach * math.sin(phi), color=color,
                  width=0.003, head_width=0.025, length_includes_head=True, alpha=0.7)
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
+
+
+def below(ax, columns: int = 3) -> None:
+    """The legend of a path plot under its axes, where it hides nothing."""
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=columns,
+              frameon=False)
 
 
 def draw_errors(ax, traj: Trajectory, t: np.ndarray, pose: np.ndarray, t0: float = 0.0) -> None:
@@ -117,7 +123,7 @@ def plot_trajectory(robot: Robot, traj: Trajectory, path, request: PlanRequest |
     draw_path(ax, robot, traj, request)
     ax.set_title(title or f"{traj.status}, T = {traj.duration:.3f} s")
     ax.autoscale_view()
-    ax.legend(fontsize=7, loc="best")
+    below(ax)
     sp = fig.add_subplot(grid[0, 1])
     for i in range(traj.n_wheels):
         sp.plot(traj.t, traj.wheel_speed[:, i], lw=1.1, label=robot.wheels[i].name,

@@ -1,17 +1,13 @@
-"""The documents the command line prints about a robot, built here so that tests and scripts
-get the same: the robot summary (``omniwheel robot show``) and the PID tuning report
-(``omniwheel tune pid``). Each is a JSON-ready dict with a text rendering beside it."""
+"""The robot summary the command line prints (``omniwheel robot show``), built here so that
+tests and scripts get the same: a JSON-ready dict with a text rendering beside it. (The PID
+tuning report of ``omniwheel tune pid`` is :func:`omniwheel.plant.tuning.tuning_report`.)"""
 
 from __future__ import annotations
 
-import math
-
 from omniwheel.plant.model import model_for
 from omniwheel.plant.robot import Robot
-from omniwheel.plant.tuning import PAPER_CHOICE, PAPER_FIGURE_7, grid_search, ziegler_nichols
-from omniwheel.plant.wheel_air import WheelRig
 
-__all__ = ["robot_summary", "robot_summary_text", "tuning_report", "tuning_report_text"]
+__all__ = ["robot_summary", "robot_summary_text"]
 
 
 def robot_summary(robot: Robot) -> dict:
@@ -85,65 +81,4 @@ def robot_summary_text(s: dict) -> str:
     p = s["pid"]
     lines.append(f"pid: Kp {p['kp']}, Ki {p['ki']}, Kd {p['kd']} per sample at {p['rate']} Hz, "
                  f"PWM +-{p['pwm_max']}, delay {p['delay_ticks']} tick")
-    return "\n".join(lines)
-
-
-def tuning_report(robot: Robot, preset: str = "realistic", seed: int = 0,
-                  progress: bool = True) -> dict:
-    """The paper's PID tuning redone on ``robot`` (``omniwheel tune pid --json``): Ziegler-Nichols
-    on the ideal wheel-in-air rig, then the 52,111-run grid on the ``preset`` rig. Keys:
-    docs/cli.md."""
-    zn = ziegler_nichols(WheelRig.from_robot(robot, "ideal"))
-    grid = grid_search(WheelRig.from_robot(robot, preset), seed=seed, progress=progress)
-    figure = [grid.entry(grid.index_of(*gains)) for gains in PAPER_FIGURE_7]
-    gains3 = ("kp", "ki", "kd")
-    return {
-        "ziegler_nichols": {
-            "rig": "ideal",
-            "ultimate_gain": zn.ultimate_gain,
-            "period_s": zn.period_s,
-            "period_samples": zn.period_samples,
-            "simulated_period_s": zn.simulated_period_s,
-            "amplitude_ratio_below": zn.decay_below,
-            "amplitude_ratio_above": zn.growth_above,
-            "paper": dict(zip(gains3, zn.paper)),
-            "classic": dict(zip(gains3, zn.classic)),
-        },
-        "grid": {
-            "rig": preset,
-            "seed": seed,
-            "runs": grid.runs,
-            "settled_runs": int(sum(1 for t in grid.t_set if math.isfinite(t))),
-            "criterion": "min t_set (2 % band, 10 Hz log), ties by min sigma",
-            "best": grid.entry(grid.best_index()),
-            "paper_choice": grid.entry(grid.index_of(*PAPER_CHOICE)),
-            "figure_7": figure,
-            "elapsed_s": grid.elapsed_s,
-        },
-    }
-
-
-def _entry_text(e: dict) -> str:
-    t = "never" if e["t_set_s"] is None else f"{e['t_set_s']:.1f} s"
-    s = "-" if e["sigma_rpm"] is None else f"{e['sigma_rpm']:.3f} r/min"
-    return f"Kp {e['kp']:.1f}  Ki {e['ki']:.2f}  Kd {e['kd']:.1f}:  t_set {t}, sigma {s}"
-
-
-def tuning_report_text(d: dict) -> str:
-    """:func:`tuning_report` for a reader (``omniwheel tune pid``)."""
-    z, g = d["ziegler_nichols"], d["grid"]
-    lines = [
-        "Ziegler-Nichols on the ideal wheel-in-air model:",
-        f"  ultimate gain K = {z['ultimate_gain']:.3f} counts per r/min, "
-        f"period T = {z['period_s'] * 1e3:.2f} ms ({z['period_samples']:.2f} samples)",
-        "  paper's formulas: Kp {kp:.3f}  Ki {ki:.4f}  Kd {kd:.3f}".format(**z["paper"]),
-        "  classic ZN:       Kp {kp:.3f}  Ki {ki:.4f}  Kd {kd:.3f}".format(**z["classic"]),
-        "  (the paper got    Kp 16.2    Ki 0.307   Kd 19.5)",
-        f"Fine-tuning grid on the {g['rig']} rig: {g['runs']} runs of a 3 s step to 170 r/min "
-        f"in {g['elapsed_s']:.2f} s ({g['settled_runs']} settled)",
-        f"  best:          {_entry_text(g['best'])}",
-        f"  paper's choice {_entry_text(g['paper_choice'])}",
-        "  paper's Figure 7 gain sets:",
-    ]
-    lines += [f"    {_entry_text(e)}" for e in g["figure_7"]]
     return "\n".join(lines)

@@ -18,15 +18,19 @@ The best run minimises t_set, ties (t_set is quantised by the 10 Hz log) broken 
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from omniwheel.plant.pid import RPM_PER_RAD_S
+from omniwheel.plant.robot import Robot
 from omniwheel.plant.wheel_air import WheelRig, settling, step_response
 
 __all__ = [
+    "tuning_report",
+    "tuning_report_text",
     "PAPER_CHOICE",
     "PAPER_FIGURE_7",
     "PAPER_GRID",
@@ -218,3 +222,67 @@ def grid_search(rig: WheelRig, kp=None, ki=None, kd=None, seed: int = 0,
         log = step_response(rig, kp[sl], ki[sl], kd[sl], SETPOINT_RPM, DURATION, LOG_RATE, seed)
         t_set[sl], sigma[sl] = settling(log.t, log.speed_rpm, SETPOINT_RPM)
     return GridResult(kp, ki, kd, t_set, sigma, time.perf_counter() - t0)
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def tuning_report(robot: Robot, preset: str = "realistic", seed: int = 0,
+                  progress: bool = True) -> dict:
+    """The paper's PID tuning redone on ``robot`` (``omniwheel tune pid --json``): Ziegler-Nichols
+    on the ideal wheel-in-air rig, then the 52,111-run grid on the ``preset`` rig. Keys:
+    docs/cli.md."""
+    zn = ziegler_nichols(WheelRig.from_robot(robot, "ideal"))
+    grid = grid_search(WheelRig.from_robot(robot, preset), seed=seed, progress=progress)
+    figure = [grid.entry(grid.index_of(*gains)) for gains in PAPER_FIGURE_7]
+    gains3 = ("kp", "ki", "kd")
+    return {
+        "ziegler_nichols": {
+            "rig": "ideal",
+            "ultimate_gain": zn.ultimate_gain,
+            "period_s": zn.period_s,
+            "period_samples": zn.period_samples,
+            "simulated_period_s": zn.simulated_period_s,
+            "amplitude_ratio_below": zn.decay_below,
+            "amplitude_ratio_above": zn.growth_above,
+            "paper": dict(zip(gains3, zn.paper)),
+            "classic": dict(zip(gains3, zn.classic)),
+        },
+        "grid": {
+            "rig": preset,
+            "seed": seed,
+            "runs": grid.runs,
+            "settled_runs": int(sum(1 for t in grid.t_set if math.isfinite(t))),
+            "criterion": "min t_set (2 % band, 10 Hz log), ties by min sigma",
+            "best": grid.entry(grid.best_index()),
+            "paper_choice": grid.entry(grid.index_of(*PAPER_CHOICE)),
+            "figure_7": figure,
+            "elapsed_s": grid.elapsed_s,
+        },
+    }
+
+
+def _entry_text(e: dict) -> str:
+    t = "never" if e["t_set_s"] is None else f"{e['t_set_s']:.1f} s"
+    s = "-" if e["sigma_rpm"] is None else f"{e['sigma_rpm']:.3f} r/min"
+    return f"Kp {e['kp']:.1f}  Ki {e['ki']:.2f}  Kd {e['kd']:.1f}:  t_set {t}, sigma {s}"
+
+
+def tuning_report_text(d: dict) -> str:
+    """:func:`tuning_report` for a reader (``omniwheel tune pid``)."""
+    z, g = d["ziegler_nichols"], d["grid"]
+    lines = [
+        "Ziegler-Nichols on the ideal wheel-in-air model:",
+        f"  ultimate gain K = {z['ultimate_gain']:.3f} counts per r/min, "
+        f"period T = {z['period_s'] * 1e3:.2f} ms ({z['period_samples']:.2f} samples)",
+        "  paper's formulas: Kp {kp:.3f}  Ki {ki:.4f}  Kd {kd:.3f}".format(**z["paper"]),
+        "  classic ZN:       Kp {kp:.3f}  Ki {ki:.4f}  Kd {kd:.3f}".format(**z["classic"]),
+        "  (the paper got    Kp 16.2    Ki 0.307   Kd 19.5)",
+        f"Fine-tuning grid on the {g['rig']} rig: {g['runs']} runs of a 3 s step to 170 r/min "
+        f"in {g['elapsed_s']:.2f} s ({g['settled_runs']} settled)",
+        f"  best:          {_entry_text(g['best'])}",
+        f"  paper's choice {_entry_text(g['paper_choice'])}",
+        "  paper's Figure 7 gain sets:",
+    ]
+    lines += [f"    {_entry_text(e)}" for e in g["figure_7"]]
+    return "\n".join(lines)

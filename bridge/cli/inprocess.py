@@ -23,7 +23,7 @@ def cmd_robot_show(args) -> int:
 
 
 def cmd_tune_pid(args) -> int:
-    from omniwheel.plant.report import tuning_report, tuning_report_text
+    from omniwheel.plant.tuning import tuning_report, tuning_report_text
 
     robot = load_robot(args.robot)
     report = tuning_report(robot, args.preset, args.seed, progress=not args.no_progress)
