@@ -35,7 +35,7 @@ import numpy as np
 from omniwheel.plant.model import model_for
 from omniwheel.plant.robot import Robot
 
-__all__ = ["Watchdog", "WatchdogLimits"]
+__all__ = ["Watchdog", "WatchdogLimits", "watchdog_for"]
 
 
 @dataclass(frozen=True)

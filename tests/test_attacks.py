@@ -110,7 +110,15 @@ def test_stamps_far_from_the_robots_clock_move_nothing_and_lock_nothing(system, 
     time.sleep(0.3)  # let them arrive; what follows is judged on the robot's clock
     with log.lock:
         seen = list(log.states)
-    assert seen and all(wheels_at_rest(robot)(s) for s in seen)
+    # moved nothing: the wheels never came near the 6.3 rad/s asked (a realistic wheel at rest
+    # hunts by a few encoder counts, up to 0.33 rad/s measured over 60 s, so "below 1 % of
+    # no-load" is too close to the hunting to judge single states by), and the robot stayed
+    # where it was (0.3 s at the speed asked would carry it 9 cm)
+    assert seen
+    asked = float(np.max(np.abs(speeds)))
+    assert max(float(np.max(np.abs(robot.kinematic_matrix @ st.velocity))) for st in seen) \
+        < 0.1 * asked
+    assert np.hypot(*(seen[-1].pose[:2] - seen[0].pose[:2])) < 2e-3
     reason = "future" if ahead > 0 else "stale"
     after = plant_stats(session)["dropped"]
     assert after.get(f"setpoint:{reason}", 0) - before.get(f"setpoint:{reason}", 0) == 5
