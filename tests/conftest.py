@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import os
 import sys
 
 import pytest
@@ -59,6 +60,34 @@ def planner(robot):
     from omniwheel.planner import Planner
 
     return Planner(robot)
+
+
+class VmPlanner:
+    """A planner whose problems run on CasADi's VM, not compiled: for problem shapes that one
+    test alone solves once, where compiling (10 to 20 s the first time on this machine) costs
+    more than it saves (a 0.8 s VM solve against 0.3 s compiled). Only its own problems:
+    ``OMNIWHEEL_JIT=0`` is set while it plans, never around the shared planner."""
+
+    def __init__(self, robot):
+        from omniwheel.planner import Planner
+
+        self.planner = Planner(robot)
+
+    def plan(self, request, **kwargs):
+        before = os.environ.get("OMNIWHEEL_JIT")
+        os.environ["OMNIWHEEL_JIT"] = "0"
+        try:
+            return self.planner.plan(request, **kwargs)
+        finally:
+            if before is None:
+                del os.environ["OMNIWHEEL_JIT"]
+            else:
+                os.environ["OMNIWHEEL_JIT"] = before
+
+
+@pytest.fixture(scope="session")
+def vm_planner(robot):
+    return VmPlanner(robot)
 
 
 @pytest.fixture(scope="session")

@@ -196,7 +196,7 @@ def test_structure_is_built_once_per_shape(planner):
 
 
 @pytest.mark.slow
-def test_the_protocols_example_plans_around_its_obstacle(planner, robot):
+def test_the_protocols_example_plans_around_its_obstacle(vm_planner, robot):
     # the PlanRequest example of the wire contract: a circle with rotation past an obstacle
     # (refused as invalid before issue 11: obstacles were only taken on pose and waypoints)
     request = parse_request({
@@ -205,7 +205,7 @@ def test_the_protocols_example_plans_around_its_obstacle(planner, robot):
         "objective": "track", "obstacles": [{"type": "circle", "center": [1.0, 0.0],
                                              "radius": 0.3}],
         "limits": {"wheel_speed": 30.0, "wheel_torque": 0.5}, "dt": 0.01})
-    traj = planner.plan(request)
+    traj = vm_planner.plan(request)  # the only plan of this shape in the suite
     assert not check_trajectory(robot, traj, request)
     gap = np.min(np.hypot(traj.pose[:, 0] - 1.0, traj.pose[:, 1])) - 0.3 \
         - robot.body.footprint_radius
