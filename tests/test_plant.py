@@ -76,9 +76,11 @@ def test_step_composes(robot, realistic_plant):
     assert p.step(s0, sp, 0.02) == once  # and repeatable
 
 
-def test_substeps_converge(robot):
+def test_substeps_converge(robot, monkeypatch):
     sp = line_setpoints(robot, 30) + 2.0  # add some rotation
-    fine = Plant(robot, "ideal", substeps=40)
+    with monkeypatch.context() as m:  # CasADi's VM: compiling 40 substeps costs 10 s, once
+        m.setenv("OMNIWHEEL_JIT", "0")
+        fine = Plant(robot, "ideal", substeps=40)
     coarse = Plant(robot, "ideal", substeps=5)
     a = fine.step(fine.initial_state(), sp, 1.0)
     b = coarse.step(coarse.initial_state(), sp, 1.0)
