@@ -24,17 +24,17 @@ class NoPath(Exception):
     """No collision-free polyline exists (the goal is walled in)."""
 
 
-def _segment_clear(a, b, centers, radii) -> bool:
-    d = b - a
-    L2 = float(d @ d)
-    for c, r in zip(centers, radii):
-        if L2 == 0.0:
-            s = 0.0
-        else:
-            s = min(1.0, max(0.0, float((c - a) @ d) / L2))
-        if np.linalg.norm(a + s * d - c) < r * (1 - 1e-9):
-            return False
-    return True
+def _clear(a: np.ndarray, b: np.ndarray, centers: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """Whether each segment ``a[..] -> b[..]`` (arrays (..., 2), broadcast together) keeps
+    out of every disc: the nearest point of the segment to each centre is at least its radius
+    away (to 1e-9 relative). One vectorised pass over segments and discs."""
+    d = b - a  # (..., 2)
+    L2 = np.sum(d * d, axis=-1)[..., None]  # (..., 1)
+    rel = centers - a[..., None, :]  # (..., k, 2)
+    along = np.sum(rel * d[..., None, :], axis=-1)  # (..., k)
+    s = np.clip(np.divide(along, L2, out=np.zeros_like(along), where=L2 > 0), 0.0, 1.0)
+    gap = a[..., None, :] + s[..., None] * d[..., None, :] - centers
+    return np.all(np.sqrt(np.sum(gap * gap, axis=-1)) >= radii * (1 - 1e-9), axis=-1)
 
 
 def polyline(start, goal, centers, radii) -> np.ndarray:
@@ -43,27 +43,20 @@ def polyline(start, goal, centers, radii) -> np.ndarray:
     start, goal = np.asarray(start, float), np.asarray(goal, float)
     centers = np.asarray(centers, float).reshape(-1, 2)
     radii = np.asarray(radii, float).reshape(-1)
-    if _segment_clear(start, goal, centers, radii):
+    if _clear(start, goal, centers, radii):
         return np.array([start, goal])
-    found = [start, goal]
     ring = _INFLATE / math.cos(math.pi / _SIDES)  # polygon edges stay outside the circle
-    for c, r in zip(centers, radii):
-        for k in range(_SIDES):
-            a = 2 * math.pi * k / _SIDES
-            q = c + r * ring * np.array([math.cos(a), math.sin(a)])
-            if all(np.linalg.norm(q - c2) >= r2 for c2, r2 in zip(centers, radii)):
-                found.append(q)
-    nodes = np.array(found)
+    angles = 2 * math.pi * np.arange(_SIDES) / _SIDES
+    unit = np.column_stack([np.cos(angles), np.sin(angles)])
+    corners = (centers[:, None, :] + (radii * ring)[:, None, None] * unit).reshape(-1, 2)
+    outside = np.all(np.linalg.norm(corners[:, None, :] - centers, axis=-1) >= radii, axis=1)
+    nodes = np.vstack([start, goal, corners[outside]])
     m = len(nodes)
-    rows, cols, vals = [], [], []
-    for i in range(m):
-        for j in range(i + 1, m):
-            if _segment_clear(nodes[i], nodes[j], centers, radii):
-                d = float(np.linalg.norm(nodes[i] - nodes[j]))
-                rows += [i, j]
-                cols += [j, i]
-                vals += [d, d]
-    graph = csr_matrix((vals, (rows, cols)), shape=(m, m))
+    i, j = np.triu_indices(m, 1)
+    keep = _clear(nodes[i], nodes[j], centers, radii)
+    i, j = i[keep], j[keep]
+    d = np.linalg.norm(nodes[i] - nodes[j], axis=1)
+    graph = csr_matrix((np.r_[d, d], (np.r_[i, j], np.r_[j, i])), shape=(m, m))
     dist, pred = dijkstra(graph, indices=0, return_predecessors=True)
     if not np.isfinite(dist[1]):
         raise NoPath()

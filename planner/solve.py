@@ -163,10 +163,10 @@ class Solver:
         xi_dot = np.diff(xi, axis=1) / h
         M, K = self.model.mass_matrix, self.model.kinematic_matrix
         pinv = np.linalg.pinv(K.T)
-        U = np.zeros((problem.n, problem.shape.total_intervals))
-        for k in range(U.shape[1]):
-            free = np.array(self.model.dynamics_fn(xi[:, k], np.zeros(problem.n))).ravel()
-            U[:, k] = pinv @ (M @ (xi_dot[:, k] - free))
+        N = problem.shape.total_intervals
+        # every interval at once: a CasADi function called on N columns evaluates each
+        free = np.array(self.model.dynamics_fn(xi[:, :N], np.zeros((problem.n, N))))
+        U = pinv @ (M @ (xi_dot[:, :N] - free))
         return np.clip(U, -0.9 * self.robot.wheel_torque_limit, 0.9 * self.robot.wheel_torque_limit)
 
     def _collocation_guess(self, setup: Setup, problem: Problem) -> np.ndarray:
