@@ -39,7 +39,7 @@ from omniwheel.plant.ops import CASADI
 from omniwheel.plant.pid import RPM_PER_RAD_S, pid_update
 from omniwheel.plant.robot import Preset, Robot
 
-__all__ = ["Plant", "PlantState", "Preset", "Simulator"]
+__all__ = ["Plant", "PlantState", "Preset", "Simulator", "SpeedNoise", "draw_parameters"]
 
 _NOISE_BLOCK = 1024  # ticks of noise drawn together (a function of seed and block index)
 
@@ -105,6 +105,60 @@ class PlantState:
         )
 
 
+def draw_parameters(robot: Robot, preset: Preset | str, seed: int) -> np.ndarray:
+    """Per-wheel (R, C_m = C_e, Coulomb, viscous, torque scale) of the plant of ``seed``,
+    shape (5, n): the robot file's values (``ideal``), or spread per wheel by the robot file's
+    ``realism`` tolerances, clipped at 3 sigma (``realistic``). The torque scale starts at 1
+    (fault injection changes it)."""
+    m, rz, n = robot.motor, robot.realism, robot.n_wheels
+    if Preset(preset) is not Preset.REALISTIC:
+        return np.array([[m.resistance] * n, [m.torque_constant] * n,
+                         [0.0] * n, [0.0] * n, [1.0] * n])
+    rng = np.random.default_rng([int(seed), 0x5EED])
+
+    def spread(sigma):  # multiplicative, clipped at 3 sigma
+        return 1.0 + sigma * np.clip(rng.standard_normal(n), -3.0, 3.0)
+
+    return np.array([
+        m.resistance * spread(rz.spread_resistance),
+        m.torque_constant * spread(rz.spread_torque_constant),
+        rz.friction_coulomb * spread(rz.spread_friction),
+        rz.friction_viscous * spread(rz.spread_friction),
+        np.ones(n),
+    ])
+
+
+class SpeedNoise:
+    """The speed-measurement noise of the plant of ``seed`` [rad/s]: a function of the seed and
+    the tick alone (drawn in blocks of ticks), so any stretch of ticks is reproducible."""
+
+    def __init__(self, robot: Robot, preset: Preset | str, seed: int):
+        self.n = robot.n_wheels
+        self.seed = int(seed)
+        self.sigma = robot.realism.speed_noise if Preset(preset) is Preset.REALISTIC else 0.0
+        self._cache: dict[int, np.ndarray] = {}
+
+    def __call__(self, tick: int, count: int) -> np.ndarray:
+        """Noise for ticks ``tick .. tick+count-1``, shape (n, count)."""
+        if self.sigma == 0.0:
+            return np.zeros((self.n, count))
+        cols = []
+        k = tick
+        while k < tick + count:
+            block, offset = divmod(k, _NOISE_BLOCK)
+            data = self._cache.get(block)
+            if data is None:
+                rng = np.random.default_rng([self.seed, 0xD1CE, block])
+                data = self.sigma * rng.standard_normal((self.n, _NOISE_BLOCK))
+                if len(self._cache) > 4:
+                    self._cache.clear()
+                self._cache[block] = data
+            take = min(_NOISE_BLOCK - offset, tick + count - k)
+            cols.append(data[:, offset:offset + take])
+            k += take
+        return cols[0] if len(cols) == 1 else np.hstack(cols)
+
+
 class Plant:
     """The simulated robot: model, motors, PIDs, for one robot and preset.
 
@@ -132,9 +186,9 @@ class Plant:
         self.period = robot.pid.period
         self.layout = _layout(self.n)
         self.size = 6 + 9 * self.n
-        self.params = self._draw_parameters()
+        self.params = draw_parameters(robot, self.preset, self.seed)
         self.tick_function = self._build_tick()
-        self._noise_cache: dict[int, np.ndarray] = {}
+        self._speed_noise = SpeedNoise(robot, self.preset, self.seed)
         self._bind(compile_function(self.tick_function))
 
     # ------------------------------------------------------------------ construction
@@ -142,26 +196,6 @@ class Plant:
     @property
     def realistic(self) -> bool:
         return self.preset is Preset.REALISTIC
-
-    def _draw_parameters(self) -> np.ndarray:
-        """Per-wheel (R, C_m = C_e, Coulomb, viscous, torque scale), shape (5, n), fixed for
-        this plant but for the torque scale (fault injection, :meth:`set_torque_scale`)."""
-        m, rz, n = self.robot.motor, self.robot.realism, self.n
-        if not self.realistic:
-            return np.array([[m.resistance] * n, [m.torque_constant] * n,
-                             [0.0] * n, [0.0] * n, [1.0] * n])
-        rng = np.random.default_rng([self.seed, 0x5EED])
-
-        def spread(sigma):  # multiplicative, clipped at 3 sigma
-            return 1.0 + sigma * np.clip(rng.standard_normal(n), -3.0, 3.0)
-
-        return np.array([
-            m.resistance * spread(rz.spread_resistance),
-            m.torque_constant * spread(rz.spread_torque_constant),
-            rz.friction_coulomb * spread(rz.spread_friction),
-            rz.friction_viscous * spread(rz.spread_friction),
-            np.ones(n),
-        ])
 
     def set_torque_scale(self, scale) -> None:
         """Fault injection: scale each motor's torque (1 = healthy, 0.8 = a 20 % loss). Takes
@@ -269,24 +303,7 @@ class Plant:
 
     def noise(self, tick: int, count: int) -> np.ndarray:
         """Speed-measurement noise for ticks ``tick .. tick+count-1``, shape (n, count) [rad/s]."""
-        sigma = self.robot.realism.speed_noise if self.realistic else 0.0
-        if sigma == 0.0:
-            return np.zeros((self.n, count))
-        cols = []
-        k = tick
-        while k < tick + count:
-            block, offset = divmod(k, _NOISE_BLOCK)
-            data = self._noise_cache.get(block)
-            if data is None:
-                rng = np.random.default_rng([self.seed, 0xD1CE, block])
-                data = sigma * rng.standard_normal((self.n, _NOISE_BLOCK))
-                if len(self._noise_cache) > 4:
-                    self._noise_cache.clear()
-                self._noise_cache[block] = data
-            take = min(_NOISE_BLOCK - offset, tick + count - k)
-            cols.append(data[:, offset:offset + take])
-            k += take
-        return cols[0] if len(cols) == 1 else np.hstack(cols)
+        return self._speed_noise(tick, count)
 
     def ticks_for(self, dt: float) -> int:
         """Number of PID ticks in ``dt`` seconds; ``dt`` must be a positive multiple of the
