@@ -28,7 +28,7 @@ from omniwheel.plant.robot import Robot
 from omniwheel.plant.simulator import Plant
 from omniwheel.plant.watchdog import watchdog_for
 
-__all__ = ["PlantNode"]
+__all__ = ["FleetNode", "PlantNode"]
 
 log = logging.getLogger(__name__)
 
@@ -106,30 +106,9 @@ class PlantNode:
         at wall time t. A commander that answers within one tick (5 ms) is therefore applied
         from the very sample it answered, as in the in-process loop; a slower one from the
         next tick, as firmware would."""
-        stop = stop or self._stop
         tick = self.robot.pid.period
-        ticks = max(1, int(round(STATE_PERIOD / tick)))
-        next_wall = time.monotonic()
-        t_end = None if duration is None else self.state.t + duration
-        engaged = False
-        count = 0
-        while not stop.is_set() and (t_end is None or self.state.t < t_end - 1e-9):
-            command, off = self.watchdog.command(self.state.t, tick)
-            engaged |= off
-            self.state = self.plant.step(self.state, command, tick)
-            count += 1
-            if count % ticks == 0:
-                self.publish(engaged)
-                engaged = False
-            next_wall += tick / self.rate_factor
-            delay = next_wall - time.monotonic()
-            if delay > 0:
-                stop.wait(delay)
-            else:
-                self.behind_max = max(self.behind_max, -delay)
-                self.behind_ticks += 1
-                if delay < -0.5:  # far behind (machine suspended): do not catch up
-                    next_wall = time.monotonic()
+        _run_paced([self], lambda commands: [self.plant.step(self.state, commands[0], tick)],
+                   stop or self._stop, duration, self.rate_factor)
 
     def close(self) -> None:
         self._stop.set()
@@ -139,3 +118,78 @@ class PlantNode:
                 entity.undeclare()
             except Exception:  # already gone with the session
                 pass
+
+
+def _run_paced(nodes: list[PlantNode], step, stop: threading.Event, duration: float | None,
+               rate_factor: float) -> None:
+    """The plant loop of :meth:`PlantNode.run` for one or several robots on one clock: each PID
+    tick, every node's watchdog gives its command, ``step(commands)`` advances the physics and
+    returns the new states, every node publishes at 100 Hz; paced by the wall clock."""
+    robot = nodes[0].robot
+    tick = robot.pid.period
+    ticks = max(1, int(round(STATE_PERIOD / tick)))
+    next_wall = time.monotonic()
+    t0 = nodes[0].state.t
+    t_end = None if duration is None else t0 + duration
+    engaged = [False] * len(nodes)
+    count = 0
+    while not stop.is_set() and (t_end is None or nodes[0].state.t < t_end - 1e-9):
+        commands = []
+        for i, node in enumerate(nodes):
+            command, off = node.watchdog.command(node.state.t, tick)
+            engaged[i] |= off
+            commands.append(command)
+        for node, state in zip(nodes, step(commands)):
+            node.state = state
+        count += 1
+        if count % ticks == 0:
+            for i, node in enumerate(nodes):
+                node.publish(engaged[i])
+            engaged = [False] * len(nodes)
+        next_wall += tick / rate_factor
+        delay = next_wall - time.monotonic()
+        if delay > 0:
+            stop.wait(delay)
+        else:
+            for node in nodes:
+                node.behind_max = max(node.behind_max, -delay)
+                node.behind_ticks += 1
+            if delay < -0.5:  # far behind (machine suspended): do not catch up
+                next_wall = time.monotonic()
+
+
+class FleetNode:
+    """Several simulated robots in one plant process: each robot has its own keys, watchdog,
+    counters and liveliness token (a :class:`PlantNode` each, on the wire exactly like one
+    plant process per robot), and their physics is stepped together by one
+    :class:`~omniwheel.plant.fleet.Fleet` (one native call per PID tick for all)."""
+
+    def __init__(self, session: zenoh.Session, robot: Robot, robot_ids: list[str],
+                 preset: str = "realistic", seeds: list[int] | None = None,
+                 rate_factor: float = 1.0, prefix: str = "omniwheel"):
+        from omniwheel.plant.fleet import Fleet
+
+        if len(set(robot_ids)) != len(robot_ids):
+            raise ValueError(f"robot ids must differ: {', '.join(robot_ids)}")
+        seeds = list(seeds) if seeds is not None else list(range(len(robot_ids)))
+        if len(seeds) != len(robot_ids):
+            raise ValueError(f"{len(seeds)} seeds for {len(robot_ids)} robots")
+        self.rate_factor = rate_factor
+        self.fleet = Fleet(robot, preset, seeds)
+        self.nodes = [PlantNode(session, robot, rid, preset, seed, rate_factor, prefix)
+                      for rid, seed in zip(robot_ids, seeds)]
+        self._stop = threading.Event()
+
+    def run(self, stop: threading.Event | None = None, duration: float | None = None) -> None:
+        tick = self.nodes[0].robot.pid.period
+
+        def step(commands):
+            return self.fleet.step([n.state for n in self.nodes], np.array(commands), tick)
+
+        _run_paced(self.nodes, step, stop or self._stop, duration, self.rate_factor)
+
+    def close(self) -> None:
+        self._stop.set()
+        for node in self.nodes:
+            node.close()
+

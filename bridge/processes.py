@@ -129,14 +129,30 @@ def hardware_priority(nice: int | None = CONTROL_NICE) -> str:
 
 
 def run_plant(args, robot) -> int:
-    from omniwheel.bridge.plant_node import PlantNode
+    """One simulated robot, or with ``--fleet`` several in this process (seeds counting up
+    from ``--seed``), stepped together."""
+    from omniwheel.bridge.plant_node import FleetNode, PlantNode
 
+    fleet = list(getattr(args, "fleet", None) or [])
+    if fleet and getattr(args, "secure", None):
+        raise ValueError("--fleet and --secure exclude each other: a secured robot process "
+                         "holds one robot's credentials (run one plant per robot)")
+    if args.id in fleet:
+        raise ValueError(f"--fleet {args.id}: that is this plant's own --id")
     hardware_priority(args.nice)
     stop = install_shutdown()
     session = open_session(args)
-    node = PlantNode(session, robot, args.id, args.preset, args.seed, args.rate_factor,
-                     args.prefix)
-    print(f"omniwheel plant {args.id} ({args.preset}, x{args.rate_factor:g})", flush=True)
+    ids = [args.id, *fleet]
+    node: PlantNode | FleetNode
+    if fleet:
+        node = FleetNode(session, robot, ids, args.preset,
+                         [args.seed + k for k in range(len(ids))], args.rate_factor,
+                         args.prefix)
+    else:
+        node = PlantNode(session, robot, args.id, args.preset, args.seed, args.rate_factor,
+                         args.prefix)
+    print(f"omniwheel plant {', '.join(ids)} ({args.preset}, x{args.rate_factor:g})",
+          flush=True)
     try:
         node.run(stop)
     finally:
@@ -207,7 +223,8 @@ class Supervisor:
     def __init__(self, endpoint: str, ids=("r1",), robot_file: str | None = None,
                  preset: str = "realistic", rate_factor: float = 1.0, prefix: str = "omniwheel",
                  router: bool = True, log_dir: str | None = None, seeds=None,
-                 mpc: bool = True, secure: str | None = None, insecure: bool = False):
+                 mpc: bool = True, secure: str | None = None, insecure: bool = False,
+                 fleet: bool = False):
         self.endpoint = endpoint
         self.secure = secure  # a deployment directory: every child opens a secured session
         self.insecure = insecure  # the router may listen beyond loopback unsecured
@@ -220,6 +237,7 @@ class Supervisor:
         self.log_dir = log_dir
         self.seeds = list(seeds) if seeds is not None else list(range(len(self.ids)))
         self.mpc = mpc
+        self.fleet = fleet  # one plant process for every robot (consecutive seeds)
         self.children: dict[str, subprocess.Popen] = {}
 
     def _common(self) -> list[str]:
@@ -259,10 +277,16 @@ class Supervisor:
                                   *(["--insecure"] if self.insecure else [])])
         common = self._common()
         self.spawn("planner", ["planner", "--id", "*", *common])
+        if self.fleet:
+            more = [a for rid in self.ids[1:] for a in ("--fleet", rid)]
+            self.spawn("plant", ["plant", "--id", self.ids[0], *more, "--preset", self.preset,
+                                 "--seed", str(self.seeds[0]), "--rate-factor",
+                                 str(self.rate_factor), *common])
         for rid, seed in zip(self.ids, self.seeds):
-            self.spawn(f"plant-{rid}", ["plant", "--id", rid, "--preset", self.preset,
-                                        "--seed", str(seed), "--rate-factor",
-                                        str(self.rate_factor), *common])
+            if not self.fleet:
+                self.spawn(f"plant-{rid}", ["plant", "--id", rid, "--preset", self.preset,
+                                            "--seed", str(seed), "--rate-factor",
+                                            str(self.rate_factor), *common])
             if self.mpc:
                 self.spawn(f"mpc-{rid}", ["mpc", "--id", rid, "--rate-factor",
                                           str(self.rate_factor), *common])

@@ -145,6 +145,9 @@ def test_plan_errors_print_the_error_object():
     (["plan", "{}", "--plot", "plan.xyz"], ["--plot", "unknown image type .xyz"], 2),
     (["demo", "--out", "demo"], ["--out", "unknown image type (no extension)"], 2),
     (["robot", "shwo"], ["invalid choice: 'shwo'"], 2),
+    (["plant", "--id", "r1", "--fleet", "r1"], ["--fleet r1", "own --id"], 2),
+    (["plant", "--serial", "/dev/x", "--fleet", "r2"], ["--fleet and --serial"], 2),
+    (["up", "--fleet", "--secure", "/nonexistent-dir"], ["--fleet and --secure"], 2),
     (["frobnicate"], ["invalid choice: 'frobnicate'"], 2),
 ])
 def test_commands_refuse_bad_arguments_in_one_line(args, words, status):

@@ -52,6 +52,9 @@ def cmd_router(args) -> int:
 @session_errors
 def cmd_plant(args) -> int:
     robot = load_robot(args.robot)
+    if args.serial and args.fleet:
+        raise UsageError("--fleet and --serial exclude each other: the firmware emulates one "
+                         "robot's controller")
     if args.serial:
         return _firmware(args, robot)
     from omniwheel.bridge.processes import run_plant
@@ -123,6 +126,9 @@ def cmd_up(args) -> int:
     from omniwheel.bridge.net import install_shutdown
     from omniwheel.bridge.processes import Supervisor
 
+    if args.fleet and args.secure:
+        raise UsageError("--fleet and --secure exclude each other: a secured robot process "
+                         "holds one robot's credentials")
     load_robot(args.robot)  # a bad robot file is reported here, not by four children
     ids = args.id or ["r1"]
     if args.secure:
@@ -144,7 +150,8 @@ def cmd_up(args) -> int:
     stop = install_shutdown()
     sup = Supervisor(endpoint, ids=ids, robot_file=args.robot,
                      preset=args.preset, rate_factor=args.rate_factor, prefix=args.prefix,
-                     log_dir=args.log_dir, secure=args.secure, insecure=args.insecure)
+                     log_dir=args.log_dir, secure=args.secure, insecure=args.insecure,
+                     fleet=args.fleet)
     try:
         sup.start()
     except RuntimeError as exc:
@@ -194,6 +201,9 @@ def register(sub, parser_class) -> None:
                                                     "instead of publishing on Zenoh")
     pl.add_argument("--baud", type=baud, default=115200, help="with --serial: baud rate "
                                                               "(default 115200)")
+    pl.add_argument("--fleet", type=robot_id, action="append", metavar="ID",
+                    help="simulate this robot too, in this process (repeatable; seeds count "
+                         "up from --seed; all stepped in one native call per PID tick)")
     add_nice(pl)
     pn = service("planner", "the PlanRequest service",
                  "The PlanRequest service: plans for one robot id, or for all (*).",
@@ -236,5 +246,8 @@ def register(sub, parser_class) -> None:
                     help="simulated seconds per wall second (default 1)")
     up.add_argument("--log-dir", metavar="DIR", type=existing_directory,
                     help="write each child's output there (an existing directory)")
+    up.add_argument("--fleet", action="store_true",
+                    help="simulate every robot in one plant process (plant --fleet) instead of "
+                         "one process per robot")
     add_zenoh(up)
     up.set_defaults(func=cmd_up, role="observer")
