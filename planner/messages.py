@@ -327,10 +327,9 @@ def _struct_at(model, steps):
 
 def _unwrap(t):
     """Optional[X], list[X], Annotated[X, ...] -> X (the Struct inside, if any)."""
-    args = getattr(t, "__args__", None) or getattr(t, "__origin__", None) and ()
     if getattr(t, "__metadata__", None) is not None:  # Annotated
         return _unwrap(t.__origin__)
-    for a in args or ():
+    for a in getattr(t, "__args__", ()):
         if isinstance(a, type) and issubclass(a, Struct):
             return a
         inner = _unwrap(a)

@@ -31,7 +31,7 @@ def test_every_public_name_imports_and_is_documented():
         doc = inspect.getdoc(value)
         assert doc and len(doc) > 20, f"omniwheel.{name} has no docstring"
         assert f"`{name}`" in api, f"omniwheel.{name} is missing from docs/api.md"
-    assert sorted(dir(omniwheel)) == sorted(set(dir(omniwheel)))
+    assert set(omniwheel.__all__) <= set(dir(omniwheel))  # the lazy names are listed too
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         omniwheel.nope  # noqa: B018
 

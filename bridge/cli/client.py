@@ -10,7 +10,8 @@ import sys
 
 from omniwheel.bridge.cli.common import (ExitCode, PlanFailure, Unavailable, UsageError,
                                          add_json, add_progress, add_robot, add_zenoh,
-                                         load_robot, plot_path, positive_float, robot_id)
+                                         load_robot, plot_path, positive_float,
+                                         read_request_argument, robot_id)
 from omniwheel.bridge.cli.services import session_errors
 
 __all__ = ["register"]
@@ -24,7 +25,7 @@ def cmd_track(args) -> int:
     from omniwheel.planner import PlanError
 
     robot = load_robot(args.robot)
-    text = _read(args.request)
+    text = read_request_argument(args.request)
     try:
         request = json.loads(text)
     except json.JSONDecodeError as exc:
@@ -60,12 +61,6 @@ def cmd_track(args) -> int:
                 f"{1e3 * (doc['rms_position_error'] or 0):.2f} mm, max heading error "
                 f"{math.degrees(doc['max_heading_error'] or 0):.3f} deg")
     return ExitCode.OK if report.ok else ExitCode.RUN_FAILED
-
-
-def _read(text: str) -> str:
-    from omniwheel.bridge.cli.common import read_request_argument
-
-    return read_request_argument(text)
 
 
 def cmd_demo(args) -> int:
