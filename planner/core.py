@@ -13,9 +13,11 @@ Errors are :class:`omniwheel.planner.request.PlanError` (``invalid_request``, ``
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from omniwheel.planner.checker import check_trajectory
@@ -31,6 +33,7 @@ from omniwheel.planner.request import (
     validate_against_robot,
 )
 from omniwheel.planner.setup import TaskSetup, path_timing
+from omniwheel.planner.stagewise import StageProblem, fatrop_options, takes
 from omniwheel.planner.solve import (
     INITIAL_BACKOFF,
     TIGHTENINGS,
@@ -44,6 +47,8 @@ from omniwheel.plant.robot import Robot
 
 __all__ = ["EffectiveLimits", "Planner", "PlannerOptions", "limits_for"]
 
+log = logging.getLogger(__name__)
+
 
 @dataclass(frozen=True)
 class PlannerOptions:
@@ -55,20 +60,26 @@ class PlannerOptions:
     speed_fraction : share of the robot's wheel speed limit a plan may use; the rest is the
         tracking reserve in speed. It must stay below the MPC's share
         (``mpc.controller.MpcSettings.speed_fraction``), which stays below the plant's 1
-    tol : IPOPT's convergence tolerance
-    max_iter : IPOPT iteration limit
+    tol : the NLP solver's convergence tolerance
+    max_iter : the NLP solver's iteration limit
+    solver : ``"auto"`` (default): Fatrop on the stage-wise form where the shape has one
+        (multiple shooting), IPOPT on the general form otherwise and whenever Fatrop fails;
+        ``"ipopt"``: IPOPT only; ``"fatrop"``: Fatrop only (an error where it cannot)
     """
 
     supply_fraction: float = 0.95
     speed_fraction: float = 0.9
     tol: float = 1e-6
     max_iter: int = 1000
+    solver: Literal["auto", "ipopt", "fatrop"] = "auto"
 
     def __post_init__(self):
         if not 0 < self.supply_fraction <= 1:
             raise ValueError(f"supply_fraction must be in (0, 1], got {self.supply_fraction}")
         if not 0 < self.speed_fraction <= 1:
             raise ValueError(f"speed_fraction must be in (0, 1], got {self.speed_fraction}")
+        if self.solver not in ("auto", "ipopt", "fatrop"):
+            raise ValueError(f"solver must be 'auto', 'ipopt' or 'fatrop', got {self.solver!r}")
 
 
 class Planner:
@@ -81,7 +92,7 @@ class Planner:
         self.propagator = Propagator(self.model)
         self.tasks = TaskSetup(robot, self.model, lambda request: self.plan(request).duration)
         self.solver = Solver(robot, self.model, self.propagator)
-        self._problems: dict[Shape, Problem] = {}
+        self._problems: dict[tuple[str, Shape], Problem | StageProblem] = {}
         self._lock = threading.Lock()
         self._shape_locks: dict[Shape, threading.Lock] = {}
 
@@ -101,13 +112,13 @@ class Planner:
         validate_against_robot(request, self.robot)
         limits = self.limits(request)
         setup = self.tasks.setup(request, limits)
-        problem, build_time = self._problem(setup.shape)
         backoff = dict(INITIAL_BACKOFF)
-        iterations, solve_time = 0, 0.0
+        iterations, solve_time, build_time = 0, 0.0, 0.0
         with self._shape_lock(setup.shape):
             for attempt in range(TIGHTENINGS + 1):
-                solution, stats = self.solver.solve(problem, setup, limits,
-                                                    warm or attempt > 0, backoff)
+                problem, solution, stats, built = self._solve(setup, limits,
+                                                              warm or attempt > 0, backoff)
+                build_time += built
                 iterations += stats.iterations
                 solve_time += stats.solve_time
                 traj = self.solver.sample(problem, setup, solution, request.dt)
@@ -141,15 +152,50 @@ class Planner:
         with self._lock:
             return self._shape_locks.setdefault(shape, threading.Lock())
 
-    def _problem(self, shape: Shape) -> tuple[Problem, float]:
-        with self._shape_lock(shape):
-            problem = self._problems.get(shape)
-            if problem is not None:
-                return problem, 0.0
-            t0 = time.perf_counter()
+    def _solve(self, setup, limits, warm: bool, backoff: dict):
+        """One solve: Fatrop on the stage-wise form where the options and the shape allow
+        it, IPOPT on the general form otherwise and when Fatrop fails. Returns the problem
+        solved, the solution, its stats and the time spent building structures."""
+        shape = setup.shape
+        choice = self.options.solver
+        if choice == "fatrop" and not takes(shape):
+            raise PlanError("invalid_request", f"Fatrop takes no {shape.transcription} "
+                                               "problem (use the IPOPT planner)",
+                            "transcription")
+        built = 0.0
+        if choice != "ipopt" and takes(shape):
+            stage, t = self._problem("fatrop", shape)
+            built += t
+            assert isinstance(stage, StageProblem)
+            try:
+                solution, stats = self.solver.solve_stagewise(stage, setup, limits, backoff,
+                                                              warm)
+                return stage, solution, stats, built
+            except PlanError as exc:
+                if choice == "fatrop":
+                    raise
+                log.info("Fatrop failed (%s); solving with IPOPT", exc.message)
+        general, t = self._problem("ipopt", shape)
+        built += t
+        assert isinstance(general, Problem)
+        solution, stats = self.solver.solve(general, setup, limits, warm, backoff)
+        return general, solution, stats, built
+
+    def _problem(self, solver: str, shape: Shape) -> tuple[Problem | StageProblem, float]:
+        key = (solver, shape)
+        with self._lock:
+            problem = self._problems.get(key)
+        if problem is not None:
+            return problem, 0.0
+        t0 = time.perf_counter()
+        if solver == "fatrop":
+            problem = StageProblem(shape, self.model,
+                                   fatrop_options(self.options.tol, self.options.max_iter,
+                                                  shape))
+        else:
             problem = Problem(shape, self.model, "ipopt",
                               ipopt_options(self.options.tol, self.options.max_iter, shape))
-            problem.nlp.solver("cold")
-            build = time.perf_counter() - t0
-            self._problems[shape] = problem
-            return problem, build
+        problem.nlp.solver("cold")
+        with self._lock:
+            self._problems[key] = problem
+        return problem, time.perf_counter() - t0

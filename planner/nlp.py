@@ -89,15 +89,16 @@ class NlpBuilder:
 class Nlp:
     """A built NLP: its solvers (cold and warm options) and named access to every array."""
 
-    def __init__(self, builder: NlpBuilder, nlp: dict, solver: str, options: dict):
-        self.builder = builder
+    def __init__(self, builder: NlpBuilder | None, nlp: dict, solver: str, options: dict):
+        """``builder`` None: an NLP laid out by its caller (no named groups)."""
+        self.builder: NlpBuilder = builder  # type: ignore[assignment]
         self.nlp = nlp
         self.solver_name = solver
         self.options = options
         self._solvers: dict[str, ca.Function] = {}
         self._compiled_path: Path | bool | None = None
         self.compiled = compiler() is not None
-        self.nw, self.ng, self.np = builder._nw, builder._ng, builder._np
+        self.nw, self.ng, self.np = (nlp["x"].numel(), nlp["g"].numel(), nlp["p"].numel())
 
     def solver(self, variant: str = "cold") -> ca.Function:
         """The nlpsol function for option set ``variant`` (built lazily, then cached).

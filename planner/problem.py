@@ -41,7 +41,8 @@ from omniwheel.planner.nlp import Nlp, NlpBuilder
 from omniwheel.plant.model import Model, rk4, to_world
 from omniwheel.plant.motor import MotorParameters, torque_per_amp
 
-__all__ = ["Problem", "Shape", "SHOOTING_SUBSTEPS", "COLLOCATION_DEGREE"]
+__all__ = ["COLLOCATION_DEGREE", "SHOOTING_SUBSTEPS", "TRACK_WEIGHTS", "Problem", "Shape",
+           "knot_times", "path_error_function"]
 
 SHOOTING_SUBSTEPS = 1
 COLLOCATION_DEGREE = 3
@@ -78,6 +79,48 @@ class Shape:
     @property
     def total_intervals(self) -> int:
         return sum(self.intervals)
+
+
+def path_error_function(shape: Shape) -> ca.Function:
+    """``path_errors(x, g)``: the cross-track, heading and speed errors (3,) of state ``x``
+    on a line or circle of geometry ``g``.
+
+    line, ``g`` (6): origin (2), unit direction (2), heading, speed;
+    circle, ``g`` (7): centre (2), radius, speed, sense (+1 counter-clockwise), initial
+    heading, and the initial angle of the body to the radius (held when it rotates)."""
+    x = ca.SX.sym("x", 6)
+    px, heading = x[0:2], x[2]
+    vel_world = to_world(heading, x[3:5])
+    if shape.kind == "line":
+        g = ca.SX.sym("g", 6)
+        origin, direction, phi0, speed = g[0:2], g[2:4], g[4], g[5]
+        normal = ca.vertcat(-direction[1], direction[0])
+        cross = ca.dot(px - origin, normal)
+        heading_err = heading - phi0
+        along = ca.dot(vel_world, direction)
+    else:
+        g = ca.SX.sym("g", 7)
+        centre, radius, speed, sense, phi0, delta0 = g[0:2], g[2], g[3], g[4], g[5], g[6]
+        rel = px - centre
+        dist = ca.sqrt(ca.sumsqr(rel) + 1e-12)
+        radial = rel / dist
+        tangent = sense * ca.vertcat(-radial[1], radial[0])
+        cross = dist - radius
+        along = ca.dot(vel_world, tangent)
+        if shape.rotate:
+            # the body keeps its angle to the radius: sin(phi - theta - delta0) = 0
+            want = to_world(delta0, radial)  # the radius turned by delta0
+            heading_err = want[0] * ca.sin(heading) - want[1] * ca.cos(heading)
+        else:
+            heading_err = heading - phi0
+    return ca.Function("path_errors", [x, g], [ca.vertcat(cross, heading_err, along - speed)])
+
+
+def knot_times(shape: Shape, durations) -> np.ndarray:
+    """Times of the N+1 nodes of ``shape`` for phase durations ``durations`` [s]."""
+    steps = np.concatenate([[0.0]] + [np.full(n, d / n) for n, d in
+                                      zip(shape.intervals, durations)])
+    return np.cumsum(steps)
 
 
 def _radau(degree: int):
@@ -195,35 +238,8 @@ class Problem:
         return cached
 
     def _declare_path(self, b: NlpBuilder, shape: Shape):
-        x = ca.SX.sym("x", 6)
-        px, heading = x[0:2], x[2]
-        vel_world = to_world(heading, x[3:5])
-        if shape.kind == "line":
-            geometry = b.parameter("line", 6)  # origin (2), unit direction (2), heading, speed
-            g = ca.SX.sym("g", 6)
-            origin, direction, phi0, speed = g[0:2], g[2:4], g[4], g[5]
-            normal = ca.vertcat(-direction[1], direction[0])
-            cross = ca.dot(px - origin, normal)
-            heading_err = heading - phi0
-            along = ca.dot(vel_world, direction)
-        else:
-            geometry = b.parameter("circle", 7)  # centre, radius, speed, sense, phi0, delta0
-            g = ca.SX.sym("g", 7)
-            centre, radius, speed, sense, phi0, delta0 = g[0:2], g[2], g[3], g[4], g[5], g[6]
-            rel = px - centre
-            dist = ca.sqrt(ca.sumsqr(rel) + 1e-12)
-            radial = rel / dist
-            tangent = sense * ca.vertcat(-radial[1], radial[0])
-            cross = dist - radius
-            along = ca.dot(vel_world, tangent)
-            if shape.rotate:
-                # the body keeps its angle to the radius: sin(phi - theta - delta0) = 0
-                want = to_world(delta0, radial)  # the radius turned by delta0
-                heading_err = want[0] * ca.sin(heading) - want[1] * ca.cos(heading)
-            else:
-                heading_err = heading - phi0
-        errors = ca.Function("path_errors", [x, g], [ca.vertcat(cross, heading_err,
-                                                                along - speed)])
+        errors = path_error_function(shape)
+        geometry = b.parameter(shape.kind, errors.size1_in(1))
         self.path_errors = errors
         return errors, geometry
 
@@ -257,6 +273,4 @@ class Problem:
 
     def knot_times(self, durations: np.ndarray) -> np.ndarray:
         """Times of the N+1 nodes for phase durations ``durations`` [s]."""
-        steps = np.concatenate([[0.0]] + [np.full(n, d / n) for n, d in
-                                          zip(self.shape.intervals, durations)])
-        return np.cumsum(steps)
+        return knot_times(self.shape, durations)

@@ -13,6 +13,7 @@ from omniwheel.planner.problem import Problem, Shape
 from omniwheel.planner.propagate import Propagator
 from omniwheel.planner.request import PlanError
 from omniwheel.planner.setup import Setup
+from omniwheel.planner.stagewise import StageProblem
 from omniwheel.planner.trajectory import Control, SolverStats, Trajectory
 from omniwheel.plant.model import Model
 from omniwheel.plant.robot import Robot
@@ -58,6 +59,7 @@ class Solver:
         self.model = model
         self.propagator = propagator
         self._last: dict[Shape, dict] = {}
+        self._last_stagewise: dict[Shape, np.ndarray] = {}
 
     def solve(self, problem: Problem, setup: Setup, limits: EffectiveLimits, warm: bool,
                backoff: dict):
@@ -154,7 +156,46 @@ class Solver:
                     "T": nlp.get(x, "T").ravel() if shape.free_time else setup.fixed_durations}
         return solution, stats
 
-    def _guess_torques(self, setup: Setup, problem: Problem) -> np.ndarray:
+    def solve_stagewise(self, problem: StageProblem, setup: Setup, limits: EffectiveLimits,
+                        backoff: dict, warm: bool):
+        """One Fatrop solve of the stage-wise form: cold from the setup's guess, or warm from
+        the previous solution of the shape (its start blended to the new one). Raises
+        PlanError as :meth:`solve` does; the planner falls back to IPOPT on
+        ``solver_failed``."""
+        previous = self._last_stagewise.get(setup.shape) if warm else None
+        guess_U = self._guess_torques(setup, problem) if previous is None else None
+        a = problem.arrays(setup, limits, backoff, guess_U)
+        variant = "cold"
+        if previous is not None:
+            Z, V = problem.unpack(previous)
+            Z = Z.copy()
+            Z[:6] += np.outer(setup.start - Z[:6, 0], np.linspace(1.0, 0.0, Z.shape[1]))
+            a["x0"] = problem.pack(Z, V)
+            variant = "warm"
+        solver = problem.nlp.solver(variant)
+        t0 = time.perf_counter()
+        try:
+            res = solver(**a)
+        except RuntimeError as exc:  # Fatrop asserts on what it cannot factorise
+            raise PlanError("solver_failed", f"Fatrop stopped: {str(exc).splitlines()[-1]}") \
+                from exc
+        elapsed = time.perf_counter() - t0
+        st = solver.stats()
+        iterations = int(st.get("iter_count", 0))
+        if not st.get("success", False):
+            raise PlanError("solver_failed", f"Fatrop stopped ({st.get('return_status')}, "
+                                             f"{st.get('unified_return_status')}) after "
+                                             f"{iterations} iterations")
+        x = np.array(res["x"]).ravel()
+        self._last_stagewise[setup.shape] = x
+        stats = SolverStats(name="fatrop", iterations=iterations, solve_time=elapsed,
+                            transcription=setup.shape.transcription,
+                            intervals=setup.shape.total_intervals,
+                            warm_start=variant == "warm",
+                            return_status=str(st.get("unified_return_status", "")))
+        return problem.solution(x), stats
+
+    def _guess_torques(self, setup: Setup, problem: Problem | StageProblem) -> np.ndarray:
         """Inverse dynamics of the guess, least norm: tau = K^+T M (xi_dot - xi_dot_free)."""
         X = setup.guess_X
         knots = problem.knot_times(setup.durations_guess)

@@ -248,6 +248,38 @@ class Model:
             return ca.vertcat(xi_dot[0] - xi[2] * xi[1], xi_dot[1] + xi[2] * xi[0])
         return np.stack([xi_dot[0] - xi[2] * xi[1], xi_dot[1] + xi[2] * xi[0]])
 
+    # ------------------------------------------------------------------ export
+
+    def export_dynamics(self, check_points: int = 32, seed: int = 0) -> dict:
+        """Eq. 5 as plain numbers, for tools that cannot load this package (the benchmark
+        peers run in venvs of their own, with other CasADi versions that cannot read a
+        serialised function of this one).
+
+        Eq. 5 is linear in the torques and a homogeneous quadratic in the velocities, so
+        ``xi_dot_i = (B tau)_i + 1/2 xi^T Q_i xi`` exactly, with ``B`` (3 x n) and ``Q_i``
+        (3 x 3) the constant derivatives of :meth:`dynamics`. The export is checked against
+        :meth:`dynamics` at ``check_points`` random states and torques before it is returned
+        (ValueError if it does not reproduce them to 1e-12 relative). Pose rate:
+        :meth:`pose_rate`. Wheel speeds: ``kinematic_matrix @ xi``."""
+        xi = ca.SX.sym("xi", 3)
+        tau = ca.SX.sym("tau", self.n)
+        rate = self.dynamics(xi, tau)
+        B = np.array(ca.evalf(ca.substitute(ca.jacobian(rate, tau), xi, ca.DM.zeros(3))))
+        Q = np.stack([np.array(ca.evalf(ca.substitute(ca.hessian(rate[i], xi)[0], tau,
+                                                      ca.DM.zeros(self.n))))
+                      for i in range(3)])
+        rng = np.random.default_rng(seed)
+        for _ in range(check_points):
+            x = rng.normal(size=3) * [1.0, 1.0, 5.0]
+            u = rng.normal(size=self.n)
+            want = np.array(self.dynamics_fn(x, u)).ravel()
+            got = B @ u + 0.5 * np.einsum("j,ijk,k->i", x, Q, x)
+            if np.max(np.abs(got - want)) > 1e-12 * max(1.0, np.max(np.abs(want))):
+                raise ValueError("eq. 5 of this robot is not linear in tau and quadratic in xi")
+        return {"format": "omniwheel-eq5/1", "n_wheels": self.n,
+                "input_matrix": B.tolist(), "quadratic": Q.tolist(),
+                "kinematic_matrix": self.kinematic_matrix.tolist()}
+
     # ------------------------------------------------------------------ energy
 
     def kinetic_energy(self, xi):

@@ -62,6 +62,15 @@ def planner(robot):
     return Planner(robot)
 
 
+@pytest.fixture(scope="session")
+def ipopt_planner(robot):
+    """A planner on IPOPT only (the general form): the reference the Fatrop path is
+    compared with, and the solver of transcription comparisons."""
+    from omniwheel.planner import Planner, PlannerOptions
+
+    return Planner(robot, PlannerOptions(solver="ipopt"))
+
+
 class VmPlanner:
     """A planner whose problems run on CasADi's VM, not compiled: for problem shapes that one
     test alone solves once, where compiling (10 to 20 s the first time on this machine) costs

@@ -171,3 +171,22 @@ def test_translation_from_rest_follows_virtual_work(model):
     np.testing.assert_allclose(a, np.linalg.solve(model.mass_matrix, K.T @ tau), rtol=1e-12,
                                atol=1e-15)
     assert a[0] > 0 and abs(a[1]) < 1e-12 and abs(a[2]) < 1e-12
+
+
+@pytest.mark.parametrize("which", ["paper", "lopsided"])
+def test_exported_dynamics_reproduce_eq5(model, lopsided, which):
+    """The plain-number export (what the benchmark peers build eq. 5 from) gives the model's
+    rates at states and torques it was not checked at, lopsided robot included."""
+    m = model if which == "paper" else lopsided
+    e = m.export_dynamics()
+    B, Q = np.array(e["input_matrix"]), np.array(e["quadratic"])
+    assert B.shape == (3, m.n) and Q.shape == (3, 3, 3)
+    np.testing.assert_array_equal(np.array(e["kinematic_matrix"]), m.kinematic_matrix)
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        xi, tau = rng.normal(size=3) * [2.0, 2.0, 9.0], rng.normal(size=m.n) * 2
+        want = np.array(m.dynamics_fn(xi, tau)).ravel()
+        got = B @ tau + 0.5 * np.einsum("j,ijk,k->i", xi, Q, xi)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+    if which == "lopsided":  # the offset centre of mass makes the quadratic part non-zero
+        assert np.max(np.abs(Q)) > 1e-3

@@ -46,9 +46,10 @@ CASES = {
 
 
 @pytest.mark.parametrize("case", CASES)
-def test_multiple_shooting_and_collocation_agree(planner, vm_planner, case):
-    """RK4 shooting (order 4) and Radau IIA collocation (order 5) on the same grid."""
-    ms = planner.plan(CASES[case])
+def test_multiple_shooting_and_collocation_agree(ipopt_planner, vm_planner, case):
+    """RK4 shooting (order 4) and Radau IIA collocation (order 5) on the same grid, by the
+    same solver (IPOPT; the Fatrop path is compared with it in test_stagewise.py)."""
+    ms = ipopt_planner.plan(CASES[case])
     col = vm_planner.plan({**CASES[case], "transcription": "collocation"})  # only here
     assert col.solver.transcription == "collocation"
     assert col.duration == pytest.approx(ms.duration, rel=1e-6)

@@ -1,0 +1,113 @@
+"""The stage-wise planner path (Fatrop) against the general one (IPOPT).
+
+Every multiple-shooting task goes through planner/stagewise.py by default; its answers must
+be the IPOPT optimum on the same grid (duration within 1e-4), pass the checker, and fall
+back to IPOPT when Fatrop fails.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from omniwheel.planner import Planner, PlanError, PlannerOptions, check_trajectory, parse_request
+from omniwheel.planner.stagewise import StageProblem, fatrop_options
+
+OBSTACLES = [{"type": "circle", "center": [1.0, 0.2], "radius": 0.25},
+             {"type": "circle", "center": [1.6, 0.9], "radius": 0.2}]
+CASES = {
+    "pose_obstacles": {"task": {"type": "pose", "goal": [2.0, 0.5, 1.0]},
+                       "obstacles": OBSTACLES},
+    "pose_limits": {"task": {"type": "pose", "goal": [1.0, -0.4, -0.6]},
+                    "limits": {"body_speed": 0.8, "body_acceleration": 2.0}},
+    "waypoints": {"task": {"type": "waypoints",
+                           "points": [[0.6, 0.5], [1.2, 0.0, 0.5], [1.8, 0.4]]},
+                  "obstacles": [{"type": "circle", "center": [0.9, 0.3], "radius": 0.1}]},
+    "energy": {"task": {"type": "pose", "goal": [1.0, 0.5, 0.5], "duration": 2.5},
+               "objective": "energy"},
+    "line_time": {"task": {"type": "line", "heading_deg": 210, "speed": 0.5, "duration": 2.0},
+                  "objective": "time"},
+    "line_track": {"task": {"type": "line", "heading_deg": 30, "speed": 0.5, "duration": 2.0}},
+    "circle_time": {"task": {"type": "circle", "radius": 0.65, "speed": 1.0, "rotate": False},
+                    "objective": "time"},
+    "circle_track": {"task": {"type": "circle", "radius": 0.65, "speed": 1.0, "rotate": True}},
+}
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_fatrop_finds_the_ipopt_optimum(planner, ipopt_planner, plan_limits, case):
+    req = parse_request(CASES[case])
+    fast = planner.plan(req)
+    reference = ipopt_planner.plan(req)
+    assert fast.solver.name == "fatrop" and reference.solver.name == "ipopt"
+    assert fast.duration == pytest.approx(reference.duration, rel=1e-4)
+    assert not check_trajectory(planner.robot, fast, req, limits=plan_limits(req))
+    # the same motion, not only the same duration: positions within a few millimetres
+    t = np.linspace(0, min(fast.duration, reference.duration), 50)
+    gap = np.max(np.abs(fast.sample(t)["pose"][:, :2] - reference.sample(t)["pose"][:, :2]))
+    assert gap < 5e-3
+
+
+def test_fatrop_holds_the_heading_on_a_path_to_its_end(planner):
+    """The last node of a path has no heading bound of its own (stagewise.py): the rows
+    before it and the rest at the end must still leave the heading where the path wants."""
+    for case in ("line_time", "circle_time"):
+        traj = planner.plan(CASES[case])
+        assert traj.solver.name == "fatrop"
+        assert abs(traj.pose[-1, 2] - traj.pose[0, 2]) < 1e-6
+        assert np.max(np.abs(traj.pose[:, 2] - traj.pose[0, 2])) < 1e-6
+
+
+def test_a_fatrop_failure_falls_back_to_ipopt(robot, monkeypatch):
+    def starved(tol, max_iter, shape):
+        options = fatrop_options(tol, max_iter, shape)
+        for variant in options.values():
+            variant["fatrop"]["max_iter"] = 2
+        return options
+    monkeypatch.setattr("omniwheel.planner.core.fatrop_options", starved)
+    auto = Planner(robot)
+    traj = auto.plan(CASES["pose_obstacles"])
+    assert traj.solver.name == "ipopt"
+    only = Planner(robot, PlannerOptions(solver="fatrop"))
+    with pytest.raises(PlanError) as err:
+        only.plan(CASES["pose_obstacles"])
+    assert err.value.code == "solver_failed" and "Fatrop" in err.value.message
+
+
+def test_solver_choice_is_checked(robot):
+    with pytest.raises(ValueError, match="solver"):
+        PlannerOptions(solver="snopt")  # type: ignore[arg-type]
+    only = Planner(robot, PlannerOptions(solver="fatrop"))
+    with pytest.raises(PlanError) as err:
+        only.plan({**CASES["pose_obstacles"], "transcription": "collocation"})
+    assert err.value.code == "invalid_request" and err.value.field == "transcription"
+
+
+def test_warm_replan_on_fatrop_starts_from_the_last_solution(planner):
+    request = CASES["pose_obstacles"]
+    planner.plan(request)
+    moved = {**request, "start": {"pose": [0.05, 0.0, 0.0]}}
+    warm = planner.plan(moved, warm=True)
+    cold = planner.plan(moved)
+    assert warm.solver.name == cold.solver.name == "fatrop"
+    assert warm.solver.warm_start and not cold.solver.warm_start
+    assert warm.duration == pytest.approx(cold.duration, rel=1e-6)
+
+
+def test_stage_layout_round_trips(planner):
+    """The interleaved variable vector (z_0, v_0, ..., z_N) packs and unpacks exactly, and
+    the gap rows are the first of every stage (what Fatrop's structure detection needs)."""
+    req = parse_request(CASES["waypoints"])
+    shape = planner.tasks.setup(req, planner.limits(req)).shape
+    problem = StageProblem(shape, planner.model, fatrop_options(1e-6, 100, shape))
+    rng = np.random.default_rng(0)
+    Z, V = rng.normal(size=(problem.nz, problem.N + 1)), rng.normal(size=(problem.nv, problem.N))
+    w = problem.pack(Z, V)
+    assert w.size == problem.nw
+    Z2, V2 = problem.unpack(w)
+    np.testing.assert_array_equal(Z2, Z)
+    np.testing.assert_array_equal(V2, V)
+    equality = np.array(problem.nlp.options["cold"]["equality"])
+    stage = equality[:problem.N * problem.stage_rows].reshape(problem.N, problem.stage_rows)
+    assert stage[:, :problem.nz].all()
+    assert problem.multiphase and problem.nv == problem.n + 1
