@@ -22,7 +22,6 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
@@ -40,11 +39,11 @@ POSE = {"task": {"type": "pose", "goal": [2.0, 0.5, 1.0]},
         "obstacles": [{"type": "circle", "center": [1.0, 0.2], "radius": 0.25},
                       {"type": "circle", "center": [1.6, 0.9], "radius": 0.2}]}
 CIRCLE = {"task": {"type": "circle", "radius": 0.65, "speed": 1.0, "rotate": True}}
-WAYPOINTS = {"task": {"type": "waypoints", "points": [[0.6, 0.5], [1.2, 0.0, 0.5], [1.8, 0.6],
-                                                      [2.4, 0.0], [3.0, 0.5, 0.0]]},
-             "obstacles": [{"type": "circle", "center": c, "radius": 0.08} for c in
-                           ([0.3, 0.45], [0.9, 0.05], [0.9, 0.55], [1.5, 0.2], [1.5, 0.75],
-                            [2.1, 0.05], [2.1, 0.6], [2.7, 0.4])]}
+WAYPOINTS = {"task": {"type": "waypoints", "points": [[1.0, 0.8], [2.0, 0.0, 0.5], [3.0, 0.8],
+                                                      [4.0, 0.0], [5.0, 0.8, 0.0]]},
+             "obstacles": [{"type": "circle", "center": c, "radius": 0.1} for c in
+                           ([0.5, 0.45], [1.5, 0.35], [2.5, 0.45], [3.5, 0.35], [4.5, 0.45],
+                            [1.0, -0.4], [2.0, 0.9], [3.0, -0.3])]}
 CASES = {"pose_two_obstacles": POSE, "circle_with_rotation": CIRCLE,
          "waypoints_five_eight_obstacles": WAYPOINTS}
 
@@ -56,17 +55,25 @@ def peer_python(name: str) -> Path:
     marker = venv / ".installed"
     if marker.exists() and marker.read_text() == " ".join(PACKAGES[name]):
         return python
-    base = next((p for p in (shutil.which(c) for c in PYTHON[name]) if p), None)
-    if base is None:
-        pyenv = sorted(Path.home().glob(".pyenv/versions/3.12*/bin/python3.12"))
-        base = str(pyenv[-1]) if pyenv and name == "acados" else None
-    if base is None:
-        raise SystemExit(f"{name} needs {' or '.join(PYTHON[name])} to create its venv")
+    base = _interpreter(name)
     print(f"creating the {name} venv ({' '.join(PACKAGES[name])}) ...", flush=True)
     subprocess.run([base, "-m", "venv", "--clear", str(venv)], check=True)
     subprocess.run([str(python), "-m", "pip", "install", "-q", *PACKAGES[name]], check=True)
     marker.write_text(" ".join(PACKAGES[name]))
     return python
+
+
+def _interpreter(name: str) -> str:
+    """A Python that runs and has the version the peer needs (pyenv shims may not)."""
+    want = PYTHON[name][0].removeprefix("python")
+    found = [shutil.which(c) for c in PYTHON[name]]
+    found += [str(p) for p in sorted(Path.home().glob(f".pyenv/versions/{want}*/bin/python{want}"))]
+    for candidate in filter(None, found):
+        probe = subprocess.run([candidate, "-c", "import sys; print(sys.version_info[:2])"],
+                               capture_output=True, text=True)
+        if probe.returncode == 0 and (name != "acados" or "(3, 12)" in probe.stdout):
+            return candidate
+    raise SystemExit(f"{name} needs {' or '.join(PYTHON[name])} to create its venv")
 
 
 def peer_env(name: str, python: Path) -> dict:

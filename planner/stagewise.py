@@ -150,6 +150,7 @@ class StageProblem:
             stage.append(turn)
 
         reg = h * ca.sumsqr(u) / tau_max**2
+        node_cost = ca.SX(0)  # weighted by the node's share of the trapezoid, below
         if shape.objective == "time":
             cost = h + REGULARISATION * reg
         elif shape.objective == "energy":
@@ -160,15 +161,18 @@ class StageProblem:
             assert path is not None and geometry is not None
             weights = ca.DM([TRACK_WEIGHTS["cross"], TRACK_WEIGHTS["heading"],
                              TRACK_WEIGHTS["speed"]])
-
-            def squared(xs):
-                return ca.dot(weights, path(xs, geometry) ** 2)
-            cost = 0.5 * h * (squared(x) + squared(x_next)) + TRACK_WEIGHTS["torque"] * reg
+            # the trapezoid sum_k h/2 (s_k + s_k+1) node by node: h s_k, half at both ends
+            # (one phase, h constant along it); no cost through F, which keeps its Hessian
+            # to the dynamics' own
+            node_cost = h * ca.dot(weights, path(x, geometry) ** 2)
+            cost = TRACK_WEIGHTS["torque"] * reg
+        share = ca.SX.sym("share")
 
         znext_sym = ca.SX.sym("zn", nz)
-        stage_fn = ca.Function("stage", [z, v, znext_sym, p],
-                               [ca.vertcat(znext_sym - F, *stage), cost])
-        final_fn = ca.Function("final", [z, p], [ca.vertcat(*node(z[:6], final=True))])
+        stage_fn = ca.Function("stage", [z, v, znext_sym, p, share],
+                               [ca.vertcat(znext_sym - F, *stage), cost + share * node_cost])
+        final_fn = ca.Function("final", [z, p], [ca.vertcat(*node(z[:6], final=True)),
+                                                 0.5 * node_cost])
 
         # the variable vector, stage by stage, and the constraints in the same order
         W = ca.MX.sym("w", N * (nz + nv) + nz)
@@ -176,12 +180,14 @@ class StageProblem:
         blocks = ca.reshape(W[:N * (nz + nv)], nz + nv, N)
         Z = ca.horzcat(blocks[:nz, :], W[N * (nz + nv):])
         V = blocks[nz:, :]
-        G, C = stage_fn.map(N)(Z[:, :-1], V, Z[:, 1:], ca.repmat(P, 1, N))
-        g = ca.vertcat(ca.vec(G), final_fn(Z[:, -1], P))
+        shares = ca.DM(np.r_[0.5, np.ones(N - 1)]).T
+        G, C = stage_fn.map(N)(Z[:, :-1], V, Z[:, 1:], ca.repmat(P, 1, N), shares)
+        G_final, C_final = final_fn(Z[:, -1], P)
+        g = ca.vertcat(ca.vec(G), G_final)
         self.stage_rows = stage_fn.size1_out(0)
         self.final_rows = final_fn.size1_out(0)
         self._row_bounds = self._bounds_template(nz, n, S)
-        nlp = {"x": W, "f": ca.sum2(C), "g": g, "p": P}
+        nlp = {"x": W, "f": ca.sum2(C) + C_final, "g": g, "p": P}
         equality = np.r_[np.tile(np.r_[np.ones(nz), self._on_path_rows()], N),
                          np.zeros(self.final_rows)].astype(bool)
         # the first node is the start, fixed by its bounds: its path rows are free (two more

@@ -28,13 +28,13 @@ import numpy as np  # noqa: E402
 from acados_template import AcadosModel, AcadosOcp, AcadosOcpSolver  # noqa: E402
 from common import Formulation, dump, load, timed  # noqa: E402
 
-BIG = 1e9
+BIG = 1e4  # an absent bound: far beyond any value here (HPIPM dislikes huge ones)
 
 
 def main(spec_path: str, out_path: str, repeats: int) -> None:
     spec = load(spec_path)
     f = Formulation(spec)
-    N, nz, nv, n = f.N, f.nz, f.nv, f.n
+    N, nz, nv = f.N, f.nz, f.nv
     z, v = ca.SX.sym("z", nz), ca.SX.sym("v", nv)
     model = AcadosModel()
     model.name = f"omniwheel_{spec['name']}"
@@ -61,36 +61,46 @@ def main(spec_path: str, out_path: str, repeats: int) -> None:
     ocp.constraints.lh_e, ocp.constraints.uh_e = bounds(node)
     lbZ, ubZ = np.array(spec["node_bounds"]["lb"]), np.array(spec["node_bounds"]["ub"])
     lbV, ubV = np.array(spec["control_bounds"]["lb"]), np.array(spec["control_bounds"]["ub"])
-    # state bounds: every component that has one somewhere, per stage values set below
-    rows = np.flatnonzero(np.any(np.isfinite(lbZ) | np.isfinite(ubZ), axis=1))
-    ocp.constraints.idxbx_0 = rows
-    ocp.constraints.lbx_0 = np.maximum(lbZ[rows, 0], -BIG)
-    ocp.constraints.ubx_0 = np.minimum(ubZ[rows, 0], BIG)
-    ocp.constraints.idxbx = rows
-    ocp.constraints.lbx = np.maximum(lbZ[rows, 1], -BIG)
-    ocp.constraints.ubx = np.minimum(ubZ[rows, 1], BIG)
-    ocp.constraints.idxbx_e = rows
-    ocp.constraints.lbx_e = np.maximum(lbZ[rows, N], -BIG)
-    ocp.constraints.ubx_e = np.minimum(ubZ[rows, N], BIG)
+    # state bounds where they exist: the first node, the inner nodes (any that one of them
+    # has, per stage values set below), the last node
+    def finite(cols):
+        return np.flatnonzero(np.any(np.isfinite(lbZ[:, cols]) | np.isfinite(ubZ[:, cols]),
+                                     axis=1))
+    first, inner, last = finite([0]), finite(slice(1, N)), finite([N])
+    ocp.constraints.idxbx_0 = first
+    ocp.constraints.lbx_0 = np.maximum(lbZ[first, 0], -BIG)
+    ocp.constraints.ubx_0 = np.minimum(ubZ[first, 0], BIG)
+    ocp.constraints.idxbx = inner
+    ocp.constraints.lbx = np.maximum(lbZ[inner, 1], -BIG)
+    ocp.constraints.ubx = np.minimum(ubZ[inner, 1], BIG)
+    ocp.constraints.idxbx_e = last
+    ocp.constraints.lbx_e = np.maximum(lbZ[last, N], -BIG)
+    ocp.constraints.ubx_e = np.minimum(ubZ[last, N], BIG)
     ocp.constraints.idxbu = np.arange(nv)
     ocp.constraints.lbu = np.maximum(lbV[:, 0], -BIG)
     ocp.constraints.ubu = np.minimum(ubV[:, 0], BIG)
     so = ocp.solver_options
     so.nlp_solver_type = "SQP"
     so.hessian_approx = "EXACT"
+    # the one setting of those tried that converges (BENCHMARKS.md): without the
+    # Levenberg-Marquardt term HPIPM returns NaN within a few SQP iterations (PROJECT,
+    # MIRROR, CONVEXIFY; ROBUST, BALANCE; partial condensing to 5, 20 or 100 stages)
     so.regularize_method = "PROJECT"
+    so.levenberg_marquardt = 1e-2
     so.qp_solver = "PARTIAL_CONDENSING_HPIPM"
     so.globalization = "MERIT_BACKTRACKING"
     so.nlp_solver_max_iter = 300
     so.qp_solver_iter_max = 200
+    so.hpipm_mode = "BALANCE"
     so.tol = spec["tol"]
+    so.nlp_solver_tol_stat = 1e-4  # stationarity: 1e-5 is not reached in 300 iterations
     so.print_level = 0
     work = tempfile.mkdtemp(prefix="acados-")
     ocp.code_export_directory = os.path.join(work, "c_generated_code")
     solver = AcadosOcpSolver(ocp, json_file=os.path.join(work, "ocp.json"), verbose=False)
     for k in range(1, N):
-        solver.constraints_set(k, "lbx", np.maximum(lbZ[rows, k], -BIG))
-        solver.constraints_set(k, "ubx", np.minimum(ubZ[rows, k], BIG))
+        solver.constraints_set(k, "lbx", np.maximum(lbZ[inner, k], -BIG))
+        solver.constraints_set(k, "ubx", np.minimum(ubZ[inner, k], BIG))
     for k in range(N):
         solver.constraints_set(k, "lbu", np.maximum(lbV[:, k], -BIG))
         solver.constraints_set(k, "ubu", np.minimum(ubV[:, k], BIG))
@@ -98,6 +108,7 @@ def main(spec_path: str, out_path: str, repeats: int) -> None:
     stats = []
 
     def solve():
+        solver.reset()  # a cold solve: no multipliers kept from the last one
         for k in range(N + 1):
             solver.set(k, "x", Zg[:, k])
         for k in range(N):

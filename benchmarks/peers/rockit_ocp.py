@@ -74,7 +74,7 @@ def main(spec_path: str, out_path: str, repeats: int) -> None:
     cost = ca.Function("cost", [zs, vs], [f.stage_cost(zs, vs)])
     ocp.add_objective(ocp.sum(cost(z, v)))
     ocp.method(MultipleShooting(N=N))
-    options = {"expand": True, "print_time": False, **spec["ipopt"]}
+    options = {"expand": True, "print_time": False, "record_time": True, **spec["ipopt"]}
     ocp.solver("ipopt", options)
     ocp.set_initial(z, np.array(spec["guess"]["Z"]))
     ocp.set_initial(v, np.array(spec["guess"]["V"]))
