@@ -53,7 +53,7 @@ def main() -> None:
                                  "obstacles": obstacles(count)})
         limits = planner.limits(request)
         setup = planner.tasks.setup(request, limits)
-        problem, _ = planner._problem(setup.shape)
+        problem, _ = planner._problem("fatrop", setup.shape)
         centers = np.array([o.center for o in request.obstacles])
         radii = np.array([o.radius + reach + request.margin for o in request.obstacles])
         start, goal = np.zeros(2), np.array([2.4, 0.05])
@@ -74,7 +74,7 @@ def main() -> None:
             "plan_wall_s": summary([p.solver.wall_time for p in plans]),
             "outside_solver_share": summary(outside),
             "iterations": plans[0].solver.iterations}
-        print(f"{count} obstacles ({plans[0].solver.iterations} IPOPT iterations):")
+        print(f"{count} obstacles ({plans[0].solver.iterations} {plans[0].solver.name} iterations):")
         for k, v in rows.items():
             s = summary(v)
             print(f"| {k} | {1e3 * s['median']:.3f} ms | {1e3 * s['min']:.3f} to "

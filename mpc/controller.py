@@ -170,6 +170,8 @@ class Mpc:
         self._bind_linearise()
         self.reference: Reference | None = None
         self._terminal: list[np.ndarray] = []
+        self._P_cache: dict[int, np.ndarray] = {}
+        self._null_q = 2 * s.consistency_weight * self.null.T  # q of the setpoints, per r_ref
         self._last_sent = np.zeros(self.n)
         self.disturbance = np.zeros(3)
         self._predicted: np.ndarray | None = None  # this tick's model prediction of the next xi
@@ -252,6 +254,7 @@ class Mpc:
         reference.t0 = float(t0)
         self.reference = reference
         self._terminal = terminal
+        self._P_cache = {}
         self._accepted = None
         self._solved = False
 
@@ -265,6 +268,14 @@ class Mpc:
         self._accepted = None
         self._solved = False
 
+    def _P_of(self, index: int) -> np.ndarray:
+        """OSQP's P data with terminal cost ``index``: the terminal changes every
+        ``TERMINAL_EVERY`` periods, so each is filled in once per trajectory."""
+        Px = self._P_cache.get(index)
+        if Px is None:
+            Px = self._P_cache[index] = self.qp.P_data(self._terminal[index])
+        return Px
+
     def _riccati(self, A, B) -> np.ndarray:
         try:
             P = scipy.linalg.solve_discrete_are(A, B, self.Q, self.R)
@@ -277,7 +288,10 @@ class Mpc:
         take the model from each to the next."""
         dt = self.settings.dt
         assert self.reference is not None  # only while a trajectory is tracked
-        pose, xi = self.reference.states(np.r_[times[0] - dt, times])
+        if len(times) > 1 and abs(times[1] - times[0] - dt) < 1e-12:  # the horizon's grid
+            pose, xi = self.reference.grid(times[0] - dt, dt, len(times) + 1)
+        else:
+            pose, xi = self.reference.states(np.r_[times[0] - dt, times])
         pose, xi_prev, xi = pose[1:], xi[:-1], xi[1:]
         x_ref = np.hstack([pose, xi, xi_prev])
         u = self.response.feedforward(xi[1:], xi[:-1], xi_prev[:-1]) - self.disturbance
@@ -343,7 +357,8 @@ class Mpc:
         x_ref, r_ref = self._reference_inputs(times)
         phi = x_ref[0, 2] + math.remainder(pose[2] - x_ref[0, 2], 2 * math.pi)
         xi_prev = self._xi_prev if self._xi_prev is not None else velocity
-        x0 = np.r_[pose[:2], phi, velocity, xi_prev]
+        x0 = np.empty(NX)
+        x0[0:2], x0[2], x0[3:6], x0[6:9] = pose[:2], phi, velocity, xi_prev
         self._xi_prev = velocity
         t_lin = time.perf_counter()
         F, A, B = self._linearise(x_ref[:-1], r_ref)
@@ -354,26 +369,27 @@ class Mpc:
         rhs[0] += A[0, :6, :] @ dx0  # pose, xi and xi- of now are known
         rhs[1] += A[1, :6, 6:9] @ dx0[3:6]  # xi- of the next stage is xi of now
         k = int(round((t - self.reference.t0) / dt))
-        terminal = self._terminal[min(max(k, 0) // TERMINAL_EVERY, len(self._terminal) - 1)]
+        terminal_index = min(max(k, 0) // TERMINAL_EVERY, len(self._terminal) - 1)
         lim, rate = self.wheel_limit, self.rate_limit
         last = np.clip(self._last_sent, -lim, lim)  # feasibility: the start is inside
-        lo_r = (-lim - r_ref).ravel()
-        hi_r = (lim - r_ref).ravel()
-        lo_rate = np.empty((N, n))
-        hi_rate = np.empty((N, n))
-        lo_rate[0] = last - rate - r_ref[0]
-        hi_rate[0] = last + rate - r_ref[0]
-        diff = r_ref[:-1] - r_ref[1:]
-        lo_rate[1:] = diff - rate
-        hi_rate[1:] = diff + rate
-        lower = np.concatenate([rhs.ravel(), lo_r, lo_rate.ravel()])
-        upper = np.concatenate([rhs.ravel(), hi_r, hi_rate.ravel()])
+        # the bounds in place: dynamics rows (equalities), setpoint bounds, rate rows
+        lower, upper = np.empty(self.m), np.empty(self.m)
+        m_dyn, m_rate, nu = self.qp.m_dyn, self.qp.m_rate, N * n
+        lower[:m_dyn] = upper[:m_dyn] = rhs.ravel()
+        r_flat = r_ref.ravel()
+        np.subtract(-lim, r_flat, out=lower[m_dyn:m_rate])
+        np.subtract(lim, r_flat, out=upper[m_dyn:m_rate])
+        lower[m_rate:m_rate + n] = last - rate - r_ref[0]
+        upper[m_rate:m_rate + n] = last + rate - r_ref[0]
+        diff = (r_ref[:-1] - r_ref[1:]).ravel()
+        np.subtract(diff, rate, out=lower[m_rate + n:m_rate + nu])
+        np.add(diff, rate, out=upper[m_rate + n:m_rate + nu])
         q = np.zeros(self.nz)
-        q[6 * N:] = (2 * s.consistency_weight * (r_ref @ self.null.T)).ravel()
-        Px, Ax = self.qp.P_data(terminal), self.qp.A_data(A, B)
+        q[6 * N:] = (r_ref @ self._null_q).ravel()
+        Px, Ax = self._P_of(terminal_index), self.qp.A_data(A, B)
         self.last_qp = {"P": Px, "q": q, "A": Ax, "l": lower, "u": upper}
         bad = ~(lower <= upper)  # also catches NaN
-        if np.any(bad) or not (np.all(np.isfinite(Px)) and np.all(np.isfinite(Ax))):
+        if np.any(bad) or not np.isfinite(Ax.sum()):  # Px: finite when cached
             row = int(np.argmax(bad)) if np.any(bad) else -1
             return self._failure(t, f"infeasible QP data (row {row}: lower bound above upper, "
                                     "or non-finite values); OSQP not called", "invalid_data",
@@ -391,14 +407,16 @@ class Mpc:
                    "solve": t_done - t_solve, "osqp_solve": result.info.solve_time}
         status = result.info.status
         z = result.x
-        ok = result.info.status_val in _ACCEPTED and z is not None and np.all(np.isfinite(z))
+        ok = bool(result.info.status_val in _ACCEPTED and z is not None
+                  and np.all(np.isfinite(z)))
         if ok:
             dr = z[6 * N:].reshape(N, n)
             r_abs = r_ref + dr
             # OSQP meets constraints to its tolerance; beyond a few times that, reject
             slack = 10 * (s.eps_abs + s.eps_rel * lim)
-            ok = (np.all(np.abs(r_abs) <= lim + slack)
-                  and np.all(np.abs(np.diff(np.vstack([last, r_abs]), axis=0)) <= rate + slack))
+            ok = bool(np.abs(r_abs).max() <= lim + slack) and (
+                math.isinf(rate) or bool(np.abs(np.diff(np.vstack([last, r_abs]), axis=0)).max()
+                                         <= rate + slack))
             if not ok:
                 status = f"{status} (outside the limits)"
             else:  # what goes out is inside the limits exactly
@@ -420,7 +438,7 @@ class Mpc:
         """Offset-free action: integrate the one-period prediction error of the body velocity
         into a velocity deficit of the wheels (the model's unit-gain input disturbance)."""
         if self._predicted is not None and self.settings.observer_gain > 0:
-            error = np.linalg.solve(self.response.B, velocity - self._predicted)
+            error = self.response.B_inv @ (velocity - self._predicted)
             bound = np.asarray(self.settings.max_disturbance)
             self.disturbance = np.clip(self.disturbance + self.settings.observer_gain * error,
                                        -bound, bound)
@@ -431,9 +449,15 @@ class Mpc:
         if prev is None:
             return
         N = self.N
-        x_abs = np.vstack([prev["x"][1:], prev["x"][-1:]])[:N]  # shifted by one period
-        r_abs = np.vstack([prev["r"][1:], prev["r"][-1:]])[:N]
-        z = np.concatenate([(x_abs - x_ref[1:, :6]).ravel(), (r_abs - r_ref).ravel()])
+        n = self.n
+        # shifted by one period, the last stage held
+        z = np.empty(self.nz)
+        dx = z[:6 * N].reshape(N, 6)
+        np.subtract(prev["x"][1:], x_ref[1:N, :6], out=dx[:N - 1])
+        np.subtract(prev["x"][-1], x_ref[N, :6], out=dx[N - 1])
+        dr = z[6 * N:].reshape(N, n)
+        np.subtract(prev["r"][1:], r_ref[:N - 1], out=dr[:N - 1])
+        np.subtract(prev["r"][-1], r_ref[N - 1], out=dr[N - 1])
         self.solver.warm_start(x=z, y=prev["y"])
 
     def _failure(self, t, reason, status, t_start, iterations, timings=None) -> MpcTick:

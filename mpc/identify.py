@@ -22,6 +22,7 @@ robot's State message does not carry, and would make the QP five times larger.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -47,6 +48,11 @@ class WheelResponse:
     fit_rms: np.ndarray
     horizon_rms: np.ndarray
 
+    @cached_property
+    def B_inv(self) -> np.ndarray:
+        """``B^-1`` (3, 3): the feedforward and the observer apply it every tick."""
+        return np.linalg.inv(self.B)
+
     def step(self, xi, xi_prev, u):
         return self.A1 @ xi + self.A2 @ xi_prev + self.B @ u
 
@@ -63,7 +69,7 @@ class WheelResponse:
         works row-wise on (m, 3) arrays."""
         rhs = np.atleast_2d(xi_next) - np.atleast_2d(xi) @ self.A1.T - \
             np.atleast_2d(xi_prev) @ self.A2.T
-        return np.linalg.solve(self.B, rhs.T).T
+        return rhs @ self.B_inv.T
 
 
 def _excite(robot: Robot, preset: str, seed: int, steps: int, dt: float, hold: int,

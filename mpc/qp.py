@@ -61,6 +61,14 @@ class QpLayout:
         self.m_dyn, self.m_rate = m_dyn, m_rate
         self.A_perm, self.A_indices, self.A_indptr = _pattern(rows, cols, self.m, self.nz)
         self._A_fixed = np.concatenate([np.ones(nu), np.ones(nu), -np.ones(nu - n)])
+        # where each listed entry lands in OSQP's data: a tick scatters the Jacobians there
+        where = np.empty_like(self.A_perm)
+        where[self.A_perm] = np.arange(self.A_perm.size)
+        sizes = np.cumsum([0, S * N, S * S * (N - 1), S * 3 * (N - 2), S * n * N])
+        self._A_dest = [where[a:b] for a, b in zip(sizes[1:-1], sizes[2:])]
+        self._A_base = np.empty(self.A_perm.size)
+        self._A_base[where[:S * N]] = 1.0
+        self._A_base[where[sizes[-1]:]] = self._A_fixed
 
         # cost J = sum dX'Q dX + [dX_N, xi_N-1]' P_N [..] + sum dr'R dr + 2 g'z; OSQP minimises
         # 1/2 z'Pz + q'z, so its P is twice ours. The terminal block (9x9, from the Riccati
@@ -100,9 +108,12 @@ class QpLayout:
     def A_data(self, A: np.ndarray, B: np.ndarray) -> np.ndarray:
         """A (N, 9, 9), B (N, 9, n): the model's Jacobians along the horizon."""
         S = 6
-        ours = np.concatenate([np.ones(S * self.N), -A[1:, :S, :S].ravel(),
-                               -A[2:, :S, 6:9].ravel(), -B[:, :S, :].ravel(), self._A_fixed])
-        return ours[self.A_perm]
+        out = self._A_base.copy()
+        d1, d2, d3 = self._A_dest
+        out[d1] = -A[1:, :S, :S].ravel()
+        out[d2] = -A[2:, :S, 6:9].ravel()
+        out[d3] = -B[:, :S, :].ravel()
+        return out
 
     def matrices(self, P_data: np.ndarray, A_data: np.ndarray) -> tuple[sp.csc_matrix,
                                                                         sp.csc_matrix]:

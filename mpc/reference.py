@@ -27,13 +27,44 @@ class Reference:
         self.velocity = trajectory.velocity
         self.duration = float(self.t[-1])
         self._data = np.hstack([self.pose, self.velocity])
+        # samples dt apart (the last may be closer): the interval of a time is one division
+        steps = np.diff(self.t[:-1])
+        self._step = float(self.t[1]) if len(self.t) > 2 and np.allclose(
+            steps, self.t[1], rtol=1e-9, atol=1e-12) else None
+
+    def grid(self, start: float, step: float, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`states` at ``start + k step``, ``k < count``: the MPC's horizon. Where
+        ``step`` is a whole number of sample intervals and the grid lies inside the
+        trajectory, every point has the same interpolation weight, and the samples are two
+        strided slices (no search, no gather); otherwise :meth:`states`."""
+        if self._step is not None:
+            tau = start - self.t0
+            stride = step / self._step
+            k = int(round(stride))
+            last = tau + (count - 1) * step
+            if k >= 1 and abs(stride - k) < 1e-9 and tau >= 0.0 \
+                    and last <= self.t[-2] - 1e-12:
+                lo = int(tau / self._step)
+                w = tau / self._step - lo
+                if 0.0 <= w < 1.0:
+                    stop = lo + k * (count - 1) + 1
+                    a, b = self._data[lo:stop:k], self._data[lo + 1:stop + 1:k]
+                    both = a + w * (b - a)
+                    return both[:, :3], both[:, 3:]
+        return self.states(start + step * np.arange(count))
 
     def states(self, times) -> tuple[np.ndarray, np.ndarray]:
         """(pose (m, 3), velocity (m, 3)) at absolute ``times`` (m,)."""
         tau = np.asarray(times, float) - self.t0
         inside = np.clip(tau, 0.0, self.duration)
-        hi = np.clip(np.searchsorted(self.t, inside, side="right"), 1, len(self.t) - 1)
-        lo = hi - 1
+        last = len(self.t) - 2
+        if self._step is not None:
+            lo = np.minimum((inside / self._step).astype(np.intp), last)
+            lo -= inside < self.t[lo]  # a rounding below a sample time
+            hi = lo + 1
+        else:
+            hi = np.clip(np.searchsorted(self.t, inside, side="right"), 1, last + 1)
+            lo = hi - 1
         w = ((inside - self.t[lo]) / (self.t[hi] - self.t[lo]))[:, None]
         both = self._data[lo] * (1.0 - w) + self._data[hi] * w
         pose, vel = both[:, :3], both[:, 3:]

@@ -89,8 +89,11 @@ class NlpBuilder:
 class Nlp:
     """A built NLP: its solvers (cold and warm options) and named access to every array."""
 
-    def __init__(self, builder: NlpBuilder | None, nlp: dict, solver: str, options: dict):
-        """``builder`` None: an NLP laid out by its caller (no named groups)."""
+    def __init__(self, builder: NlpBuilder | None, nlp: dict, solver: str, options: dict,
+                 derivatives=None):
+        """``builder`` None: an NLP laid out by its caller (no named groups). ``derivatives``:
+        a callable from the reference solver to functions (by name, e.g. ``nlp_hess_l``) to
+        compile in place of the ones CasADi derives, same signature and sparsity."""
         self.builder: NlpBuilder = builder  # type: ignore[assignment]
         self.nlp = nlp
         self.solver_name = solver
@@ -98,6 +101,7 @@ class Nlp:
         self._solvers: dict[str, ca.Function] = {}
         self._compiled_path: Path | bool | None = None
         self.compiled = compiler() is not None
+        self._derivatives = derivatives
         self.nw, self.ng, self.np = (nlp["x"].numel(), nlp["g"].numel(), nlp["p"].numel())
 
     def solver(self, variant: str = "cold") -> ca.Function:
@@ -122,8 +126,9 @@ class Nlp:
                                   self.options["cold"])
             gen = ca.CodeGenerator("nlp.c")
             gen.add(reference.oracle())  # "nlp": what nlpsol looks for in a library
+            own = self._derivatives(reference) if self._derivatives is not None else {}
             for name in ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l", "nlp_grad"):
-                gen.add(reference.get_function(name))
+                gen.add(own.get(name) or reference.get_function(name))
             self._compiled_path = compile_code("nlp", gen.dump(), "-O1") or False
         return self._compiled_path or None
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import casadi as ca
 import numpy as np
+from omniwheel.plant.compiled import compile_function
 from omniwheel.plant.model import Model, rk4
 
 __all__ = ["Propagator"]
@@ -33,7 +34,9 @@ class Propagator:
         h = ca.SX.sym("h")
         y = rk4(model.ode_fn, x, h, u, steps=substeps)
         self._steps_per_call = substeps
-        self._chunk = ca.Function("segment", [x, u, h], [y]).mapaccum("segments", _CHUNK)
+        # native code (cached on disk): the checker and the sampling integrate every plan
+        self._chunk = compile_function(
+            ca.Function("segment", [x, u, h], [y]).mapaccum("segments", _CHUNK))
 
     def segments(self, x0, torques: np.ndarray, durations: np.ndarray) -> np.ndarray:
         """States after each segment, shape (S + 1, 6) including ``x0``.

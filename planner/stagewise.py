@@ -196,8 +196,71 @@ class StageProblem:
         equality[nz + self._first_free] = False
         structure = {"structure_detection": "auto", "equality": [bool(e) for e in equality]}
         self.nlp = Nlp(None, nlp, "fatrop", {variant: {**opts, **structure}
-                                             for variant, opts in options.items()})
+                                             for variant, opts in options.items()},
+                       derivatives=lambda reference: self._derivatives(
+                           reference, stage_fn, final_fn, shares))
         self.nw, self.ng = W.numel(), g.numel()
+
+    # ------------------------------------------------------------------ derivatives
+
+    def _derivatives(self, reference: ca.Function, stage_fn: ca.Function,
+                     final_fn: ca.Function, shares: ca.DM) -> dict[str, ca.Function]:
+        """The Lagrangian's Hessian and the constraint Jacobian stage by stage.
+
+        CasADi derives them from the whole NLP's MX graph; the stage structure makes them
+        block-banded, one SX block per stage: the Hessian of ``sigma C_k + lam_k' G_k`` in
+        ``(z_k, v_k)`` (the gap is linear in ``z_k+1``, so there is nothing else), and the
+        Jacobian of ``G_k`` in ``(z_k, v_k, z_k+1)``. Evaluated that way they take 0.4 of
+        the time (BENCHMARKS.md). Each must have the reference's sparsity exactly (checked
+        here; a function that does not is left to CasADi)."""
+        N, nz, nv, nb = self.N, self.nz, self.nv, self.nz + self.nv
+        rows, rows_final = self.stage_rows, self.final_rows
+        nlp = self.nlp.nlp
+        W, P = nlp["x"], nlp["p"]
+        y, zn = ca.SX.sym("y", nb), ca.SX.sym("zn", nz)
+        p, share, sigma = ca.SX.sym("p", self.np), ca.SX.sym("share"), ca.SX.sym("sigma")
+        lam, lam_end = ca.SX.sym("lam", rows), ca.SX.sym("lam_end", rows_final)
+        G, C = stage_fn(y[:nz], y[nz:], zn, p, share)
+        z_end = ca.SX.sym("z_end", nz)
+        G_end, C_end = final_fn(z_end, p)
+        hess_ref = reference.get_function("nlp_hess_l")
+        jac_ref = reference.get_function("nlp_jac_g")
+        full = ca.DM(hess_ref.sparsity_out(1), 1)
+        stage_pattern = full[0:nb, 0:nb].sparsity()
+        end_pattern = full[N * nb:, N * nb:].sparsity()
+        hess_stage = ca.Function("hess_stage", [y, zn, p, share, lam, sigma], [ca.project(
+            ca.hessian(sigma * C + ca.dot(lam, G), y)[0], stage_pattern)])
+        hess_end = ca.Function("hess_end", [z_end, p, lam_end, sigma], [ca.project(
+            ca.hessian(sigma * C_end + ca.dot(lam_end, G_end), z_end)[0], end_pattern)])
+        jac_stage = ca.Function("jac_stage", [y, zn, p, share],
+                                [G, ca.jacobian(G, ca.vertcat(y, zn))])
+        jac_end = ca.Function("jac_end", [z_end, p], [G_end, ca.jacobian(G_end, z_end)])
+
+        blocks = ca.reshape(W[:N * nb], nb, N)
+        Z_next = ca.horzcat(blocks[:nz, 1:], W[N * nb:])
+        P_all = ca.repmat(P, 1, N)
+        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", self.ng)
+        lam_stage = ca.reshape(lam_g[:N * rows], rows, N)
+        H = hess_stage.map(N)(blocks, Z_next, P_all, shares, lam_stage, lam_f)
+        H = ca.diagcat(*ca.horzsplit(H, nb), hess_end(W[N * nb:], P, lam_g[N * rows:], lam_f))
+        grad = ca.gradient(lam_f * nlp["f"] + ca.dot(lam_g, nlp["g"]), W)
+        g_stage, J_stage = jac_stage.map(N)(blocks, Z_next, P_all, shares)
+        g_end, J_end = jac_end(W[N * nb:], P)
+        width = N * nb + nz
+        parts = []
+        for k, Jk in enumerate(ca.horzsplit(J_stage, nb + nz)):
+            parts.append(ca.horzcat(ca.MX(rows, k * nb), Jk, ca.MX(rows, width - k * nb - nb - nz)))
+        parts.append(ca.horzcat(ca.MX(rows_final, N * nb), J_end))
+        J = ca.vertcat(*parts)
+        out = {}
+        if H.sparsity() == hess_ref.sparsity_out(1):
+            out["nlp_hess_l"] = ca.Function("nlp_hess_l", [W, P, lam_f, lam_g], [grad, H],
+                                            hess_ref.name_in(), hess_ref.name_out())
+        if J.sparsity() == jac_ref.sparsity_out(1):
+            out["nlp_jac_g"] = ca.Function("nlp_jac_g", [W, P],
+                                           [ca.vertcat(ca.vec(g_stage), g_end), J],
+                                           jac_ref.name_in(), jac_ref.name_out())
+        return out
 
     # ------------------------------------------------------------------ bounds
 

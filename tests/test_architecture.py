@@ -30,7 +30,9 @@ def _root(module: str) -> str:
 
 FOLDERS = ["plant", "planner", "mpc", "bridge"]
 SOURCES = sorted(p for d in [*FOLDERS, "omniwheel", "tests", "benchmarks"]
-                 for p in (ROOT / d).rglob("*.py"))
+                 for p in (ROOT / d).rglob("*.py")
+                 if not any(part.startswith(".") for part in p.relative_to(ROOT).parts))
+# (hidden folders hold other projects' code: the benchmark peers' venvs, benchmarks/.peers)
 
 
 @pytest.mark.parametrize("package", ["plant", "planner", "mpc"])

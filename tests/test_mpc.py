@@ -191,3 +191,44 @@ def test_time_limit_status_is_gated(robot, response, planner):
     ticks = _run_ticks(mpc, traj, 0.0, 3)
     assert all(t.mode != "mpc" or t.status == "solved" for t in ticks)
     assert any("time limit" in t.status for t in ticks)
+
+
+def test_reference_grid_is_the_interpolated_reference(planner):
+    """The horizon's strided lookup (``Reference.grid``) gives what the general lookup gives,
+    inside the trajectory, across its end and before its start, at the MPC's period and at
+    one that is not a whole number of samples."""
+    from omniwheel.mpc.reference import Reference
+
+    traj = planner.plan({"task": {"type": "circle", "radius": 0.65, "speed": 1.0,
+                                  "rotate": True}})
+    ref = Reference(traj, 2.0)
+    rng = np.random.default_rng(5)
+    starts = np.r_[rng.uniform(2.0, 2.0 + traj.duration, 40), 1.9, 2.0,
+                   2.0 + traj.duration - 0.3]
+    for start in starts:
+        for step, count in ((0.02, 27), (0.01, 12), (0.015, 9)):
+            fast = ref.grid(start, step, count)
+            slow = ref.states(start + step * np.arange(count))
+            for a, b in zip(fast, slow):
+                np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+
+
+def test_the_tick_fills_the_qp_as_the_layout_says(robot, response, planner):
+    """The scattered Jacobians (``QpLayout.A_data``) are the listed entries in OSQP's order,
+    and the cached P data is the layout's for the tick's terminal cost."""
+    from omniwheel.mpc.qp import QpLayout
+
+    layout = QpLayout(7, 4, np.eye(9), np.eye(4))
+    rng = np.random.default_rng(2)
+    A, B = rng.normal(size=(7, 9, 9)), rng.normal(size=(7, 9, 4))
+    listed = np.concatenate([np.ones(42), -A[1:, :6, :6].ravel(), -A[2:, :6, 6:9].ravel(),
+                             -B[:, :6, :].ravel(), layout._A_fixed])
+    np.testing.assert_array_equal(layout.A_data(A, B), listed[layout.A_perm])
+    traj = planner.plan({"task": {"type": "line", "heading_deg": 0, "speed": 0.4,
+                                  "duration": 1.0}})
+    mpc = Mpc(robot, MpcSettings(), response)
+    mpc.set_trajectory(traj, 0.0)
+    for k in range(12):
+        mpc.tick(0.02 * k, traj.pose[0], traj.velocity[0])
+        index = min(k // 5, len(mpc._terminal) - 1)
+        np.testing.assert_array_equal(mpc.last_qp["P"], mpc.qp.P_data(mpc._terminal[index]))

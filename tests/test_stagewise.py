@@ -111,3 +111,32 @@ def test_stage_layout_round_trips(planner):
     stage = equality[:problem.N * problem.stage_rows].reshape(problem.N, problem.stage_rows)
     assert stage[:, :problem.nz].all()
     assert problem.multiphase and problem.nv == problem.n + 1
+
+
+@pytest.mark.parametrize("case", ["pose_obstacles", "waypoints", "circle_track", "line_time"])
+def test_stage_derivatives_equal_casadis(planner, case):
+    """The Hessian and Jacobian assembled stage by stage (what the compiled NLP uses) have
+    CasADi's sparsity and values, at points and multipliers the solver never saw."""
+    import casadi as ca
+
+    req = parse_request(CASES[case])
+    shape = planner.tasks.setup(req, planner.limits(req)).shape
+    problem = StageProblem(shape, planner.model, fatrop_options(1e-6, 100, shape))
+    nlp = problem.nlp
+    reference = ca.nlpsol("reference", "fatrop", nlp.nlp, nlp.options["cold"])
+    own = nlp._derivatives(reference)
+    assert set(own) == {"nlp_hess_l", "nlp_jac_g"}
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        w = rng.normal(size=problem.nw) * 0.3
+        Z, V = problem.unpack(w)
+        Z[6] = 0.02 + 0.01 * rng.random(problem.N + 1)  # interval lengths are positive
+        w = problem.pack(Z, V)
+        p = rng.normal(size=problem.np)
+        lam = rng.normal(size=problem.ng)
+        for name, args in (("nlp_hess_l", (w, p, 0.7, lam)), ("nlp_jac_g", (w, p))):
+            mine, theirs = own[name](*args), reference.get_function(name)(*args)
+            for a, b in zip(mine, theirs):
+                assert a.sparsity() == b.sparsity()
+                scale = max(1.0, float(ca.norm_inf(b)))
+                assert float(ca.norm_inf(a - b)) <= 1e-10 * scale, name
