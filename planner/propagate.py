@@ -7,9 +7,11 @@ and by the trajectory checker (with finer steps). One RK4 step function of
 
 from __future__ import annotations
 
+import threading
+
 import casadi as ca
 import numpy as np
-from omniwheel.plant.compiled import compile_function
+from omniwheel.plant.compiled import bind_buffers, compile_function
 from omniwheel.plant.model import Model, rk4
 
 __all__ = ["Propagator"]
@@ -37,6 +39,14 @@ class Propagator:
         # native code (cached on disk): the checker and the sampling integrate every plan
         self._chunk = compile_function(
             ca.Function("segment", [x, u, h], [y]).mapaccum("segments", _CHUNK))
+        # evaluated in place through CasADi's buffer interface: no conversions per chunk
+        self._x = np.zeros(6)
+        self._u = np.zeros((_CHUNK, model.n))  # row k is segment k's torque (column-major)
+        self._h = np.zeros(_CHUNK)
+        self._out = np.zeros((_CHUNK, 6))
+        self._buffer, self._evaluate = bind_buffers(self._chunk, (self._x, self._u, self._h),
+                                                    (self._out,))
+        self._lock = threading.Lock()  # the buffers are shared: one integration at a time
 
     def segments(self, x0, torques: np.ndarray, durations: np.ndarray) -> np.ndarray:
         """States after each segment, shape (S + 1, 6) including ``x0``.
@@ -52,18 +62,21 @@ class Propagator:
         seg_h = np.repeat(durations / splits, splits)
         ends = np.cumsum(splits) - 1
         out = np.empty((seg_h.size, 6))
-        x = np.asarray(x0, float).reshape(6)
-        for s in range(0, seg_h.size, _CHUNK):
-            u = seg_u[s:s + _CHUNK]
-            h = seg_h[s:s + _CHUNK]
-            pad = _CHUNK - h.size
-            if pad:
-                u = np.vstack([u, np.zeros((pad, self.model.n))])
-                h = np.concatenate([h, np.zeros(pad)])
-            xs = np.asarray(self._chunk(x, u.T, h[None, :])).T
-            out[s:s + _CHUNK] = xs[:_CHUNK - pad]
-            x = xs[_CHUNK - pad - 1]
+        with self._lock:
+            self._integrate(np.asarray(x0, float).reshape(6), seg_u, seg_h, out)
         return np.vstack([np.asarray(x0, float).reshape(1, 6), out[ends]])
+
+    def _integrate(self, x0, seg_u, seg_h, out) -> None:
+        self._x[:] = x0
+        for s in range(0, seg_h.size, _CHUNK):
+            count = min(_CHUNK, seg_h.size - s)
+            self._u[:count] = seg_u[s:s + count]
+            self._h[:count] = seg_h[s:s + count]
+            self._u[count:] = 0.0
+            self._h[count:] = 0.0
+            self._evaluate()
+            out[s:s + count] = self._out[:count]
+            self._x[:] = self._out[count - 1]
 
     def sample(self, x0, knots: np.ndarray, torques: np.ndarray, times: np.ndarray) -> np.ndarray:
         """States at ``times`` (within [knots[0], knots[-1]]) under the control
