@@ -43,6 +43,7 @@ import scipy.sparse as sp
 from omniwheel.plant.compiled import bind_buffers
 from omniwheel.plant.model import model_for
 from omniwheel.plant.robot import Robot
+from omniwheel.mpc.assembly import TickAssembly
 from omniwheel.mpc.identify import WheelResponse, identify
 from omniwheel.mpc.prediction import NX, PredictionModel
 from omniwheel.mpc.qp import QpLayout
@@ -168,10 +169,12 @@ class Mpc:
         self.nz, self.m = self.qp.nz, self.qp.m
         self.solver = self.qp.osqp(s)
         self._bind_linearise()
+        self._assembly = TickAssembly(self.model, self.response, self.qp, K,
+                                      self._null_q_of(s))
         self.reference: Reference | None = None
         self._terminal: list[np.ndarray] = []
         self._P_cache: dict[int, np.ndarray] = {}
-        self._null_q = 2 * s.consistency_weight * self.null.T  # q of the setpoints, per r_ref
+        self._disturbance_bound = np.asarray(s.max_disturbance, float)
         self._last_sent = np.zeros(self.n)
         self.disturbance = np.zeros(3)
         self._predicted: np.ndarray | None = None  # this tick's model prediction of the next xi
@@ -188,10 +191,11 @@ class Mpc:
         return None if self._accepted is None else self._accepted["r"]
 
     def qp_matrices(self) -> tuple[sp.csc_matrix, sp.csc_matrix]:
-        """P (upper triangle) and A of the last tick's QP, in the fixed pattern."""
+        """P (upper triangle) and A of the last tick's QP, in the fixed pattern (copies;
+        ``last_qp`` itself holds the tick's buffers, valid until the next tick)."""
         if self.last_qp is None:
             raise RuntimeError("no tick yet")
-        return self.qp.matrices(self.last_qp["P"], self.last_qp["A"])
+        return self.qp.matrices(self.last_qp["P"].copy(), self.last_qp["A"].copy())
 
     # ------------------------------------------------------------------ limits
 
@@ -267,6 +271,11 @@ class Mpc:
         self.reference.t0 = float(t0)
         self._accepted = None
         self._solved = False
+
+    def _null_q_of(self, s: MpcSettings) -> np.ndarray:
+        """The linear cost of the setpoints per reference setpoint: ``q_r = null_q^T r``
+        (the consistency term's cross product with the feedforward)."""
+        return 2 * s.consistency_weight * self.null.T
 
     def _P_of(self, index: int) -> np.ndarray:
         """OSQP's P data with terminal cost ``index``: the terminal changes every
@@ -348,45 +357,33 @@ class Mpc:
         velocity = np.asarray(velocity, float).reshape(3)
         if self.reference is None:
             return self._rest(t, "no trajectory", t_start)
-        if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(velocity))):
+        if not math.isfinite(pose.sum() + velocity.sum()):  # NaN or inf anywhere
             return self._failure(t, "measured state is not finite", "invalid_input", t_start, 0)
         s, N, n, dt = self.settings, self.N, self.n, self.settings.dt
         self._observe(velocity)
+        asm = self._assembly
+        assert self.reference is not None
+        pose_ref, xi_ref = self.reference.grid(t - dt, dt, N + 2)
+        asm.pose[:], asm.xi[:] = pose_ref, xi_ref
         # measured state in the reference's heading branch
-        times = t + np.arange(N + 1) * dt
-        x_ref, r_ref = self._reference_inputs(times)
-        phi = x_ref[0, 2] + math.remainder(pose[2] - x_ref[0, 2], 2 * math.pi)
-        xi_prev = self._xi_prev if self._xi_prev is not None else velocity
-        x0 = np.empty(NX)
-        x0[0:2], x0[2], x0[3:6], x0[6:9] = pose[:2], phi, velocity, xi_prev
+        phi_ref = pose_ref[1, 2]
+        x0 = asm.x0
+        x0[0:2], x0[2] = pose[:2], phi_ref + math.remainder(pose[2] - phi_ref, 2 * math.pi)
+        x0[3:6] = velocity
+        x0[6:9] = self._xi_prev if self._xi_prev is not None else velocity
         self._xi_prev = velocity
+        lim, rate = self.wheel_limit, self.rate_limit
+        last = np.minimum(np.maximum(self._last_sent, -lim), lim)  # the start is inside
+        asm.disturbance[:], asm.last[:] = self.disturbance, last
+        asm.limits[0], asm.limits[1] = lim, rate
         t_lin = time.perf_counter()
-        F, A, B = self._linearise(x_ref[:-1], r_ref)
-        c = F - x_ref[1:]  # model defect along the reference
+        asm.evaluate()  # reference, linearisation, bounds, cost, matrix values (mpc.assembly)
         t_upd = time.perf_counter()
-        dx0 = x0 - x_ref[0]
-        rhs = c[:, :6].copy()
-        rhs[0] += A[0, :6, :] @ dx0  # pose, xi and xi- of now are known
-        rhs[1] += A[1, :6, 6:9] @ dx0[3:6]  # xi- of the next stage is xi of now
+        x_ref, r_ref = asm.x_ref, asm.r_ref
         k = int(round((t - self.reference.t0) / dt))
         terminal_index = min(max(k, 0) // TERMINAL_EVERY, len(self._terminal) - 1)
-        lim, rate = self.wheel_limit, self.rate_limit
-        last = np.clip(self._last_sent, -lim, lim)  # feasibility: the start is inside
-        # the bounds in place: dynamics rows (equalities), setpoint bounds, rate rows
-        lower, upper = np.empty(self.m), np.empty(self.m)
-        m_dyn, m_rate, nu = self.qp.m_dyn, self.qp.m_rate, N * n
-        lower[:m_dyn] = upper[:m_dyn] = rhs.ravel()
-        r_flat = r_ref.ravel()
-        np.subtract(-lim, r_flat, out=lower[m_dyn:m_rate])
-        np.subtract(lim, r_flat, out=upper[m_dyn:m_rate])
-        lower[m_rate:m_rate + n] = last - rate - r_ref[0]
-        upper[m_rate:m_rate + n] = last + rate - r_ref[0]
-        diff = (r_ref[:-1] - r_ref[1:]).ravel()
-        np.subtract(diff, rate, out=lower[m_rate + n:m_rate + nu])
-        np.add(diff, rate, out=upper[m_rate + n:m_rate + nu])
-        q = np.zeros(self.nz)
-        q[6 * N:] = (r_ref @ self._null_q).ravel()
-        Px, Ax = self._P_of(terminal_index), self.qp.A_data(A, B)
+        q, lower, upper, Px, Ax = asm.q, asm.lower, asm.upper, self._P_of(terminal_index), asm.Ax
+        # the assembly's buffers: the data of the latest tick, overwritten by the next one
         self.last_qp = {"P": Px, "q": q, "A": Ax, "l": lower, "u": upper}
         bad = ~(lower <= upper)  # also catches NaN
         if np.any(bad) or not np.isfinite(Ax.sum()):  # Px: finite when cached
@@ -420,7 +417,8 @@ class Mpc:
             if not ok:
                 status = f"{status} (outside the limits)"
             else:  # what goes out is inside the limits exactly
-                r_abs[0] = np.clip(np.clip(r_abs[0], last - rate, last + rate), -lim, lim)
+                r_abs[0] = np.minimum(np.maximum(np.minimum(np.maximum(
+                    r_abs[0], last - rate), last + rate), -lim), lim)
         if not ok:
             return self._failure(t, f"OSQP: {status}", status, t_start,
                                  result.info.iter, timings)
@@ -429,8 +427,9 @@ class Mpc:
         self._accepted = {"t": t, "r": r_abs, "x": x_ref[1:, :6] + dxs, "z": z, "y": result.y}
         self._last_sent = r_abs[0].copy()
         # the velocity rows of the model are linear: its prediction from the measured state
-        # is the linearisation's, exactly
-        self._predicted = (F[0] + A[0] @ dx0 + B[0] @ (self._last_sent - r_ref[0]))[3:6]
+        # is the linearisation's, exactly (A0, B0 are the transposed Jacobians, see assembly)
+        dx0 = asm.x0 - x_ref[0]
+        self._predicted = (asm.F0 + dx0 @ asm.A0 + (self._last_sent - r_ref[0]) @ asm.B0)[3:6]
         timings["total"] = time.perf_counter() - t_start
         return MpcTick(t, r_abs[0].copy(), TickMode.MPC, status, "", result.info.iter, timings)
 
@@ -439,9 +438,9 @@ class Mpc:
         into a velocity deficit of the wheels (the model's unit-gain input disturbance)."""
         if self._predicted is not None and self.settings.observer_gain > 0:
             error = self.response.B_inv @ (velocity - self._predicted)
-            bound = np.asarray(self.settings.max_disturbance)
-            self.disturbance = np.clip(self.disturbance + self.settings.observer_gain * error,
-                                       -bound, bound)
+            bound = self._disturbance_bound
+            self.disturbance = np.minimum(np.maximum(
+                self.disturbance + self.settings.observer_gain * error, -bound), bound)
         self._predicted = None
 
     def _warm(self, x_ref, r_ref) -> None:

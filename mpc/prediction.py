@@ -46,6 +46,7 @@ class PredictionModel:
         # passes the stored entries only
         lin = ca.Function("linearise", [x, r, d], [f, ca.densify(ca.jacobian(f, x)),
                                                     ca.densify(ca.jacobian(f, r))])
+        self.linearise_sx = lin  # one period, symbolic: mpc.assembly maps it into the tick
         self.linearise = compile_function(
             ca.Function("mpc_linearise", [x, r, d], lin.call([x, r, d])).map(horizon))
         self.horizon = horizon

@@ -34,24 +34,43 @@ class Reference:
 
     def grid(self, start: float, step: float, count: int) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`states` at ``start + k step``, ``k < count``: the MPC's horizon. Where
-        ``step`` is a whole number of sample intervals and the grid lies inside the
-        trajectory, every point has the same interpolation weight, and the samples are two
-        strided slices (no search, no gather); otherwise :meth:`states`."""
-        if self._step is not None:
-            tau = start - self.t0
-            stride = step / self._step
-            k = int(round(stride))
-            last = tau + (count - 1) * step
-            if k >= 1 and abs(stride - k) < 1e-9 and tau >= 0.0 \
-                    and last <= self.t[-2] - 1e-12:
-                lo = int(tau / self._step)
-                w = tau / self._step - lo
-                if 0.0 <= w < 1.0:
-                    stop = lo + k * (count - 1) + 1
-                    a, b = self._data[lo:stop:k], self._data[lo + 1:stop + 1:k]
-                    both = a + w * (b - a)
-                    return both[:, :3], both[:, 3:]
-        return self.states(start + step * np.arange(count))
+        ``step`` is a whole number of sample intervals, the points inside the trajectory's
+        evenly spaced samples all have the same interpolation weight and are two strided
+        slices (no search, no gather); the rest (before the start, in the last interval,
+        past the end) go through :meth:`states`."""
+        tau = start - self.t0
+        if self._step is None or tau < 0.0:
+            return self.states(start + step * np.arange(count))
+        stride = step / self._step
+        k = int(round(stride))
+        if k < 1 or abs(stride - k) > 1e-9:
+            return self.states(start + step * np.arange(count))
+        lo = int(tau / self._step)
+        w = tau / self._step - lo
+        if not 0.0 <= w < 1.0:
+            return self.states(start + step * np.arange(count))
+        # points k_i = lo + k i whose interval [k_i, k_i + 1] lies in the even part
+        inside = min(count, max(0, (len(self.t) - 3 - lo) // k + 1))
+        stop = lo + k * (inside - 1) + 1
+        a, b = self._data[lo:stop:k], self._data[lo + 1:stop + 1:k]
+        out = np.empty((count, 6))
+        np.multiply(b - a, w, out=out[:inside])
+        out[:inside] += a
+        if inside < count:
+            rest = tau + step * np.arange(inside, count)
+            late = int(np.searchsorted(rest, self.duration, side="right"))
+            if late > 0:  # in the last interval
+                pose, vel = self.states(self.t0 + rest[:late])
+                out[inside:inside + late, :3], out[inside:inside + late, 3:] = pose, vel
+            if late < len(rest):  # past the end: the final twist held
+                self._past_end(rest[late:], out[inside + late:])
+        return out[:, :3], out[:, 3:]
+
+    def _past_end(self, tau: np.ndarray, out: np.ndarray) -> None:
+        """Pose and velocity (into ``out`` (m, 6)) at trajectory times past the end."""
+        p_end, xi = self.pose[-1], self.velocity[-1]
+        out[:, :3] = p_end + _twist_displacement(p_end[2], xi, tau - self.duration)
+        out[:, 3:] = xi
 
     def states(self, times) -> tuple[np.ndarray, np.ndarray]:
         """(pose (m, 3), velocity (m, 3)) at absolute ``times`` (m,)."""
@@ -70,10 +89,9 @@ class Reference:
         pose, vel = both[:, :3], both[:, 3:]
         late = tau > self.duration
         if np.any(late):
-            extra = tau[late] - self.duration
-            p_end, xi = self.pose[-1], self.velocity[-1]
-            pose[late] = p_end + _twist_displacement(p_end[2], xi, extra)
-            vel[late] = xi
+            rows = np.empty((int(late.sum()), 6))
+            self._past_end(tau[late], rows)
+            pose[late], vel[late] = rows[:, :3], rows[:, 3:]
         return pose, vel
 
 

@@ -103,9 +103,13 @@ def test_sparsity_pattern_never_changes(robot, response, planner):
         np.testing.assert_array_equal(P.indices, p_indices)
         np.testing.assert_array_equal(P.indptr, p_indptr)
         # and the pattern holds every entry of this tick's Jacobians: rebuild the dynamics
-        # blocks densely from them and compare
+        # blocks densely from them and compare (along the tick's own reference, which the
+        # compiled assembly computes; the general lookup agrees with it to rounding)
+        x_ref, r_ref = mpc._assembly.x_ref.copy(), mpc._assembly.r_ref.copy()
         times = t + np.arange(mpc.N + 1) * mpc.settings.dt
-        x_ref, r_ref = mpc._reference_inputs(times)
+        x_gen, r_gen = mpc._reference_inputs(times)
+        np.testing.assert_allclose(x_ref, x_gen, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(r_ref, r_gen, rtol=1e-12, atol=1e-12)
         _, Aj, Bj = mpc._linearise(x_ref[:-1], r_ref)
         dense = A.toarray()
         for j in range(1, mpc.N):
@@ -232,3 +236,43 @@ def test_the_tick_fills_the_qp_as_the_layout_says(robot, response, planner):
         mpc.tick(0.02 * k, traj.pose[0], traj.velocity[0])
         index = min(k // 5, len(mpc._terminal) - 1)
         np.testing.assert_array_equal(mpc.last_qp["P"], mpc.qp.P_data(mpc._terminal[index]))
+
+
+def test_the_compiled_tick_builds_the_qp_of_the_formulas(robot, response, planner):
+    """The assembly (mpc/assembly.py) against the QP written out in NumPy from the
+    linearisation: dynamics right-hand side with the measured state, setpoint and rate
+    bounds, linear cost, matrix values; with a rate limit, a disturbance, off the path."""
+    mpc = Mpc(robot, MpcSettings(rate_limit=2.0), response)
+    traj = planner.plan({"task": {"type": "circle", "radius": 0.65, "speed": 1.0,
+                                  "rotate": True}})
+    mpc.set_trajectory(traj, 0.0)
+    rng = np.random.default_rng(4)
+    N, n = mpc.N, mpc.n
+    for k in range(15):
+        t = 0.02 * k
+        pose, vel = mpc.reference.states([t])
+        mpc.disturbance = rng.normal(0, 0.02, 3)
+        mpc._predicted = None  # keep the disturbance as set
+        sent = mpc._last_sent.copy()
+        tick = mpc.tick(t, pose[0] + rng.normal(0, 0.01, 3), vel[0] + rng.normal(0, 0.05, 3))
+        asm, qp = mpc._assembly, mpc.last_qp
+        x_ref, r_ref = mpc._reference_inputs(t + np.arange(N + 1) * mpc.settings.dt)
+        F, A, B = mpc._linearise(x_ref[:-1], r_ref)
+        dx0 = asm.x0 - x_ref[0]
+        rhs = (F - x_ref[1:])[:, :6].copy()
+        rhs[0] += A[0, :6, :] @ dx0
+        rhs[1] += A[1, :6, 6:9] @ dx0[3:6]
+        lim, rate = mpc.wheel_limit, mpc.rate_limit
+        last = np.clip(sent, -lim, lim)
+        diff = (r_ref[:-1] - r_ref[1:]).ravel()
+        lower = np.r_[rhs.ravel(), -lim - r_ref.ravel(), last - rate - r_ref[0], diff - rate]
+        upper = np.r_[rhs.ravel(), lim - r_ref.ravel(), last + rate - r_ref[0], diff + rate]
+        q = np.r_[np.zeros(6 * N), (r_ref @ (2 * mpc.settings.consistency_weight
+                                             * mpc.null.T)).ravel()]
+        tol = {"rtol": 1e-10, "atol": 1e-10}
+        np.testing.assert_allclose(qp["l"], lower, **tol)
+        np.testing.assert_allclose(qp["u"], upper, **tol)
+        np.testing.assert_allclose(qp["q"], q, **tol)
+        np.testing.assert_allclose(qp["A"], mpc.qp.A_data(A, B), **tol)
+        assert tick.mode == "mpc"
+        assert n == r_ref.shape[1]
