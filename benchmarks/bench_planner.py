@@ -76,14 +76,33 @@ def main() -> None:
         reference = planner.plan(req)
         moved = parse_request({**request, "start": {"pose": [0.05, 0.0, 0.0]}})
         warm_solve, warm_wall, warm_iters = [], [], []
+        interleaved = []
         for _ in range(args.repeats):
-            planner.plan(req)  # the previous solution the replan starts from
+            # the previous solution the replan starts from, timed too: the cold solve
+            # interleaved with the replans is the ratio's baseline (the host's speed drifts)
+            interleaved.append(planner.plan(req).solver.solve_time)
             t = planner.plan(moved, warm=True)
             warm_solve.append(t.solver.solve_time)
             warm_wall.append(t.solver.wall_time)
             warm_iters.append(t.solver.iterations)
         warm_T = t.duration
         cold_moved = planner.plan(moved)
+        # a replan from where the robot got to, 0.6 s into the plan (moving): the warm start
+        # keeps the rest of the previous plan
+        mid = None
+        if name == "pose_two_obstacles":
+            s = reference.sample(np.array([0.6]))
+            along = parse_request({**request, "start": {
+                "pose": s["pose"][0].tolist(), "velocity": s["velocity"][0].tolist()}})
+            mid_warm, mid_cold = [], []
+            for _ in range(args.repeats):
+                planner.plan(req)
+                mid_warm.append(planner.plan(along, warm=True).solver)
+                mid_cold.append(planner.plan(along).solver)
+            mid = {"warm_solve_s": summary([m.solve_time for m in mid_warm]),
+                   "cold_solve_s": summary([m.solve_time for m in mid_cold]),
+                   "warm_iterations": mid_warm[-1].iterations,
+                   "cold_iterations": mid_cold[-1].iterations}
         # baseline, rebuilt per request
         base = {}
         X_guess, T_guess = planner.initial_guess(req)
@@ -111,10 +130,12 @@ def main() -> None:
             "cached_solve_s": summary(solve), "cached_plan_wall_s": summary(wall),
             "iterations": int(np.median(iters)),
             "warm_replan_solve_s": summary(warm_solve), "warm_replan_wall_s": summary(warm_wall),
+            "cold_interleaved_solve_s": summary(interleaved),
+            "warm_over_cold": summary(warm_solve)["median"] / summary(interleaved)["median"],
             "warm_iterations": int(np.median(warm_iters)),
             "warm_T": warm_T, "cold_T_after_move": cold_moved.duration,
             "cold_iterations_after_move": cold_moved.solver.iterations,
-            "baseline": base,
+            "baseline": base, "replan_mid_plan": mid,
         }
         b = base["planner_guess"]
         results[name]["speedup_vs_baseline_planner_guess"] = (
@@ -134,7 +155,14 @@ def main() -> None:
         s, w = r["warm_replan_solve_s"], r["warm_replan_wall_s"]
         print(f"  warm replan: solve median {s['median'] * 1e3:.1f} ms (IQR {s['q1'] * 1e3:.1f}.."
               f"{s['q3'] * 1e3:.1f}), wall {w['median'] * 1e3:.1f} ms, {r['warm_iterations']} it"
-              f" (cold after move: {r['cold_iterations_after_move']} it)")
+              f" (cold after move: {r['cold_iterations_after_move']} it); cold interleaved "
+              f"{r['cold_interleaved_solve_s']['median'] * 1e3:.1f} ms: ratio "
+              f"{r['warm_over_cold']:.2f}")
+        if r["replan_mid_plan"]:
+            m = r["replan_mid_plan"]
+            print(f"  replan 0.6 s into the plan: warm {m['warm_solve_s']['median'] * 1e3:.1f} ms"
+                  f" ({m['warm_iterations']} it), cold {m['cold_solve_s']['median'] * 1e3:.1f} ms"
+                  f" ({m['cold_iterations']} it)")
         for v, b in r["baseline"].items():
             print(f"  baseline ({v}): {b['wall_s']['median']:.3f} s, T = {b['T']:.5f}, "
                   f"{b['iterations']} it, {b['status']}")

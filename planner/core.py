@@ -33,7 +33,7 @@ from omniwheel.planner.request import (
     validate_against_robot,
 )
 from omniwheel.planner.setup import TaskSetup, path_timing
-from omniwheel.planner.stagewise import StageProblem, fatrop_options, takes
+from omniwheel.planner.stagewise import AUTO_MAX_ITER, StageProblem, fatrop_options, takes
 from omniwheel.planner.solve import (
     INITIAL_BACKOFF,
     TIGHTENINGS,
@@ -62,9 +62,11 @@ class PlannerOptions:
         (``mpc.controller.MpcSettings.speed_fraction``), which stays below the plant's 1
     tol : the NLP solver's convergence tolerance
     max_iter : the NLP solver's iteration limit
-    solver : ``"auto"`` (default): Fatrop on the stage-wise form where the shape has one
-        (multiple shooting), IPOPT on the general form otherwise and whenever Fatrop fails;
-        ``"ipopt"``: IPOPT only; ``"fatrop"``: Fatrop only (an error where it cannot)
+    solver : ``"auto"`` (default): Fatrop on the stage-wise form for the shapes it is faster
+        on (multiple shooting without body limits: ``planner.stagewise.takes``), IPOPT on
+        the general form otherwise and whenever Fatrop fails (after at most
+        ``AUTO_MAX_ITER`` iterations); ``"ipopt"``: IPOPT only; ``"fatrop"``: Fatrop on every
+        multiple-shooting shape (an error for collocation)
     """
 
     supply_fraction: float = 0.95
@@ -158,12 +160,12 @@ class Planner:
         solved, the solution, its stats and the time spent building structures."""
         shape = setup.shape
         choice = self.options.solver
-        if choice == "fatrop" and not takes(shape):
+        if choice == "fatrop" and shape.transcription != "multiple_shooting":
             raise PlanError("invalid_request", f"Fatrop takes no {shape.transcription} "
                                                "problem (use the IPOPT planner)",
                             "transcription")
         built = 0.0
-        if choice != "ipopt" and takes(shape):
+        if choice == "fatrop" or (choice == "auto" and takes(shape)):
             stage, t = self._problem("fatrop", shape)
             built += t
             assert isinstance(stage, StageProblem)
@@ -189,9 +191,10 @@ class Planner:
             return problem, 0.0
         t0 = time.perf_counter()
         if solver == "fatrop":
+            iterations = self.options.max_iter if self.options.solver == "fatrop" else \
+                min(self.options.max_iter, AUTO_MAX_ITER)
             problem = StageProblem(shape, self.model,
-                                   fatrop_options(self.options.tol, self.options.max_iter,
-                                                  shape))
+                                   fatrop_options(self.options.tol, iterations, shape))
         else:
             problem = Problem(shape, self.model, "ipopt",
                               ipopt_options(self.options.tol, self.options.max_iter, shape))

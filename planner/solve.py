@@ -18,7 +18,7 @@ from omniwheel.planner.trajectory import Control, SolverStats, Trajectory
 from omniwheel.plant.model import Model
 from omniwheel.plant.robot import Robot
 
-__all__ = ["INITIAL_BACKOFF", "TIGHTENINGS", "Solver", "ipopt_options", "tighten"]
+__all__ = ["INITIAL_BACKOFF", "TIGHTENINGS", "Solver", "ipopt_options", "shifted", "tighten"]
 
 _SUCCESS = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
 _INFEASIBLE = {"Infeasible_Problem_Detected"}
@@ -107,6 +107,17 @@ class Solver:
             if name == "winding":
                 continue
             nlp.set_p(a, name, value)
+        # the start is fixed: its own rows constrain nothing the solver chooses, and a start
+        # on a limit (a replan from the middle of a plan) would be infeasible against the
+        # back-off. Node 0 is the first entry of each node-wise group (and the first of
+        # each obstacle's row in the obstacle group, stored column-major)
+        first = {"wheel_speed": self.model.n, "body_speed": 1 if shape.body_speed else 0,
+                 "obstacle": shape.obstacle_slots}
+        for name, count in first.items():
+            if count:
+                rows = nlp.g_slice(name)
+                a["lbg"][rows.start:rows.start + count] = -np.inf
+                a["ubg"][rows.start:rows.start + count] = np.inf
         if shape.path_constrained:
             nlp.set_g(a, "on_path", 0.0, 0.0)
         if shape.kind == "circle":
@@ -167,8 +178,7 @@ class Solver:
         a = problem.arrays(setup, limits, backoff, guess_U)
         variant = "cold"
         if previous is not None:
-            Z, V = problem.unpack(previous)
-            Z = Z.copy()
+            Z, V = shifted(problem, *problem.unpack(previous), setup.start)
             Z[:6] += np.outer(setup.start - Z[:6, 0], np.linspace(1.0, 0.0, Z.shape[1]))
             a["x0"] = problem.pack(Z, V)
             variant = "warm"
@@ -236,6 +246,33 @@ class Solver:
         wheel = states[:, 3:6] @ self.model.kinematic_matrix.T
         return Trajectory(times, states[:, 0:3], states[:, 3:6], wheel, torque,
                           control=control)
+
+
+def shifted(problem: StageProblem, Z: np.ndarray, V: np.ndarray, start: np.ndarray):
+    """The previous solution ``(Z, V)`` moved to begin where ``start`` lies along it.
+
+    A replan from where the robot got to (a state the previous plan passed through) keeps
+    the rest of the previous plan: its remaining duration spread over the same number of
+    intervals, the states interpolated onto the new knots, each new interval's torque the one
+    in effect at its start. Only for single-phase, free-time shapes without a winding state
+    (pose tasks); elsewhere, and when ``start`` is nearest the first node, the previous
+    solution as it is (copies either way)."""
+    shape = problem.shape
+    if problem.multiphase or problem.circle or not shape.free_time or shape.kind != "pose":
+        return Z.copy(), V.copy()
+    scale = np.r_[1.0, 1.0, 0.5, 0.5, 0.5, 0.5]  # m, m, rad, m/s, m/s, rad/s to one scale
+    nearest = int(np.argmin(np.linalg.norm((Z[:6, :-1] - start[:, None]) / scale[:, None],
+                                           axis=0)))
+    if nearest == 0:
+        return Z.copy(), V.copy()
+    knots = np.r_[0.0, np.cumsum(Z[6, :-1])]
+    times = np.linspace(knots[nearest], knots[-1], problem.N + 1)
+    Z_new = np.empty_like(Z)
+    for row in range(6):
+        Z_new[row] = np.interp(times, knots, Z[row])
+    Z_new[6] = (knots[-1] - knots[nearest]) / problem.N
+    interval = np.clip(np.searchsorted(knots, times[:-1], side="right") - 1, 0, problem.N - 1)
+    return Z_new, V[:, interval].copy()
 
 
 def tighten(backoff: dict, violations) -> bool:

@@ -42,12 +42,22 @@ from omniwheel.planner.problem import (
 from omniwheel.plant.model import Model, rk4
 from omniwheel.plant.motor import MotorParameters, torque_per_amp
 
-__all__ = ["StageProblem", "fatrop_options", "takes"]
+__all__ = ["AUTO_MAX_ITER", "StageProblem", "fatrop_options", "takes"]
+
+
+#: Fatrop's iterations in the planner's ``auto`` mode before IPOPT takes the request over
+#: (the test tasks take 9 to 94; a struggling Fatrop is seldom going to converge after this)
+AUTO_MAX_ITER = 300
 
 
 def takes(shape: Shape) -> bool:
-    """Whether a shape has the stage-wise form (every multiple-shooting shape)."""
-    return shape.transcription == "multiple_shooting"
+    """Whether the planner gives a shape to Fatrop: multiple shooting without the optional
+    body speed and acceleration limits. Measured (docs/planner.md): on a pose task with
+    those limits Fatrop needs 91 iterations for the speed limit and 592 for the
+    acceleration limit (the squared norms' gradients vanish at rest, and its barrier
+    iterations stall there), where IPOPT needs 24 and 29."""
+    return shape.transcription == "multiple_shooting" and not (
+        shape.body_speed or shape.body_acceleration)
 
 
 def fatrop_options(tol: float, max_iter: int, shape: Shape) -> dict:
@@ -69,8 +79,9 @@ class StageProblem:
 
     def __init__(self, shape: Shape, model: Model, options: dict):
         """``options``: nlpsol options per variant (``cold``, ``warm``), as
-        :func:`fatrop_options` gives them."""
-        if not takes(shape):
+        :func:`fatrop_options` gives them. Any multiple-shooting shape has the form (the
+        planner gives Fatrop only those :func:`takes` accepts)."""
+        if shape.transcription != "multiple_shooting":
             raise ValueError(f"no stage-wise form for the {shape.transcription} transcription")
         self.shape = shape
         self.model = model
@@ -190,9 +201,14 @@ class StageProblem:
         nlp = {"x": W, "f": ca.sum2(C) + C_final, "g": g, "p": P}
         equality = np.r_[np.tile(np.r_[np.ones(nz), self._on_path_rows()], N),
                          np.zeros(self.final_rows)].astype(bool)
-        # the first node is the start, fixed by its bounds: its path rows are free (two more
-        # equalities there would make the constraint Jacobian rank-deficient)
-        self._first_free = np.flatnonzero(self._on_path_rows())
+        # the first node is the start, fixed by its bounds: nothing the solver chooses moves
+        # it, so its own rows (limits, obstacles, path) are free. Held, a start on a limit
+        # (a replan from the middle of a plan) would be infeasible against the back-off, and
+        # two path equalities there would make the constraint Jacobian rank-deficient
+        stage_rows, _ = self._row_bounds
+        node_names = {"wheel_speed", "body_speed", "obstacle", "on_path"}
+        self._first_free = np.flatnonzero(np.concatenate(
+            [np.full(size, name in node_names) for name, size in stage_rows]))
         equality[nz + self._first_free] = False
         structure = {"structure_detection": "auto", "equality": [bool(e) for e in equality]}
         self.nlp = Nlp(None, nlp, "fatrop", {variant: {**opts, **structure}
@@ -213,7 +229,7 @@ class StageProblem:
         Jacobian of ``G_k`` in ``(z_k, v_k, z_k+1)``. Evaluated that way they take 0.4 of
         the time (BENCHMARKS.md). Each must have the reference's sparsity exactly (checked
         here; a function that does not is left to CasADi)."""
-        N, nz, nv, nb = self.N, self.nz, self.nv, self.nz + self.nv
+        N, nz, nb = self.N, self.nz, self.nz + self.nv
         rows, rows_final = self.stage_rows, self.final_rows
         nlp = self.nlp.nlp
         W, P = nlp["x"], nlp["p"]

@@ -18,8 +18,6 @@ OBSTACLES = [{"type": "circle", "center": [1.0, 0.2], "radius": 0.25},
 CASES = {
     "pose_obstacles": {"task": {"type": "pose", "goal": [2.0, 0.5, 1.0]},
                        "obstacles": OBSTACLES},
-    "pose_limits": {"task": {"type": "pose", "goal": [1.0, -0.4, -0.6]},
-                    "limits": {"body_speed": 0.8, "body_acceleration": 2.0}},
     "waypoints": {"task": {"type": "waypoints",
                            "points": [[0.6, 0.5], [1.2, 0.0, 0.5], [1.8, 0.4]]},
                   "obstacles": [{"type": "circle", "center": [0.9, 0.3], "radius": 0.1}]},
@@ -72,6 +70,18 @@ def test_a_fatrop_failure_falls_back_to_ipopt(robot, monkeypatch):
     with pytest.raises(PlanError) as err:
         only.plan(CASES["pose_obstacles"])
     assert err.value.code == "solver_failed" and "Fatrop" in err.value.message
+
+
+def test_body_limits_go_to_ipopt_and_fatrop_still_solves_them(planner, robot):
+    """Fatrop is slow on the body limits (stagewise.takes): the default planner gives such
+    a task to IPOPT, and Fatrop asked for it explicitly still finds the same optimum."""
+    request = {"task": {"type": "pose", "goal": [1.0, -0.4, 0.0]},
+               "limits": {"body_speed": 0.8}}
+    auto = planner.plan(request)
+    assert auto.solver.name == "ipopt"
+    only = Planner(robot, PlannerOptions(solver="fatrop")).plan(request)
+    assert only.solver.name == "fatrop"
+    assert only.duration == pytest.approx(auto.duration, rel=1e-4)
 
 
 def test_solver_choice_is_checked(robot):
@@ -140,3 +150,26 @@ def test_stage_derivatives_equal_casadis(planner, case):
                 assert a.sparsity() == b.sparsity()
                 scale = max(1.0, float(ca.norm_inf(b)))
                 assert float(ca.norm_inf(a - b)) <= 1e-10 * scale, name
+
+
+def test_a_replan_from_the_middle_of_a_plan(planner, ipopt_planner, plan_limits):
+    """From where the robot got to (a state of the plan, moving, a wheel at its speed limit):
+    the warm replan keeps the rest of the previous plan (``solve.shifted``) and finds the
+    cold replan's optimum; the start's own limits do not make it infeasible."""
+    request = CASES["pose_obstacles"]
+    traj = planner.plan(request)
+    limit = plan_limits(parse_request(request)).wheel_speed
+    speed = np.max(np.abs(traj.wheel_speed), axis=1)
+    at = int(np.argmax(speed > 0.999 * limit))  # the first sample on the limit
+    assert speed[at] > 0.999 * limit and 0 < at < len(traj.t) - 10
+    moved = {**request, "start": {"pose": traj.pose[at].tolist(),
+                                  "velocity": traj.velocity[at].tolist()}}
+    warm = planner.plan(moved, warm=True)
+    cold = planner.plan(moved)
+    general = ipopt_planner.plan(moved)
+    assert warm.solver.warm_start and warm.solver.name == "fatrop"
+    assert warm.duration == pytest.approx(cold.duration, rel=1e-6)
+    assert cold.duration == pytest.approx(general.duration, rel=1e-4)
+    # the rest of an optimal plan is (to the grid's accuracy) the optimal plan from there
+    assert cold.duration == pytest.approx(traj.duration - traj.t[at], rel=2e-3)
+    assert warm.solver.iterations < cold.solver.iterations
