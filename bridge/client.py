@@ -46,12 +46,16 @@ class RunReport:
 
 
 def _error(reply) -> PlanError:
+    raw = b""
     try:
-        err = json.loads(reply.err.payload.to_bytes())["error"]
+        raw = reply.err.payload.to_bytes()
+        err = json.loads(raw)["error"]
         return PlanError(err.get("code", "solver_failed"), err.get("message", ""),
                          err.get("field"))
     except (ValueError, KeyError, TypeError):
-        return PlanError("solver_failed", "unreadable error reply")
+        # not the protocol's error object: Zenoh's own (a timeout, a denied query), quoted
+        text = raw[:200].decode("utf-8", "replace")
+        return PlanError("solver_failed", f"unreadable error reply: {text!r}")
 
 
 def latest_state(session: zenoh.Session, keys: Keys, wheels: int, timeout: float = 5.0,

@@ -102,6 +102,18 @@ def test_plan_inline_json(capsys):
     assert len(doc["wheel_speed"][0]) == 4
 
 
+def test_plan_solver_choice(capsys):
+    """--solver picks the NLP solver; both answer the same plan, and the reply says which."""
+    durations = {}
+    for solver in ("fatrop", "ipopt"):
+        assert main(["plan", PLAN, "--json", "--solver", solver]) == 0
+        doc = json.loads(capsys.readouterr().out)
+        assert doc["solver"]["name"] == solver
+        durations[solver] = doc["duration"]
+    assert durations["fatrop"] == pytest.approx(durations["ipopt"], rel=1e-4)
+    _one_line_error(run("plan", PLAN, "--solver", "snopt"), "--solver")
+
+
 def test_plan_from_file_and_stdin_with_plot(tmp_path):
     path = tmp_path / "req.json"
     path.write_text(PLAN)

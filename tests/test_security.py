@@ -455,6 +455,7 @@ def test_secured_demo_runs_end_to_end_and_reports_honestly(tmp_path):
     results = json.loads(out.stdout)
     assert len(results) == 2
     for r in results:
+        assert r["state"] != "failed", r  # a plan refused or lost: the reason says which
         assert r["rms_position_error_m"] <= GOAL_RMS, r
         within = r["max_heading_error_deg"] <= math.degrees(GOAL_HEADING)
         assert r["state"] == ("done" if within else "degraded"), r

@@ -36,13 +36,13 @@ def cmd_tune_pid(args) -> int:
 
 
 def cmd_plan(args) -> int:
-    from omniwheel.planner import Planner, PlanError, parse_request
+    from omniwheel.planner import Planner, PlanError, PlannerOptions, parse_request
     from omniwheel.planner.report import plan_summary_text
 
     robot = load_robot(args.robot)
     try:
         request = parse_request(read_request_argument(args.request))
-        planner = Planner(robot)
+        planner = Planner(robot, PlannerOptions(solver=args.solver))
         traj = planner.plan(request)
     except PlanError as err:
         raise PlanFailure(err) from None
@@ -123,6 +123,9 @@ def register(sub, parser_class) -> None:
     plan.add_argument("request", metavar="REQUEST",
                       help="a PlanRequest: a JSON file, - for stdin, or inline JSON")
     add_robot(plan)
+    plan.add_argument("--solver", choices=["auto", "fatrop", "ipopt"], default="auto",
+                      help="the NLP solver: auto (Fatrop where it is faster, IPOPT otherwise "
+                           "and as its fallback; default), fatrop, ipopt (docs/planner.md)")
     plan.add_argument("--plot", metavar="FILE.png", type=plot_path,
                       help="plot the path, wheel speeds and torques")
     add_json(plan, "print the PlanReply JSON (an error: the protocol's error object)")
