@@ -54,8 +54,9 @@ def takes(shape: Shape) -> bool:
     """Whether the planner gives a shape to Fatrop: multiple shooting without the optional
     body speed and acceleration limits. Measured (docs/planner.md): on a pose task with
     those limits Fatrop needs 91 iterations for the speed limit and 592 for the
-    acceleration limit (the squared norms' gradients vanish at rest, and its barrier
-    iterations stall there), where IPOPT needs 24 and 29."""
+    acceleration limit, where IPOPT needs 24 and 29 (its regularisation grows and its steps
+    shrink late in the solve; the squared norms, whose gradients vanish at rest, are the
+    likely cause, not pinned down)."""
     return shape.transcription == "multiple_shooting" and not (
         shape.body_speed or shape.body_acceleration)
 
