@@ -42,7 +42,7 @@ from omniwheel.plant.model import Model, rk4, to_world
 from omniwheel.plant.motor import MotorParameters, torque_per_amp
 
 __all__ = ["COLLOCATION_DEGREE", "SHOOTING_SUBSTEPS", "TRACK_WEIGHTS", "Problem", "Shape",
-           "knot_times", "path_error_function"]
+           "copper_loss_per_torque2", "knot_times", "path_error_function", "turn_about"]
 
 SHOOTING_SUBSTEPS = 1
 COLLOCATION_DEGREE = 3
@@ -114,6 +114,20 @@ def path_error_function(shape: Shape) -> ca.Function:
         else:
             heading_err = heading - phi0
     return ca.Function("path_errors", [x, g], [ca.vertcat(cross, heading_err, along - speed)])
+
+
+def turn_about(a, b, sense):
+    """The angle [rad] from ``a`` to ``b`` (2 x m, positions relative to a centre) about the
+    centre, positive in the circle's sense (``sense`` +1 counter-clockwise): one interval's
+    progress around a circle."""
+    return sense * ca.atan2(a[0, :] * b[1, :] - a[1, :] * b[0, :], ca.sum1(a * b))
+
+
+def copper_loss_per_torque2(robot) -> float:
+    """``R / k^2`` [W / (N m)^2]: the copper loss of a wheel per squared wheel torque (the
+    wheel torque is ``k`` times the armature current): the energy objective's weight."""
+    m = MotorParameters.from_motor(robot.motor)
+    return float(m.resistance) / float(torque_per_amp(m)) ** 2
 
 
 def knot_times(shape: Shape, durations) -> np.ndarray:
@@ -217,10 +231,7 @@ class Problem:
         if shape.objective == "time":
             objective = ca.sum1(T) + REGULARISATION * reg
         elif shape.objective == "energy":
-            m = MotorParameters.from_motor(robot.motor)
-            gain = float(torque_per_amp(m))  # the wheel torque U is gain times the current
-            resistance = float(m.resistance)
-            copper = ca.sum2(H * ca.sum1(U**2)) * (resistance / gain**2)  # sum R I^2 dt [J]
+            copper = ca.sum2(H * ca.sum1(U**2)) * copper_loss_per_torque2(robot)  # [J]
             objective = copper + REGULARISATION * reg
         else:
             objective = self._tracking(b, X, H, N, shape) + TRACK_WEIGHTS["torque"] * reg
@@ -265,7 +276,7 @@ class Problem:
             c0, sense = geometry[0:2], geometry[4]
             A = X[0:2, :-1] - ca.repmat(c0, 1, N)
             B = X[0:2, 1:] - ca.repmat(c0, 1, N)
-            turn = sense * ca.atan2(A[0, :] * B[1, :] - A[1, :] * B[0, :], ca.sum1(A * B))
+            turn = turn_about(A, B, sense)
             b.constrain("turn", turn)
             b.constrain("winding", ca.sum2(turn))
 

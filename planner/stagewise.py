@@ -36,11 +36,12 @@ from omniwheel.planner.problem import (
     SHOOTING_SUBSTEPS,
     TRACK_WEIGHTS,
     Shape,
+    copper_loss_per_torque2,
     knot_times,
     path_error_function,
+    turn_about,
 )
 from omniwheel.plant.model import Model, rk4
-from omniwheel.plant.motor import MotorParameters, torque_per_amp
 
 __all__ = ["AUTO_MAX_ITER", "StageProblem", "fatrop_options", "takes"]
 
@@ -125,7 +126,7 @@ class StageProblem:
             assert geometry is not None
             c0, sense = geometry[0:2], geometry[4]
             a, b = x[0:2] - c0, x_next[0:2] - c0
-            turn = sense * ca.atan2(a[0] * b[1] - a[1] * b[0], ca.dot(a, b))
+            turn = turn_about(a, b, sense)
             z_next.append(z[7] + turn)
         F = ca.vertcat(*z_next)
 
@@ -166,9 +167,8 @@ class StageProblem:
         if shape.objective == "time":
             cost = h + REGULARISATION * reg
         elif shape.objective == "energy":
-            m = MotorParameters.from_motor(model.robot.motor)
-            gain = float(torque_per_amp(m))
-            cost = h * ca.sumsqr(u) * (float(m.resistance) / gain**2) + REGULARISATION * reg
+            cost = h * ca.sumsqr(u) * copper_loss_per_torque2(model.robot) \
+                + REGULARISATION * reg
         else:
             assert path is not None and geometry is not None
             weights = ca.DM([TRACK_WEIGHTS["cross"], TRACK_WEIGHTS["heading"],
