@@ -196,8 +196,12 @@ class Planner:
             problem = StageProblem(shape, self.model,
                                    fatrop_options(self.options.tol, iterations, shape))
         else:
+            # IPOPT as Fatrop's fallback answers now: on the VM unless its library is cached
+            # (a compile of up to 20 s would outlast a client's patience)
+            fallback = self.options.solver == "auto" and takes(shape)
             problem = Problem(shape, self.model, "ipopt",
-                              ipopt_options(self.options.tol, self.options.max_iter, shape))
+                              ipopt_options(self.options.tol, self.options.max_iter, shape),
+                              compile_missing=not fallback)
         problem.nlp.solver("cold")
         with self._lock:
             self._problems[key] = problem

@@ -76,24 +76,28 @@ class NlpBuilder:
         self._ng += expr.numel()
         self.constraints.append(expr)
 
-    def build(self, objective, solver: str, options: dict) -> "Nlp":
+    def build(self, objective, solver: str, options: dict,
+              compile_missing: bool = True) -> "Nlp":
         nlp = {
             "x": ca.vertcat(*self.variables),
             "f": objective,
             "g": ca.vertcat(*self.constraints) if self.constraints else self.sym_type(0, 1),
             "p": ca.vertcat(*self.parameters) if self.parameters else self.sym_type(0, 1),
         }
-        return Nlp(self, nlp, solver, options)
+        return Nlp(self, nlp, solver, options, compile_missing=compile_missing)
 
 
 class Nlp:
     """A built NLP: its solvers (cold and warm options) and named access to every array."""
 
     def __init__(self, builder: NlpBuilder | None, nlp: dict, solver: str, options: dict,
-                 derivatives=None):
+                 derivatives=None, compile_missing: bool = True):
         """``builder`` None: an NLP laid out by its caller (no named groups). ``derivatives``:
         a callable from the reference solver to functions (by name, e.g. ``nlp_hess_l``) to
-        compile in place of the ones CasADi derives, same signature and sparsity."""
+        compile in place of the ones CasADi derives, same signature and sparsity.
+        ``compile_missing`` False: use the compiled library only if the disk cache has it,
+        else CasADi's VM (a solve of about a second instead of a compile of up to 20 s: for
+        a fallback that should answer now)."""
         self.builder: NlpBuilder = builder  # type: ignore[assignment]
         self.nlp = nlp
         self.solver_name = solver
@@ -102,6 +106,7 @@ class Nlp:
         self._compiled_path: Path | bool | None = None
         self.compiled = compiler() is not None
         self._derivatives = derivatives
+        self.compile_missing = compile_missing
         self.nw, self.ng, self.np = (nlp["x"].numel(), nlp["g"].numel(), nlp["p"].numel())
 
     def solver(self, variant: str = "cold") -> ca.Function:
@@ -129,7 +134,8 @@ class Nlp:
             own = self._derivatives(reference) if self._derivatives is not None else {}
             for name in ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l", "nlp_grad"):
                 gen.add(own.get(name) or reference.get_function(name))
-            self._compiled_path = compile_code("nlp", gen.dump(), "-O1") or False
+            self._compiled_path = compile_code("nlp", gen.dump(), "-O1",
+                                               only_cached=not self.compile_missing) or False
         return self._compiled_path or None
 
     # ------------------------------------------------------------------ data

@@ -158,7 +158,10 @@ def _radau(degree: int):
 class Problem:
     """One built problem shape: the NLP, its solvers and the index maps."""
 
-    def __init__(self, shape: Shape, model: Model, solver: str, options: dict):
+    def __init__(self, shape: Shape, model: Model, solver: str, options: dict,
+                 compile_missing: bool = True):
+        """``compile_missing`` False: the NLP runs on CasADi's VM unless its compiled library
+        is in the disk cache already (``planner.nlp.Nlp``)."""
         self.shape = shape
         self.model = model
         robot = model.robot
@@ -236,7 +239,7 @@ class Problem:
         else:
             objective = self._tracking(b, X, H, N, shape) + TRACK_WEIGHTS["torque"] * reg
         self._path_constraints(b, X, N, shape)
-        self.nlp: Nlp = b.build(objective, solver, options)
+        self.nlp: Nlp = b.build(objective, solver, options, compile_missing)
 
     # ------------------------------------------------------------------ paths
 

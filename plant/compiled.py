@@ -48,9 +48,11 @@ def compiler() -> str | None:
     return None
 
 
-def compile_code(name: str, code: str, optimisation: str = "-O2") -> Path | None:
+def compile_code(name: str, code: str, optimisation: str = "-O2",
+                 only_cached: bool = False) -> Path | None:
     """Compile C ``code`` to a shared library in the cache (once) and return its path; None
-    when no compiler is available or the build fails."""
+    when no compiler is available or the build fails. ``only_cached``: the library if it is
+    in the cache already, else None (no compile: for a caller that would rather not wait)."""
     cc = compiler()
     if cc is None:
         return None
@@ -58,6 +60,8 @@ def compile_code(name: str, code: str, optimisation: str = "-O2") -> Path | None
     key = hashlib.sha256((code + cc + " ".join(flags) + ca.CasadiMeta.version()).encode()).hexdigest()
     directory = cache_dir()
     library = directory / f"{name}-{key[:24]}.so"
+    if only_cached and not library.exists():
+        return None
     if not library.exists():
         try:
             directory.mkdir(parents=True, exist_ok=True)

@@ -56,16 +56,20 @@ def test_fatrop_holds_the_heading_on_a_path_to_its_end(planner):
         assert np.max(np.abs(traj.pose[:, 2] - traj.pose[0, 2])) < 1e-6
 
 
-def test_a_fatrop_failure_falls_back_to_ipopt(robot, monkeypatch):
+def test_a_fatrop_failure_falls_back_to_ipopt(robot, monkeypatch, tmp_path):
+    """... at once: on CasADi's VM when the fallback's library is not compiled yet (no
+    compile of up to 20 s while a client waits)."""
     def starved(tol, max_iter, shape):
         options = fatrop_options(tol, max_iter, shape)
         for variant in options.values():
             variant["fatrop"]["max_iter"] = 2
         return options
     monkeypatch.setattr("omniwheel.planner.core.fatrop_options", starved)
+    monkeypatch.setenv("OMNIWHEEL_CACHE", str(tmp_path))  # an empty compile cache
     auto = Planner(robot)
     traj = auto.plan(CASES["pose_obstacles"])
     assert traj.solver.name == "ipopt"
+    assert len(list(tmp_path.glob("nlp-*.so"))) == 1  # Fatrop's; IPOPT ran on the VM
     only = Planner(robot, PlannerOptions(solver="fatrop"))
     with pytest.raises(PlanError) as err:
         only.plan(CASES["pose_obstacles"])
