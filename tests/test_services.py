@@ -50,7 +50,8 @@ def stats(session, keys: Keys, role: str) -> dict:
 def test_demo_scenario_over_zenoh_meets_the_mpc_goals(deployment, client_session, robot, index):
     title, request = SHOWCASE[index]
     report = track(client_session, Keys("r1"), request, robot.n_wheels)
-    assert report.ok, report.final
+    # the whole outcome in the message: which goal a degraded run missed, and by how much
+    assert report.ok, json.dumps(report.final, default=str)
     assert report.final["rms_position_error"] <= GOAL_RMS
     assert report.final["max_heading_error"] <= GOAL_HEADING
 
