@@ -4,20 +4,32 @@
 state, asks the planner for a plan from there (``<prefix>/<id>/plan``), hands the trajectory to
 the MPC (``<prefix>/<id>/track``), follows TrackStatus to the end and records the robot's
 path from its State stream.
+
+**A run belongs to the client that started it.** :func:`track` declares a liveliness token
+(``<prefix>/<id>/alive/client/<token>``) and names it in the TrackRequest (``client``): the MPC
+aborts the run, reason ``client gone``, when the token disappears (the client was killed, or
+lost its network). When its ``cancel`` event is set (the command line sets it on SIGINT and
+SIGTERM), it cancels its run, waits for the MPC's final status and returns it. ``detach=True``
+starts a run that outlives its client, on purpose.
+
+:func:`wait_for_services` waits until the services a command needs have declared their
+liveliness tokens, and names the missing one when they do not come.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import threading
 import time
-from typing import Any
+import uuid
 from dataclasses import dataclass, field
+from typing import Any, Callable
 
 import numpy as np
 import zenoh
 
-from omniwheel.bridge.codec import CodecError, decode_state
+from omniwheel.bridge.codec import CodecError, decode_state, peek_wheels
 from omniwheel.bridge.messages import status_problem
 from omniwheel.bridge.net import Keys, first_reply, payload_bytes
 from omniwheel.mpc.tracking import RunState, StateGate
@@ -25,23 +37,49 @@ from omniwheel.planner import PlanError, Trajectory
 
 _FINAL = {s.value for s in RunState if s.final}
 STATUS_SILENCE = 1.0  # s without a status: ask the MPC for the run's outcome
+CANCEL_WAIT = 3.0  # s a cancelling client waits for the MPC's final status
+REST_WAIT = 2.0  # s it then waits to see the robot at rest
 
-__all__ = ["RunReport", "latest_state", "request_plan", "run_outcome", "track"]
+__all__ = ["MissingService", "RunReport", "WrongRobot", "cancel_run",
+           "latest_state", "request_plan", "run_outcome", "start_detached", "track",
+           "wait_for_services"]
+
+log = logging.getLogger(__name__)
+
+
+class MissingService(ConnectionError):
+    """A service a command needs did not appear within the wait (names it)."""
+
+
+class WrongRobot(ValueError):
+    """The robot on the wire is not the one the robot file describes (``field``: robot)."""
+
+    field = "robot"
 
 
 @dataclass
 class RunReport:
+    """A tracked run as the client saw it.
+
+    run : the MPC's run id; trajectory : the plan tracked; final : the last TrackStatus
+    (done, degraded or aborted); path_t (m,) : robot clock [s] of the recorded states;
+    path (m, 3) : their poses; t0 : robot clock at the plan's start [s]; dropped : malformed
+    or implausible messages by reason; cancelled : the client cancelled the run; at_rest :
+    after a cancel, whether the robot was then seen at rest."""
+
     run: str
     trajectory: Trajectory
-    final: dict  # the last TrackStatus (done or aborted)
-    path_t: np.ndarray = field(default_factory=lambda: np.zeros(0))  # robot clock, s
-    path: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # poses
-    t0: float = 0.0  # robot clock at the start of the plan
-
-    dropped: dict = field(default_factory=dict)  # malformed or implausible messages, by reason
+    final: dict
+    path_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    path: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    t0: float = 0.0
+    dropped: dict = field(default_factory=dict)
+    cancelled: bool = False
+    at_rest: bool = False
 
     @property
     def ok(self) -> bool:
+        """Whether the run ended ``done`` (within its tolerances)."""
         return self.final.get("state") == "done"
 
 
@@ -58,16 +96,58 @@ def _error(reply) -> PlanError:
         return PlanError("solver_failed", f"unreadable error reply: {text!r}")
 
 
+#: what serves each need: the liveliness roles that do, and who starts one
+_SERVICES = {"plant": (("plant", "robot"), "the robot (its plant or robot bridge)",
+                       "omniwheel plant --id {id}"),
+             "mpc": (("mpc",), "the MPC", "omniwheel mpc --id {id}"),
+             "planner": (("planner",), "the planner", "omniwheel planner")}
+
+
+def wait_for_services(session: zenoh.Session, keys: Keys, needs=("plant", "mpc", "planner"),
+                      timeout: float = 30.0, stop: threading.Event | None = None) -> None:
+    """Wait until robot ``keys.robot_id``'s services in ``needs`` (``plant``, ``mpc``,
+    ``planner``) have declared their liveliness tokens; raise :class:`MissingService`
+    naming the first missing one after ``timeout`` s, or KeyboardInterrupt when ``stop``
+    is set."""
+    deadline = time.monotonic() + timeout
+    selector = f"{keys.prefix}/{keys.robot_id}/alive/*"
+    while True:
+        roles = set()
+        for reply in session.liveliness().get(selector, timeout=0.5):
+            if reply.ok is not None:
+                roles.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        missing = [n for n in needs if not roles & set(_SERVICES[n][0])]
+        if not missing:
+            return
+        if stop is not None and stop.is_set():
+            raise KeyboardInterrupt
+        if time.monotonic() >= deadline:
+            roles_of, what, how = _SERVICES[missing[0]]
+            raise MissingService(
+                f"{what} of robot {keys.robot_id} did not appear within {timeout:g} s (no "
+                f"liveliness token {keys.alive(roles_of[0])}): is `omniwheel up` (or `"
+                + how.format(id=keys.robot_id) + "`) running?")
+        time.sleep(0.2)
+
+
 def latest_state(session: zenoh.Session, keys: Keys, wheels: int, timeout: float = 5.0,
                  at_rest: bool = False):
     """The robot's next State; with ``at_rest``, the first one at rest (|v| < 1 mm/s and
-    |omega| < 1 mrad/s), so that a plan made from it still starts where the robot is."""
-    got, box = threading.Event(), {}
+    |omega| < 1 mrad/s), so that a plan made from it still starts where the robot is.
+    Raises :class:`WrongRobot` at once if the robot's states carry another number of wheels
+    than ``wheels``, PlanError ``timeout`` if no state comes."""
+    got = threading.Event()
+    box: dict[str, Any] = {}
 
     def on_state(sample):
+        data = payload_bytes(sample)
         try:
-            st = decode_state(payload_bytes(sample), wheels)
+            st = decode_state(data, wheels)
         except CodecError:
+            n = peek_wheels(data)
+            if n is not None and n != wheels and "wrong" not in box:
+                box["wrong"] = n
+                got.set()
             return
         if at_rest and (np.hypot(st.velocity[0], st.velocity[1]) > 1e-3
                         or abs(st.velocity[2]) > 1e-3):
@@ -79,19 +159,26 @@ def latest_state(session: zenoh.Session, keys: Keys, wheels: int, timeout: float
     try:
         if not got.wait(timeout):
             raise PlanError("timeout", f"no state{' at rest' if at_rest else ''} on "
-                                       f"{keys.state} within {timeout} s: is the plant (or "
+                                       f"{keys.state} within {timeout:g} s: is the plant (or "
                                        "robot bridge) running?")
     finally:
         sub.undeclare()
+    if "state" not in box:
+        raise WrongRobot(f"the robot on {keys.state} has {box['wrong']} wheels; the robot "
+                         f"file has {wheels}: give the robot's own file (--robot FILE)")
     return box["state"]
 
 
 def request_plan(session, keys: Keys, request: dict, timeout: float = 30.0) -> Trajectory:
     """Ask the planner on ``keys.plan`` for ``request`` (a PlanRequest object); raises
     :class:`planner.PlanError` with the planner's code, or ``timeout`` when none answered."""
+    started = time.monotonic()
     reply = first_reply(session, keys.plan, json.dumps(request).encode(), timeout)
     if reply is None:
-        raise PlanError("timeout", f"no planner answered on {keys.plan} within {timeout} s")
+        waited = time.monotonic() - started
+        raise PlanError("timeout", f"no planner answered on {keys.plan}"
+                        + (f" within {timeout:g} s" if waited >= timeout - 0.5 else
+                           f" (no planner serves it: asked for {waited:.1f} s)"))
     if reply.ok is not None:
         return Trajectory.from_json(reply.ok.payload.to_bytes())
     raise _error(reply)
@@ -109,10 +196,195 @@ def run_outcome(session: zenoh.Session, keys: Keys, run: str, timeout: float = 1
     return doc if status_problem(doc) is None and doc.get("state") in _FINAL else None
 
 
+def cancel_run(session: zenoh.Session, keys: Keys, run: str | None = None,
+               timeout: float = 5.0) -> dict:
+    """Send a cancel TrackRequest (only of ``run`` when given) and return the MPC's reply
+    (``cancelled``: whether a run was cancelled, ``run``: its id)."""
+    body: dict[str, Any] = {"version": 1, "cancel": True}
+    if run is not None:
+        body["run"] = run
+    for r in session.get(keys.track, payload=json.dumps(body).encode(), timeout=timeout):
+        if r.ok is None:
+            raise _error(r)
+        return json.loads(r.ok.payload.to_bytes())
+    raise PlanError("timeout", f"no MPC answered the cancel on {keys.track} within "
+                               f"{timeout:g} s")
+
+
+class _Follower:
+    """The client's view of one run: statuses (checked, counted when malformed), states
+    (through the optional :class:`StateGate`) and the final status."""
+
+    def __init__(self, session, keys: Keys, wheels: int, gate: StateGate | None):
+        self.keys, self.wheels, self.gate = keys, wheels, gate
+        self.lock = threading.Lock()
+        self.done = threading.Event()
+        self.run: str | None = None
+        self.last: dict | None = None
+        self.final: dict | None = None
+        self.heard = time.monotonic()
+        self.path_t: list[float] = []
+        self.path: list[np.ndarray] = []
+        self.dropped: dict[str, int] = {}
+        self._subs = [session.declare_subscriber(keys.status, self._on_status),
+                      session.declare_subscriber(keys.state, self._on_state)]
+
+    def _drop(self, reason: str) -> None:
+        with self.lock:
+            self.dropped[reason] = self.dropped.get(reason, 0) + 1
+
+    def _on_status(self, sample) -> None:
+        try:
+            doc = json.loads(payload_bytes(sample))
+        except (ValueError, UnicodeDecodeError, RecursionError):
+            self._drop("status:malformed")
+            return
+        problem = status_problem(doc)
+        if problem is not None:
+            self._drop(f"status:{problem}")
+            return
+        with self.lock:
+            if doc["run"] != self.run:
+                return
+            self.last = doc
+            self.heard = time.monotonic()
+        if doc["state"] in _FINAL:
+            self.finish(doc)
+
+    def _on_state(self, sample) -> None:
+        try:
+            st = decode_state(payload_bytes(sample), self.wheels)
+        except CodecError as err:
+            self._drop(f"state:{err.reason}")
+            return
+        with self.lock:
+            if self.gate is not None:
+                reason = self.gate.offer(time.monotonic(), st.stamp, st.pose)
+                if reason is not None:
+                    self.dropped[f"state:{reason}"] = self.dropped.get(f"state:{reason}", 0) + 1
+                    return
+            self.path_t.append(st.stamp)
+            self.path.append(st.pose.copy())
+
+    def finish(self, doc: dict) -> None:
+        """Take ``doc`` as the run's final status (the first one only)."""
+        with self.lock:
+            if self.final is None:
+                self.final = doc
+        self.done.set()
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+
+
+def _start_run(session, keys: Keys, traj: Trajectory, tolerances, owner: str | None) -> dict:
+    """Send the TrackRequest of ``traj`` and return the MPC's TrackReply."""
+    body: dict[str, Any] = {"version": 1, "trajectory": traj.to_json()}
+    if tolerances is not None:
+        body["tolerances"] = tolerances
+    if owner is not None:
+        body["client"] = owner
+    else:
+        body["detach"] = True
+    for r in session.get(keys.track, payload=json.dumps(body).encode(), timeout=30.0):
+        if r.ok is None:
+            raise _error(r)
+        try:
+            reply = json.loads(r.ok.payload.to_bytes())
+            if not isinstance(reply, dict) or not isinstance(reply.get("run"), str):
+                raise ValueError
+        except (ValueError, UnicodeDecodeError):
+            raise PlanError("solver_failed", "unreadable TrackReply from the MPC") from None
+        return reply
+    raise PlanError("timeout", f"no MPC answered on {keys.track}")
+
+
+def _follow(session, keys: Keys, f: _Follower, run: str, traj: Trajectory, deadline: float,
+            cancel: threading.Event | None, on_progress) -> bool | None:
+    """Wait for the run's end; when the client cancelled it, whether the robot was seen at
+    rest after (else None). A final status missed (a router restart, say) is asked of the
+    MPC."""
+    asked = 0.0
+    while not f.done.wait(0.1):
+        if on_progress is not None and f.last is not None:
+            on_progress(float(f.last.get("t", 0.0)), traj.duration)
+        now = time.monotonic()
+        if cancel is not None and cancel.is_set():
+            return _cancel_and_wait(session, keys, f, run)
+        if now - f.heard > STATUS_SILENCE and now - asked > STATUS_SILENCE:
+            asked = now  # statuses stopped (router restart, MPC gone): ask for the outcome
+            outcome = run_outcome(session, keys, run)
+            if outcome is not None:
+                f.finish(outcome)
+                break
+        if now > deadline:
+            silent = now - f.heard
+            raise PlanError("timeout", f"run {run} did not finish in time" + (
+                f": no status for {silent:.1f} s and the MPC did not answer (router lost, "
+                "or the MPC is gone)" if silent > STATUS_SILENCE else ""))
+    return None
+
+
+def _cancel_and_wait(session, keys: Keys, f: _Follower, run: str) -> bool:
+    """Cancel ``run``, wait for its final status (from the stream, else the stats) and for
+    the robot at rest; returns whether it was seen at rest within :data:`REST_WAIT`."""
+    log.info("cancelling run %s", run)
+    try:
+        cancel_run(session, keys, run, timeout=CANCEL_WAIT)
+    except PlanError as err:
+        log.warning("cancel of run %s: %s", run, err.message)
+    if not f.done.wait(CANCEL_WAIT):
+        outcome = run_outcome(session, keys, run)
+        f.finish(outcome if outcome is not None else {
+            "version": 1, "run": run, "state": "aborted",
+            "reason": "cancelled (the MPC did not confirm: no final status)"})
+    try:
+        latest_state(session, keys, f.wheels, timeout=REST_WAIT, at_rest=True)
+    except (PlanError, WrongRobot):
+        log.warning("run %s cancelled, but the robot was not seen at rest within %g s", run,
+                    REST_WAIT)
+        return False
+    log.info("run %s cancelled; the robot is at rest", run)
+    return True
+
+
+def _plan_from_here(session, keys: Keys, request: dict, wheels: int,
+                    trajectory: Trajectory | None):
+    """(plan, state): ``request`` planned from the robot's current state (at rest unless the
+    request gives its start), or ``trajectory`` as given (from rest)."""
+    request = dict(request)
+    state = latest_state(session, keys, wheels, timeout=10.0,
+                         at_rest="start" not in request or trajectory is not None)
+    if trajectory is not None:
+        return trajectory, state
+    if "start" not in request:
+        request["start"] = {"pose": [float(v) for v in state.pose],
+                            "velocity": [float(v) for v in state.velocity]}
+    traj = request_plan(session, keys, request)
+    s = traj.solver
+    log.info("plan received: %s, %.2f s%s", traj.status, traj.duration,
+             f" ({s.name}, {s.iterations} iterations, {s.wall_time:.2f} s)" if s else "")
+    return traj, state
+
+
+def start_detached(session: zenoh.Session, keys: Keys, request: dict, wheels: int,
+                   tolerances: dict | None = None) -> tuple[dict, Trajectory]:
+    """Plan ``request`` from where the robot stands and start a run that outlives this
+    client (``"detach": true``); returns (TrackReply, plan) without following the run.
+    Stop it with :func:`cancel_run`."""
+    traj, _ = _plan_from_here(session, keys, request, wheels, None)
+    reply = _start_run(session, keys, traj, tolerances, None)
+    log.info("run %s started detached (%.2f s)", reply["run"], traj.duration)
+    return reply, traj
+
+
 def track(session: zenoh.Session, keys: Keys, request: dict, wheels: int,
-          progress: bool = False, timeout_factor: float = 3.0, on_start=None,
-          robot=None, tolerances: dict | None = None, recorder=None,
-          trajectory: Trajectory | None = None) -> RunReport:
+          on_progress: Callable[[float, float], None] | None = None,
+          timeout_factor: float = 3.0, on_start=None, robot=None,
+          tolerances: dict | None = None, recorder=None,
+          trajectory: Trajectory | None = None, cancel: threading.Event | None = None,
+          detach: bool = False) -> RunReport:
     """Plan ``request`` from the robot's current state and track it; block until the run ends.
 
     Status messages that are malformed are dropped and counted, never trusted; a final status
@@ -120,125 +392,45 @@ def track(session: zenoh.Session, keys: Keys, request: dict, wheels: int,
     passed through :class:`mpc.tracking.StateGate` before they enter the recorded path.
     With ``recorder`` (a :class:`bridge.recording.Recorder`, subscribed before the call), the
     plan and the TrackReply go into its file too. With ``trajectory``, that is tracked as it
-    is (no plan asked; it must start where the robot is, at rest).
+    is (no plan asked; it must start where the robot is, at rest). ``on_progress(t, total)``
+    is called with the run's time [s] as statuses come.
+
+    The run belongs to this client (module doc) unless ``detach``; when ``cancel`` is set,
+    the run is cancelled and the report returned with the MPC's final status
+    (``cancelled`` true); set before a run started, it raises KeyboardInterrupt.
     Raises :class:`planner.PlanError` with the protocol's codes (``timeout`` when a service
     does not answer)."""
-    request = dict(request)
-    state = latest_state(session, keys, wheels, timeout=10.0,
-                         at_rest="start" not in request or trajectory is not None)
-    if "start" not in request:
-        request["start"] = {"pose": [float(v) for v in state.pose],
-                            "velocity": [float(v) for v in state.velocity]}
-    traj = trajectory if trajectory is not None else request_plan(session, keys, request)
+    traj, state = _plan_from_here(session, keys, request, wheels, trajectory)
+    if cancel is not None and cancel.is_set():
+        raise KeyboardInterrupt
     if recorder is not None:
         recorder.plan(traj.to_json())
-    finals: list[dict] = []
-    lock = threading.Lock()
-    path_t: list[float] = []
-    path: list[np.ndarray] = []
-    done = threading.Event()
-    run_box: dict[str, Any] = {"id": None, "last": None, "heard": time.monotonic()}
-    dropped: dict = {}
-    gate = StateGate.for_robot(robot) if robot is not None else None
-
-    def drop(reason):
-        with lock:
-            dropped[reason] = dropped.get(reason, 0) + 1
-
-    def on_status(sample):
-        try:
-            doc = json.loads(payload_bytes(sample))
-        except (ValueError, UnicodeDecodeError, RecursionError):
-            drop("status:malformed")
-            return
-        problem = status_problem(doc)
-        if problem is not None:
-            drop(f"status:{problem}")
-            return
-        if doc["run"] != run_box["id"]:
-            return
-        with lock:
-            run_box["last"] = doc
-            run_box["heard"] = time.monotonic()
-            if doc["state"] in _FINAL and not finals:
-                finals.append(doc)
-                done.set()
-
-    def on_state(sample):
-        try:
-            st = decode_state(payload_bytes(sample), wheels)
-        except CodecError as err:
-            drop(f"state:{err.reason}")
-            return
-        with lock:
-            if gate is not None:
-                reason = gate.offer(time.monotonic(), st.stamp, st.pose)
-                if reason is not None:
-                    dropped[f"state:{reason}"] = dropped.get(f"state:{reason}", 0) + 1
-                    return
-            path_t.append(st.stamp)
-            path.append(st.pose.copy())
-
-    status_sub = session.declare_subscriber(keys.status, on_status)
-    state_sub = session.declare_subscriber(keys.state, on_state)
-    bar = None
+    token = None
+    if not detach:
+        owner = keys.client(uuid.uuid4().hex[:16])
+        token = session.liveliness().declare_token(owner)
+    f = _Follower(session, keys, wheels, StateGate.for_robot(robot) if robot is not None
+                  else None)
     try:
-        reply = None
-        body = {"version": 1, "trajectory": traj.to_json()}
-        if tolerances is not None:
-            body["tolerances"] = tolerances
-        for r in session.get(keys.track, payload=json.dumps(body).encode(), timeout=30.0):
-            if r.ok is None:
-                raise _error(r)
-            try:
-                reply = json.loads(r.ok.payload.to_bytes())
-                if not isinstance(reply, dict) or not isinstance(reply.get("run"), str):
-                    raise ValueError
-            except (ValueError, UnicodeDecodeError):
-                raise PlanError("solver_failed", "unreadable TrackReply from the MPC") from None
-            break
-        if reply is None:
-            raise PlanError("timeout", f"no MPC answered on {keys.track}")
-        run_box["id"] = reply["run"]
+        reply = _start_run(session, keys, traj, tolerances, None if detach else owner)
+        run = f.run = reply["run"]
+        log.info("run %s started (%.2f s%s)", run, traj.duration, ", detached" if detach
+                 else "")
         if recorder is not None:
             recorder.track_reply(reply)
-        t_start = float(reply.get("t0", state.stamp))
         if on_start is not None:
             on_start(reply)
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=round(traj.duration, 2), desc=f"run {reply['run']}", unit="s",
-                       bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s [{elapsed}]")
         deadline = time.monotonic() + 10.0 + timeout_factor * traj.duration
-        asked = 0.0
-        while not done.wait(0.1):
-            if bar is not None and run_box["last"] is not None:
-                bar.n = min(round(float(run_box["last"].get("t", 0.0)), 2), bar.total)
-                bar.refresh()
-            now = time.monotonic()
-            if now - run_box["heard"] > STATUS_SILENCE and now - asked > STATUS_SILENCE:
-                asked = now  # statuses stopped (router restart, MPC gone): ask for the outcome
-                outcome = run_outcome(session, keys, reply["run"])
-                if outcome is not None:
-                    with lock:
-                        if not finals:
-                            finals.append(outcome)
-                    done.set()
-                    break
-            if now > deadline:
-                silent = now - run_box["heard"]
-                raise PlanError("timeout", f"run {reply['run']} did not finish in time" + (
-                    f": no status for {silent:.1f} s and the MPC did not answer (router lost, "
-                    "or the MPC is gone)" if silent > STATUS_SILENCE else ""))
-        if bar is not None:
-            bar.n = bar.total if finals[0]["state"] == "done" else bar.n
-            bar.refresh()
+        rest = _follow(session, keys, f, run, traj, deadline, cancel, on_progress)
     finally:
-        if bar is not None:
-            bar.close()
-        status_sub.undeclare()
-        state_sub.undeclare()
-    with lock:
-        return RunReport(run_box["id"], traj, finals[0], np.array(path_t),
-                         np.array(path).reshape(-1, 3), t_start, dict(dropped))
+        f.close()
+        if token is not None:
+            token.undeclare()
+    assert f.final is not None
+    log.info("run %s: %s%s", run, f.final["state"],
+             f" ({f.final['reason']})" if f.final.get("reason") else "")
+    with f.lock:
+        return RunReport(run, traj, f.final, np.array(f.path_t),
+                         np.array(f.path).reshape(-1, 3),
+                         float(reply.get("t0", state.stamp)), dict(f.dropped),
+                         cancelled=rest is not None, at_rest=bool(rest))

@@ -36,7 +36,7 @@ import numpy as np
 __all__ = [
     "VERSION", "SETPOINT_SEQUENCE_VERSION", "SETPOINT_STOP", "STATE_EXPIRED", "STATE_SATURATED",
     "CodecError", "DropCounter", "Setpoint", "State",
-    "decode_setpoint", "decode_state", "encode_setpoint", "encode_state",
+    "decode_setpoint", "decode_state", "encode_setpoint", "encode_state", "peek_wheels",
 ]
 
 VERSION = 1
@@ -190,6 +190,19 @@ def encode_state(st: State) -> bytes:
     head = _STATE_HEAD.pack(VERSION, speeds.size, _check_u(st.flags, 16, "flags"),
                             _check_u(st.seq, 32, "seq"), float(st.stamp), *pose, *vel)
     return head + speeds.tobytes() + currents.tobytes()
+
+
+def peek_wheels(data: bytes) -> int | None:
+    """The wheel count ``n`` a State (version 1) declares when its length matches it: a
+    well-formed state of a robot with that many wheels; else None."""
+    data = bytes(data)
+    try:
+        if data[:1] == bytes([VERSION]) and len(data) >= _STATE_HEAD.size \
+                and len(data) == _STATE_HEAD.size + 8 * data[1]:
+            return data[1]
+    except IndexError:
+        return None
+    return None
 
 
 def decode_state(data: bytes, wheels: int | None = None) -> State:

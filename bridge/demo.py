@@ -12,13 +12,15 @@ from __future__ import annotations
 
 import math
 import socket
+import threading
 import time
+from typing import Any, Callable
 
 import numpy as np
 
 from omniwheel.planner import PlanError
 
-__all__ = ["SHOWCASE", "free_endpoint", "run_demo"]
+__all__ = ["SHOWCASE", "describe", "free_endpoint", "plot_runs", "run_demo"]
 
 SHOWCASE: list[tuple[str, dict]] = [
     ("circle with rotation (paper, Figure 10)",
@@ -68,61 +70,115 @@ def secure_endpoint(secure: str) -> str:
     return f"tls/localhost:{port}" if dep.tls else f"tcp/127.0.0.1:{port}"
 
 
-def run_demo(robot, out: str = "demo.png", endpoint: str | None = None, progress: bool = True,
-             log_dir: str | None = None, robot_file: str | None = None,
-             secure: str | None = None) -> list[dict]:
+def describe(request: dict) -> str:
+    """A short title naming the manoeuvre of a PlanRequest object, for plots and lines."""
+    task = request.get("task", {})
+    kind = task.get("type")
+    if kind == "circle":
+        what = (f"circle R = {task.get('radius')} m at {task.get('speed')} m/s, "
+                + ("with rotation" if task.get("rotate") else "constant orientation")
+                + (f", {task['laps']} laps" if task.get("laps", 1) != 1 else ""))
+    elif kind == "line":
+        what = (f"line at {task.get('heading_deg')} deg, {task.get('speed')} m/s for "
+                f"{task.get('duration')} s")
+    elif kind == "pose":
+        goal = task.get("goal", [0, 0, 0])
+        what = f"pose to ({goal[0]:g} m, {goal[1]:g} m, {goal[2]:g} rad)"
+    elif kind == "waypoints":
+        what = f"{len(task.get('points', []))} waypoints"
+    else:
+        what = str(kind)
+    obstacles = len(request.get("obstacles", []))
+    if obstacles:
+        what += f" past {obstacles} obstacle{'s' if obstacles > 1 else ''}"
+    objective = request.get("objective")
+    if objective == "time" or (objective is None and kind in ("pose", "waypoints")):
+        what += ", minimum time"
+    elif objective == "energy":
+        what += ", least copper loss" + (f" in {task['duration']:g} s"
+                                         if task.get("duration") else "")
+    return what
+
+
+def run_demo(robot, out: str = "demo.png", endpoint: str | None = None,
+             progress: Callable[[str], Any] | None = None, log_dir: str | None = None,
+             robot_file: str | None = None, secure: str | None = None,
+             stop: threading.Event | None = None) -> list[dict]:
     """The demo; with ``secure`` (a deployment directory) every process, the demo's own
-    client included, opens a secured session with its role's credentials."""
+    client included, opens a secured session with its role's credentials. ``progress(title)``
+    makes a run's progress bar (an object with ``update(t, total)`` and ``close()``), or
+    None. When ``stop`` is set (Ctrl-C), the current run is cancelled, everything is
+    stopped, and KeyboardInterrupt is raised."""
     from omniwheel.bridge.client import track
     from omniwheel.bridge.net import Keys
     from omniwheel.bridge.processes import Supervisor
 
     endpoint = endpoint or (secure_endpoint(secure) if secure else free_endpoint())
     t_begin = time.monotonic()
-    results = []
+    results: list[dict] = []
     sup = Supervisor(endpoint, ids=["r1"], robot_file=robot_file, log_dir=log_dir,
                      secure=secure)
     print(f"starting router, plant, planner and MPC on {endpoint}"
           + (f", secured by {secure}" if secure else "") + " ...", flush=True)
-    sup.start()
+    sup.start(stop=stop)
     print(f"up in {time.monotonic() - t_begin:.1f} s", flush=True)
     reports = []
+    interrupted = False
     try:
         session = sup.client("operator", "r1")
         try:
             keys = Keys("r1")
             for title, request in SHOWCASE:
+                bar = progress(title) if progress is not None else None
                 try:
-                    report = track(session, keys, request, robot.n_wheels, progress=progress,
-                                   robot=robot)
+                    report = track(session, keys, request, robot.n_wheels, robot=robot,
+                                   on_progress=bar.update if bar else None, cancel=stop)
                 except PlanError as err:  # one failed manoeuvre: say so, go on with the next
                     results.append({"name": title, "state": "failed",
                                     "reason": f"{err.code}: {err.message}"})
                     print(f"{title}: failed ({err.code}: {err.message})", flush=True)
                     continue
+                finally:
+                    if bar is not None:
+                        bar.close()
                 reports.append((title, request, report))
-                f = report.final
-                row = {"name": title, "state": f.get("state"), "reason": f.get("reason", ""),
-                       "duration_s": report.trajectory.duration,
-                       "rms_position_error_m": f.get("rms_position_error"),
-                       "max_heading_error_deg": math.degrees(f.get("max_heading_error", 0.0)),
-                       "final_position_error_m": _final_error(report),
-                       "plan_status": report.trajectory.status}
-                results.append(row)
-                print(f"{title}: {row['state']}"
-                      + (f" ({row['reason']})" if row["reason"] else "")
-                      + f", {row['duration_s']:.2f} s, RMS position error "
-                        f"{1e3 * row['rms_position_error_m']:.2f} mm, max heading error "
-                        f"{row['max_heading_error_deg']:.3f} deg, final position error "
-                        f"{1e3 * row['final_position_error_m']:.2f} mm", flush=True)
+                results.append(_row(title, report))
+                print(_line(results[-1]), flush=True)
+                if report.cancelled:
+                    interrupted = True
+                    break
         finally:
             session.close()
+    except KeyboardInterrupt:
+        interrupted = True
     finally:
         codes = sup.stop()
-    plot_runs(robot, reports, out)
-    print(f"wrote {out}; all processes stopped ({', '.join(f'{k} {v}' for k, v in codes.items())})"
+    if reports:
+        plot_runs(robot, reports, out)
+    print((f"wrote {out}; " if reports else "")
+          + f"all processes stopped ({', '.join(f'{k} {v}' for k, v in codes.items())})"
           f"; {time.monotonic() - t_begin:.1f} s in all", flush=True)
+    if interrupted:
+        raise KeyboardInterrupt
     return results
+
+
+def _row(title: str, report) -> dict:
+    f = report.final
+    return {"name": title, "state": "cancelled" if report.cancelled else f.get("state"),
+            "reason": f.get("reason", ""), "duration_s": report.trajectory.duration,
+            "rms_position_error_m": f.get("rms_position_error"),
+            "max_heading_error_deg": math.degrees(f.get("max_heading_error") or 0.0),
+            "final_position_error_m": _final_error(report),
+            "plan_status": report.trajectory.status}
+
+
+def _line(row: dict) -> str:
+    return (f"{row['name']}: {row['state']}" + (f" ({row['reason']})" if row["reason"] else "")
+            + f", {row['duration_s']:.2f} s, RMS position error "
+              f"{1e3 * (row['rms_position_error_m'] or 0):.2f} mm, max heading error "
+              f"{row['max_heading_error_deg']:.3f} deg, final position error "
+              f"{1e3 * row['final_position_error_m']:.2f} mm")
 
 
 def plot_runs(robot, reports, out) -> None:

@@ -38,5 +38,9 @@ class Keys:
     def alive(self, role: str) -> str:
         return self._k(f"alive/{role}")
 
+    def client(self, token: str) -> str:
+        """The liveliness token of a client that owns a run (extension, docs/protocol.md)."""
+        return self._k(f"alive/client/{token}")
+
     def stats(self, role: str) -> str:  # extension: counters of a process, JSON
         return self._k(f"stats/{role}")

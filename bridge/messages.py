@@ -22,7 +22,7 @@ from omniwheel.planner.messages import (Positive, MessageError, decode, register
 from omniwheel.planner.messages import schemas as plan_schemas
 from omniwheel.planner.request import PlanError
 
-__all__ = ["MAX_REQUEST_BYTES", "TolerancesMessage", "TrackReplyMessage", "TrackRequestMessage",
+__all__ = ["CLIENT_TOKEN", "MAX_REQUEST_BYTES", "TolerancesMessage", "TrackReplyMessage", "TrackRequestMessage",
            "TrackStatusMessage", "decode_track_request", "schemas", "status_problem",
            "tolerances_of", "write_schemas"]
 
@@ -37,6 +37,10 @@ class TolerancesMessage(Struct, forbid_unknown_fields=True):
     max_heading_error_deg: Optional[Positive] = None  # deg
 
 
+#: a client's liveliness token name (the last chunk of ``<prefix>/<id>/alive/client/<token>``)
+CLIENT_TOKEN = r"[A-Za-z0-9_-]{1,64}"
+
+
 class TrackRequestMessage(Struct, forbid_unknown_fields=True):
     """TrackRequest (docs/protocol.md): one of ``plan``, ``trajectory`` or ``cancel``."""
 
@@ -46,6 +50,10 @@ class TrackRequestMessage(Struct, forbid_unknown_fields=True):
     cancel: bool = False
     preempt: bool = False  # extension
     tolerances: Optional[TolerancesMessage] = None  # extension
+    # extension: the key of the client's liveliness token; the run ends when it goes
+    client: Optional[str] = None
+    detach: bool = False  # extension: the run outlives its client, on purpose
+    run: Optional[str] = None  # extension, with cancel: only this run
 
 
 class TrackReplyMessage(Struct):
@@ -84,6 +92,9 @@ register_wording(TrackRequestMessage, {
     "version": lambda v: f"unsupported version {v!r}",
     "cancel": lambda v: "cancel must be true or false",
     "preempt": lambda v: "preempt must be true or false",
+    "detach": lambda v: "detach must be true or false",
+    "client": lambda v: "client must be the key of a liveliness token (a string)",
+    "run": lambda v: "run must be a run id (a string)",
     "tolerances": lambda v: "tolerances: must be an object",
     **{f"tolerances.{k}": _tolerance(f"tolerances.{k}")
        for k in TolerancesMessage.__struct_fields__},
@@ -107,6 +118,13 @@ def decode_track_request(data) -> TrackRequestMessage:
                 and exc.message == "unknown field":
             raise PlanError("invalid_request", f"{exc.field}: unknown field", exc.field) from None
         raise PlanError("invalid_request", exc.message, exc.field) from None
+    if msg.client is not None and msg.detach:
+        raise PlanError("invalid_request", "a run either belongs to a client or is "
+                                           "detached: give client or detach, not both",
+                        "detach")
+    if msg.run is not None and not msg.cancel:
+        raise PlanError("invalid_request", "run names the run to cancel: only with cancel",
+                        "run")
     tol = msg.tolerances
     if tol is not None and tol.max_heading_error is not None \
             and tol.max_heading_error_deg is not None:

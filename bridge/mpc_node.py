@@ -29,6 +29,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import re
 import threading
 from collections import Counter, deque
 import time
@@ -44,7 +45,7 @@ from omniwheel.bridge.codec import (SETPOINT_STOP, CodecError, DropCounter, Setp
                                     decode_state, encode_setpoint)
 from omniwheel.bridge.net import GcPauses, Keys, Trace, payload_bytes, publisher, reply_error, reply_json
 from omniwheel.mpc.controller import Mpc, MpcSettings, TickMode
-from omniwheel.bridge.messages import (TrackRequestMessage,
+from omniwheel.bridge.messages import (CLIENT_TOKEN, TrackRequestMessage,
                                        decode_track_request, tolerances_of)
 from omniwheel.mpc.tracking import RunState, StateGate, TrackRun
 from omniwheel.plant.robot import Robot
@@ -64,6 +65,33 @@ MAX_DURATION = 120.0  # s of trajectory one run may last
 PREPARE_TIMEOUT = 5.0  # s of wall time a track request's preparation may take
 FRESH = 0.015  # s: a state that arrived this close to the fastest delivery is fresh
 FINISHED_KEPT = 32  # final statuses the stats queryable answers with
+OWNER_WAIT = 1.0  # s the MPC waits to see a requesting client's liveliness token
+
+class OwnerWatch:
+    """The liveliness token of the client that owns a run: ``alive`` is set once it has
+    been seen, ``gone`` once it disappeared (then ``on_gone()`` is called, from Zenoh's
+    thread: it only wakes the control loop, which aborts the run)."""
+
+    def __init__(self, session: zenoh.Session, key: str, on_gone):
+        self.key = key
+        self.alive = threading.Event()
+        self.gone = False
+        self._on_gone = on_gone
+        self._sub = session.liveliness().declare_subscriber(key, self._on, history=True)
+
+    def _on(self, sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.alive.set()
+        elif self.alive.is_set():
+            self.gone = True
+            self._on_gone()
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        except Exception:  # already gone with the session
+            pass
+
 
 class MpcNode:
     def __init__(self, session: zenoh.Session, robot: Robot, robot_id: str = "r1",
@@ -83,6 +111,7 @@ class MpcNode:
         self._latest: tuple[State, float] | None = None  # latest believed state, wall time
         self._consumed_seq: int | None = None
         self._run: TrackRun | None = None
+        self._owner: OwnerWatch | None = None  # the active run's client, when it has one
         self._preparing = False
         self._plant_alive = False
         self._stop = threading.Event()
@@ -168,9 +197,10 @@ class MpcNode:
         try:
             msg = decode_track_request(payload_bytes(query))
             if msg.cancel:
-                run = self._abort("cancelled")
-                reply_json(query, self.keys.track, {"version": 1, "run": run, "accepted": True,
-                                                    "cancelled": True})
+                run = self._cancel(msg.run)
+                reply_json(query, self.keys.track, {
+                    "version": 1, "run": run, "accepted": True,
+                    "cancelled": msg.run is None or run is not None})
                 return
             with self._work:
                 with self._lock:
@@ -220,6 +250,39 @@ class MpcNode:
             raise PlanError("invalid_request", "a TrackRequest holds exactly one of plan, "
                                                "trajectory or cancel", "plan")
         tolerances = tolerances_of(msg)
+        owner = self._watch_owner(msg.client) if msg.client is not None else None
+        try:
+            self._prepare_and_start(query, msg, tolerances, owner)
+        except BaseException:
+            if owner is not None:
+                owner.close()
+            raise
+
+    def _watch_owner(self, key: str) -> "OwnerWatch":
+        """Watch the liveliness token ``key`` of the client that asks for a run; refuse a
+        key outside ``<prefix>/<id>/alive/client/`` or a token that is not alive."""
+        prefix = self.keys.client("")
+        token = key[len(prefix):] if key.startswith(prefix) else ""
+        if not re.fullmatch(CLIENT_TOKEN, token):
+            raise PlanError("invalid_request", f"client must be a liveliness token key "
+                                               f"{prefix}<token> (letters, digits, _ or -), "
+                                               f"got {key[:80]!r}", "client")
+        watch = OwnerWatch(self.session, key, self._wake)
+        if not watch.alive.wait(OWNER_WAIT):
+            watch.close()
+            raise PlanError("invalid_request", f"the client's liveliness token {key} is not "
+                                               "alive: declare it before asking for a run "
+                                               "(on a secured router, the operator's role "
+                                               "must allow it: rerun `omniwheel secure init "
+                                               "DIR`)", "client")
+        return watch
+
+    def _wake(self) -> None:
+        with self._new_state:
+            self._new_state.notify()
+
+    def _prepare_and_start(self, query, msg: TrackRequestMessage, tolerances,
+                           owner: "OwnerWatch | None") -> None:
         state = self._current_state()
         if state is None:
             raise PlanError("infeasible", "no state from the robot: is the plant running?")
@@ -248,8 +311,11 @@ class MpcNode:
                                         time.monotonic() + PREPARE_TIMEOUT)
         except TimeoutError as exc:
             raise PlanError("timeout", str(exc)) from None
+        if owner is not None and owner.gone:
+            raise PlanError("invalid_request", "the client went away (its liveliness token "
+                                               "is gone) before its run started", "client")
         run_id = uuid.uuid4().hex[:12]
-        t0 = self._start(run_id, traj, prepared, tolerances)
+        t0 = self._start(run_id, traj, prepared, tolerances, owner)
         reply_json(query, self.keys.track, {"version": 1, "run": run_id, "accepted": True,
                                             "duration": traj.duration, "t0": t0})
 
@@ -294,7 +360,8 @@ class MpcNode:
                     return
                 self._new_state.wait(left)
 
-    def _start(self, run_id: str, traj: Trajectory, prepared, tolerances) -> float:
+    def _start(self, run_id: str, traj: Trajectory, prepared, tolerances,
+               owner: "OwnerWatch | None" = None) -> float:
         with self._lock:
             previous = self._run
         if previous is not None:
@@ -308,6 +375,7 @@ class MpcNode:
             self.mpc.install(prepared, t0)
             self.mpc.reset(last_sent=np.clip(latest.wheel_speed, -lim, lim))
             self._run = TrackRun(run_id, traj.duration, t0, tolerances)
+            self._owner = owner
             self._last_send = None
             self._loop_wall = time.monotonic()
         return t0
@@ -332,6 +400,11 @@ class MpcNode:
                 continue
             if not self._plant_alive:
                 self._abort("plant silent: its liveliness token is gone")
+                continue
+            owner = self._owner
+            if owner is not None and owner.gone:
+                self._abort(f"client gone: its liveliness token {owner.key} disappeared "
+                            "(the client was stopped or lost its network)")
                 continue
             if now - wall > STATE_TIMEOUT:
                 dropped = sum(v for k, v in self.gate.counts.items() if k != "accepted")
@@ -446,7 +519,10 @@ class MpcNode:
             if self._run is not run:
                 return
             self._run = None
+            owner, self._owner = self._owner, None
             self.mpc.stop()
+        if owner is not None:
+            owner.close()
         if rest:
             self._rest()
         err = run.errors[-1] if run.errors else 0.0
@@ -454,6 +530,17 @@ class MpcNode:
         latest = self._current_state()
         t = (latest.stamp - run.t0) if latest is not None else 0.0
         self._status(run, state, t, err, head, reason, final=True)
+
+    def _cancel(self, run_id: str | None) -> str | None:
+        """Cancel the active run (only if it is ``run_id``, when given); its id, or None."""
+        if run_id is None:
+            return self._abort("cancelled")
+        with self._lock:
+            run = self._run
+        if run is None or run.id != run_id:
+            return None
+        self._finish(run, RunState.ABORTED, "cancelled")
+        return run.id
 
     def _abort(self, reason: str, rest: bool = True) -> str | None:
         with self._lock:

@@ -24,9 +24,11 @@ peer links would pass around the router's access control.
 from __future__ import annotations
 
 import json
+import os
 import signal
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -73,6 +75,8 @@ def zenoh_config(connect=(), listen=(), config_file: str | None = None,
         conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps(mode))
         conf.insert_json5("scouting/multicast/enabled", "false")
+        if mode == "client":
+            conf.insert_json5("transport/link/tx/lease", str(CLIENT_LEASE_MS))
         if not connect and mode != "router":
             connect = [DEFAULT_ENDPOINT]
     if connect:
@@ -86,6 +90,10 @@ def zenoh_config(connect=(), listen=(), config_file: str | None = None,
 
 
 SERVICE_WAIT = 30.0  # s a secured service retries its router at start
+#: the lease a client session announces [ms] (Zenoh's default: 10 s): the router drops a
+#: client whose network is lost this long after its last message, and with it the client's
+#: liveliness token, so that the MPC ends the run it owned (docs/protocol.md)
+CLIENT_LEASE_MS = 2000
 PEER_LISTEN = "tcp/127.0.0.1:0"  # a peer's own listener, unless told otherwise: loopback
 
 
@@ -155,20 +163,32 @@ def secure_config(args, identity=None) -> tuple[zenoh.Config, Deployment, Identi
     return conf, dep, identity
 
 
-def open_session(args, mode: str = "peer", identity=None) -> zenoh.Session:
+def open_session(args, mode: str = "peer", identity=None, wait: float = 0.0,
+                 stop: threading.Event | None = None) -> zenoh.Session:
     """The session of a command: secured (a client of the router, with this process'
-    credentials) with ``--secure``, else ``mode`` as the module doc says."""
+    credentials) with ``--secure``, else ``mode`` as the module doc says. A client waits up
+    to ``wait`` s for its router (or until ``stop`` is set)."""
     if getattr(args, "secure", None):  # a service waits for its router, as a peer would
-        return open_secure(args, identity, wait=0.0 if mode == "client" else SERVICE_WAIT)
+        if mode == "client":
+            return open_secure(args, identity, wait, stop, lease_ms=CLIENT_LEASE_MS)
+        return open_secure(args, identity, SERVICE_WAIT, stop)
     conf = zenoh_config(args.connect, args.listen, args.zenoh_config, mode)
     check_exposure(conf, getattr(args, "insecure", False))
-    return open_client(conf) if mode == "client" else zenoh.open(conf)
+    return open_client(conf, wait, stop) if mode == "client" else zenoh.open(conf)
 
 
-def open_secure(args, identity=None, wait: float = 0.0) -> zenoh.Session:
-    from omniwheel.bridge.security import SecurityError, explain_refusal
+def open_secure(args, identity=None, wait: float = 0.0, stop: threading.Event | None = None,
+                lease_ms: int | None = None) -> zenoh.Session:
+    """A secured session (a client of the deployment's router with ``identity``'s
+    credentials), retried for ``wait`` s while no router listens; a router that refuses it
+    is a :class:`ConnectionError` naming why (:func:`security.explain_refusal`);
+    KeyboardInterrupt once ``stop`` is set. ``lease_ms``: the lease it announces (default
+    Zenoh's)."""
+    from omniwheel.bridge.security import explain_refusal
 
     conf, dep, identity = secure_config(args, identity)
+    if lease_ms is not None:
+        conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
     endpoints = list(args.connect) or [dep.endpoint]
     deadline = time.monotonic() + wait
     refused_since = None
@@ -176,53 +196,226 @@ def open_secure(args, identity=None, wait: float = 0.0) -> zenoh.Session:
         try:
             return zenoh.open(conf)
         except zenoh.ZError:
-            # waiting helps while no router listens; one that has accepted connections and
-            # refused the session for a while (a router still starting gets 2 s) will go on
+            # waiting helps while no router listens; one that answers the handshake and
+            # refuses the session for a while (a router still starting gets 2 s) will go on
             # refusing it
             now = time.monotonic()
-            if _accepts_tcp(endpoints[0]):
+            if probe_endpoint(endpoints[0]).kind in ("zenoh", "refused"):
                 refused_since = now if refused_since is None else refused_since
+            if stop is not None and stop.is_set():
+                raise KeyboardInterrupt from None
             if now >= deadline or (refused_since is not None and now - refused_since > 2.0):
-                raise SecurityError(explain_refusal(endpoints[0], identity, dep)) from None
+                raise ConnectionError(explain_refusal(endpoints[0], identity, dep)) from None
             time.sleep(0.1)
 
 
-def open_client(conf: zenoh.Config, wait: float = 0.0) -> zenoh.Session:
+def open_client(conf: zenoh.Config, wait: float = 0.0, stop: threading.Event | None = None
+                ) -> zenoh.Session:
     """Open a client-mode session. A client needs its router at once (a peer keeps trying in
-    the background): retried for ``wait`` seconds, then ConnectionError naming the endpoints."""
+    the background): retried for ``wait`` seconds, then ConnectionError saying what answers
+    at the endpoints (:func:`explain_endpoint`); KeyboardInterrupt once ``stop`` is set."""
     deadline = time.monotonic() + wait
     while True:
         try:
             return zenoh.open(conf)
         except zenoh.ZError as exc:
+            if stop is not None and stop.is_set():
+                raise KeyboardInterrupt from None
             if time.monotonic() >= deadline:
                 endpoints = json.loads(conf.get_json("connect/endpoints"))
-                refused = [e for e in endpoints if _accepts_tcp(e)]
-                if refused:
-                    raise ConnectionError(f"the router at {refused[0]} refused an "
-                                          "unauthenticated session: it is secured; give "
-                                          "--secure DIR with this deployment's credentials "
-                                          "(docs/security.md)") from None
-                raise ConnectionError(f"no zenoh router at {endpoints}"
-                                      f" ({str(exc).split('!')[0]}): is `omniwheel up` (or "
-                                      f"`omniwheel router`) running?") from None
+                waited = f" (waited {wait:.0f} s)" if wait >= 1 else ""
+                raise ConnectionError(explain_endpoint(endpoints[0], str(exc)) + waited) \
+                    from None
             time.sleep(0.1)
 
 
-def _accepts_tcp(endpoint: str) -> bool:
-    """Whether something accepts TCP connections where ``endpoint`` points."""
+# ----------------------------------------------------------------------------- diagnosis
+
+
+@dataclass(frozen=True)
+class Probe:
+    """What answers at an endpoint (:func:`probe_endpoint`).
+
+    kind : ``nothing`` (no connection: ``detail`` is the system's reason), ``silent``
+        (accepts TCP, says nothing within the timeout), ``zenoh`` (answered the handshake:
+        an unsecured router), ``refused`` (a Zenoh router that closed an unauthenticated
+        handshake: a secured router, or one that is full; ``detail`` says which), ``tls``
+        (a TLS server), ``other`` (something that is not Zenoh), ``unknown`` (a transport
+        this probe does not speak)."""
+
+    kind: str
+    detail: str = ""
+
+
+#: Zenoh 1.x's transport ``Close`` reasons (zenoh-protocol, transport/close.rs)
+_CLOSE_REASONS = {0: "", 1: "it does not speak this Zenoh protocol version",
+                  2: "it found the handshake invalid", 3: "it has reached its session limit",
+                  4: "it has reached its link limit", 5: "the handshake expired"}
+
+
+def probe_endpoint(endpoint: str, timeout: float = 1.0) -> Probe:
+    """Ask what answers at ``endpoint``: the first message of a Zenoh session, by hand.
+
+    Zenoh reports every failure to open a session as "unable to connect", whether nothing
+    listens, a web server answers, or a secured router refused the session. This sends what
+    a Zenoh 1.x client sends first (a length-prefixed ``InitSyn``: header 0x01, protocol
+    version 0x09, ``whatami`` client and a 16-byte random id) and reads the first bytes back:
+    an ``InitAck`` (header id 1 with the A flag) is a router that would open a session, a
+    ``Close`` (id 3) one that refused it before authentication, TLS records or anything else
+    are not a Zenoh router on TCP."""
     import socket
 
     from omniwheel.bridge.security import endpoint_host
 
     try:
-        _, host, port = endpoint_host(str(endpoint))
-        if port is None:
-            return False
-        with socket.create_connection((host, port), timeout=1.0):
-            return True
-    except (OSError, ValueError):
-        return False
+        proto, host, port = endpoint_host(str(endpoint))
+    except ValueError as exc:
+        return Probe("nothing", str(exc))
+    if port is None or proto not in ("tcp", "tls"):
+        return Probe("unknown", proto)
+    try:
+        sock = socket.create_connection((host.strip("[]"), port), timeout=timeout)
+    except socket.timeout:
+        return Probe("nothing", f"no answer within {timeout:g} s (host down or filtered)")
+    except OSError as exc:
+        return Probe("nothing", exc.strerror or str(exc))
+    with sock:
+        body = bytes([0x01, 0x09, 0xF2]) + os.urandom(16)
+        try:
+            sock.sendall(len(body).to_bytes(2, "little") + body)
+            head = _read_some(sock, 4, timeout)
+            if not head:  # a line-based server (HTTP) waits for the end of a line
+                sock.sendall(b"\r\n\r\n")
+                head = _read_some(sock, 4, timeout)
+                if not head:
+                    return Probe("silent")
+                if not head.startswith(b"HTTP"):
+                    return Probe("other", "it answers the end of a line, not the zenoh "
+                                          "handshake (a text protocol: HTTP?)")
+        except ConnectionError:
+            head = b""
+        except OSError as exc:
+            return Probe("other", exc.strerror or str(exc))
+    if head.startswith(b"HTTP"):
+        return Probe("other", "an HTTP server answers there")
+    if len(head) >= 2 and head[0] in (0x15, 0x16) and head[1] == 0x03:
+        return Probe("tls")
+    if len(head) >= 3 and int.from_bytes(head[:2], "little") >= 1:
+        kind = head[2] & 0x1F
+        if kind == 0x01 and head[2] & 0x20:
+            return Probe("zenoh")
+        if kind == 0x03:
+            reason = head[3] if len(head) > 3 else 0
+            return Probe("refused", _CLOSE_REASONS.get(reason, f"close reason {reason}"))
+    if not head:
+        return Probe("other", "it closed the connection without a word")
+    return Probe("other", "it answered the zenoh handshake with something else")
+
+
+def _read_some(sock, n: int, timeout: float) -> bytes:
+    """Up to ``n`` bytes, waiting at most ``timeout`` s in all (b"" on silence or EOF)."""
+    import socket
+
+    deadline = time.monotonic() + timeout
+    out = b""
+    while len(out) < n:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            break
+        sock.settimeout(left)
+        try:
+            chunk = sock.recv(n - len(out))
+        except socket.timeout:
+            break
+        if not chunk:
+            break
+        out += chunk
+    return out
+
+
+def explain_endpoint(endpoint: str, zenoh_error: str = "") -> str:
+    """Why an unauthenticated client session to ``endpoint`` did not open, in one sentence
+    naming the endpoint and what answers there (:func:`probe_endpoint`)."""
+    probe = probe_endpoint(endpoint)
+    hint = "is `omniwheel up` (or `omniwheel router`) running?"
+    if probe.kind == "nothing":
+        return f"no zenoh router at {endpoint}: {probe.detail}; {hint}"
+    if probe.kind == "silent":
+        return (f"no zenoh router at {endpoint}: something accepts connections there but does "
+                "not answer the zenoh handshake")
+    if probe.kind == "other":
+        return f"{endpoint} is not a zenoh router: {probe.detail}"
+    if probe.kind == "tls":
+        return (f"{endpoint} speaks TLS: a secured deployment's router; give --secure DIR "
+                "with its credentials (docs/security.md)")
+    if probe.kind == "refused" and not probe.detail:
+        return (f"the router at {endpoint} refused an unauthenticated session: it is "
+                "secured; give --secure DIR with this deployment's credentials "
+                "(docs/security.md)")
+    if probe.kind == "refused":
+        return f"the zenoh router at {endpoint} refused the session: {probe.detail}"
+    reason = zenoh_error.split("!")[0].strip() or "unknown reason"
+    return f"no zenoh session with {endpoint}: {reason}"
+
+
+def port_in_use(endpoint: str) -> str | None:
+    """None if a router could listen on ``endpoint`` (a tcp/ or tls/ one), else a sentence
+    saying that the port is in use and, where /proc tells, by which process."""
+    import errno
+    import socket
+
+    from omniwheel.bridge.security import endpoint_host
+
+    try:
+        proto, host, port = endpoint_host(str(endpoint))
+    except ValueError:
+        return None
+    if proto not in ("tcp", "tls") or not port:
+        return None
+    host = host.strip("[]")
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as Zenoh's listener does
+        try:
+            s.bind((host if host != "localhost" else "127.0.0.1", port))
+        except OSError as exc:
+            if exc.errno != errno.EADDRINUSE:
+                return None  # not ours to judge (an address this machine has not): Zenoh says
+            holder = _port_holder(port)
+            return (f"port in use: {endpoint} is held by "
+                    + (holder or "another process")
+                    + " (another `omniwheel up` or router? stop it, or listen elsewhere: "
+                      "--listen tcp/127.0.0.1:PORT)")
+    return None
+
+
+def _port_holder(port: int) -> str | None:
+    """``pid N (command line)`` of the process listening on TCP ``port``, read from /proc
+    (Linux; None where it cannot tell, e.g. another user's process)."""
+    inodes = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            with open(table) as f:
+                next(f)
+                for line in f:
+                    cols = line.split()
+                    if cols[3] == "0A" and int(cols[1].rsplit(":", 1)[1], 16) == port:
+                        inodes.add(cols[9])  # state 0A: LISTEN
+        except (OSError, StopIteration, IndexError, ValueError):
+            continue
+    if not inodes:
+        return None
+    targets = {f"socket:[{i}]" for i in inodes}
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            fds = os.listdir(f"/proc/{pid}/fd")
+            if any(os.readlink(f"/proc/{pid}/fd/{fd}") in targets for fd in fds):
+                with open(f"/proc/{pid}/cmdline", "rb") as f:
+                    cmd = f.read().replace(b"\0", b" ").decode(errors="replace").strip()
+                return f"pid {pid} ({cmd[:80]})"
+        except OSError:
+            continue
+    return None
 
 
 def first_reply(session: zenoh.Session, key: str, payload: bytes | None = None,
@@ -255,11 +448,26 @@ def publisher(session: zenoh.Session, key: str, realtime: bool = False):
     return session.declare_publisher(key)
 
 
-def install_shutdown() -> threading.Event:
+class Shutdown(threading.Event):
+    """Set by SIGINT or SIGTERM (:func:`install_shutdown`); ``signum`` is the signal that
+    set it (None before)."""
+
+    signum: int | None = None
+
+    @property
+    def exit_code(self) -> int:
+        """A process' status after an orderly stop: 130 after SIGINT (Ctrl-C, docs/cli.md),
+        0 after SIGTERM (what a supervisor sends to stop a service) or none."""
+        return 130 if self.signum == signal.SIGINT else 0
+
+
+def install_shutdown() -> Shutdown:
     """An event set by SIGINT or SIGTERM (the main thread's handlers)."""
-    stop = threading.Event()
+    stop = Shutdown()
 
     def handler(signum, frame):
+        if stop.signum is None:
+            stop.signum = signum
         stop.set()
 
     signal.signal(signal.SIGINT, handler)

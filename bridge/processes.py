@@ -17,6 +17,7 @@ import time
 
 import zenoh
 from omniwheel.bridge.net import (
+    CLIENT_LEASE_MS,
     DEFAULT_ENDPOINT,
     Keys,
     check_exposure,
@@ -24,6 +25,7 @@ from omniwheel.bridge.net import (
     open_client,
     open_secure,
     open_session,
+    port_in_use,
     zenoh_config,
 )
 
@@ -64,12 +66,16 @@ def run_router(args) -> int:
         conf = zenoh_config(args.connect, listen, args.zenoh_config, mode="router")
         check_exposure(conf, args.insecure)
         what = "unsecured"
+    for endpoint in listen:
+        busy = port_in_use(endpoint)
+        if busy:
+            raise ConnectionError(busy)
     stop = install_shutdown()
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
-        raise ConnectionError(f"the router cannot listen on {', '.join(listen)} "
-                              f"({str(exc).split(' at ')[0]}): is the port in use?") from None
+        raise ConnectionError(f"the router cannot listen on {', '.join(listen)}: "
+                              f"{port_in_use(listen[0]) or str(exc).split(' at ')[0]}") from None
     stats = None
     if getattr(args, "secure", None):
         from omniwheel.bridge.net import reply_json
@@ -85,7 +91,7 @@ def run_router(args) -> int:
         session.close()
 
     _serve(stop, close)
-    return 0
+    return stop.exit_code
 
 
 CONTROL_NICE = -10  # the control processes' niceness (plant, MPC, robot bridge, firmware)
@@ -165,7 +171,7 @@ def run_plant(args, robot) -> int:
     finally:
         node.close()
         session.close()
-    return 0
+    return stop.exit_code
 
 
 def _run_node(args, make, banner: str) -> int:
@@ -180,7 +186,7 @@ def _run_node(args, make, banner: str) -> int:
         session.close()
 
     _serve(stop, close)
-    return 0
+    return stop.exit_code
 
 
 def run_planner(args, robot) -> int:
@@ -270,15 +276,19 @@ class Supervisor:
         self.children[name] = proc
         return proc
 
-    def start(self, timeout: float = 60.0) -> None:
-        """Spawn every process and wait until each is alive; on any failure (a child that
-        exits, no router, the timeout, Ctrl-C) stop whatever was started, then raise."""
+    def start(self, timeout: float = 60.0, stop: threading.Event | None = None
+              ) -> list[tuple[str, str]]:
+        """Spawn every process and wait until each answers (:meth:`services`); on any failure
+        (a child that exits, no router, the timeout) stop whatever was started, then raise
+        RuntimeError naming what did not come up; when ``stop`` is set meanwhile (Ctrl-C),
+        stop everything and raise KeyboardInterrupt."""
         try:
             self._spawn_all()
-            self._wait_up(timeout)
+            self._wait_up(timeout, stop)
         except BaseException:
             self.stop()
             raise
+        return self.services()
 
     def _spawn_all(self) -> None:
         if self.router:
@@ -302,30 +312,61 @@ class Supervisor:
                 self.spawn(f"mpc-{rid}", ["mpc", "--id", rid, "--rate-factor",
                                           str(self.rate_factor), *common])
 
-    def _wait_up(self, timeout: float) -> None:
-        keys = []
+    def services(self) -> list[tuple[str, str]]:
+        """(name, key) of every service of the deployment, in start order: the router (its
+        endpoint), the planner (its plan key), each robot's plant (its state key) and MPC
+        (its track key)."""
+        out = [("router", self.endpoint)] if self.router else []
+        out.append(("planner", Keys("*", self.prefix).plan))
         for rid in self.ids:
             k = Keys(rid, self.prefix)
-            keys += [k.alive("plant")] + ([k.alive("mpc")] if self.mpc else [])
+            out.append((f"plant {rid}", k.state))
+            if self.mpc:
+                out.append((f"mpc {rid}", k.track))
+        return out
+
+    def _checks(self) -> dict[str, str]:
+        """What answers for each service once it serves: its stats key."""
+        checks = {"planner": Keys(self.ids[0], self.prefix).stats("planner")}
+        for rid in self.ids:
+            k = Keys(rid, self.prefix)
+            checks[f"plant {rid}"] = k.stats("plant")
+            if self.mpc:
+                checks[f"mpc {rid}"] = k.stats("mpc")
+        return checks
+
+    def _wait_up(self, timeout: float, stop: threading.Event | None = None) -> None:
         deadline = time.monotonic() + timeout
-        session = self.client(wait=timeout)
+
+        def interrupted():
+            if stop is not None and stop.is_set():
+                raise KeyboardInterrupt
+            self._check_children()
+
+        session = self.client(wait=timeout, stop=stop)
         try:
-            missing = set(keys)
-            while missing and time.monotonic() < deadline:
-                self._check_children()
-                missing = wait_alive(session, sorted(missing), 0.5)
-            planner_up = self._planner_alive(session, deadline)
+            waiting = self._checks()
+            while waiting and time.monotonic() < deadline:
+                interrupted()
+                for name, key in list(waiting.items()):
+                    if any(r.ok is not None for r in session.get(key, timeout=0.3)):
+                        del waiting[name]
+                if waiting:
+                    time.sleep(0.1)
         finally:
             session.close()
-        if missing or not planner_up:
-            raise RuntimeError(f"processes did not come up within {timeout} s: "
-                               f"{sorted(missing) or ['planner']}")
+        interrupted()
+        if waiting:
+            raise RuntimeError(f"{', '.join(waiting)} did not answer within {timeout:g} s"
+                               + (f" (their logs: {self.log_dir})" if self.log_dir else ""))
 
-    def client(self, role: str = "observer", robot: str | None = None, wait: float = 5.0):
+    def client(self, role: str = "observer", robot: str | None = None, wait: float = 5.0,
+               stop: threading.Event | None = None):
         """A client session of this deployment: with ``secure``, with the credentials of
         ``role`` (for ``robot``; default the first id); else unauthenticated."""
         if not self.secure:
-            return open_client(zenoh_config([self.endpoint], mode="client"), wait=wait)
+            return open_client(zenoh_config([self.endpoint], mode="client"), wait=wait,
+                               stop=stop)
         import argparse
 
         from omniwheel.bridge.security import ROLES, Identity
@@ -333,21 +374,18 @@ class Supervisor:
         ident = Identity(role, (robot or self.ids[0]) if ROLES[role]["bound"] else None)
         args = argparse.Namespace(secure=self.secure, connect=[self.endpoint], listen=[],
                                   zenoh_config=None, prefix=self.prefix)
-        return open_secure(args, ident, wait=wait)
+        return open_secure(args, ident, wait=wait, stop=stop, lease_ms=CLIENT_LEASE_MS)
 
-    def _planner_alive(self, session, deadline) -> bool:
-        key = f"{self.prefix}/*/alive/planner"
-        while time.monotonic() < deadline:
-            self._check_children()
-            replies = list(session.liveliness().get(key, timeout=0.5))
-            if any(r.ok is not None for r in replies):
-                return True
-        return False
+    def dead(self) -> dict[str, int]:
+        """The children that have exited, with their status."""
+        return {name: proc.returncode for name, proc in self.children.items()
+                if proc.poll() is not None}
 
     def _check_children(self) -> None:
-        for name, proc in self.children.items():
-            if proc.poll() is not None:
-                raise RuntimeError(f"{name} exited with status {proc.returncode} at start-up")
+        for name, code in self.dead().items():
+            log = f" (its log: {os.path.join(self.log_dir, name + '.log')})" if self.log_dir \
+                else ""
+            raise RuntimeError(f"{name} exited with status {code} at start-up{log}")
 
     def stop(self, timeout: float = 3.0) -> dict[str, int]:
         """SIGTERM to every child (MPCs first, so that they command rest while the plants

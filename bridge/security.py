@@ -33,7 +33,6 @@ import json
 import os
 import re
 import secrets
-import socket
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -118,6 +117,8 @@ ROLES: dict[str, dict] = {
             "declare_subscriber": ["{r}/status", "{r}/state", "{r}/setpoint"],
             "declare_liveliness_subscriber": ["{r}/alive/**", "*/alive/planner"],
             "liveliness_query": ["{r}/alive/**", "*/alive/planner"],
+            # the token a run's owner holds: the MPC ends the run when it goes
+            "liveliness_token": ["{r}/alive/client/*"],
         },
         "receive": {
             "put": ["{r}/status", "{r}/state", "{r}/setpoint"],
@@ -591,16 +592,21 @@ def check_certificate(cert_path: Path, ca_path: Path, name: str | None) -> None:
 
 
 def explain_refusal(endpoint: str, identity: Identity, deployment: Deployment) -> str:
-    """Why a secured session could not open: nothing listens there, or the router refused
-    the credentials (Zenoh says only "unable to connect" in both cases)."""
-    proto, host, port = endpoint_host(endpoint)
-    if port is not None:
-        try:
-            with socket.create_connection((host, port), timeout=1.0):
-                pass
-        except OSError:
-            return (f"no zenoh router at {endpoint}: is `omniwheel up --secure "
-                    f"{deployment.root}` (or `omniwheel router --secure ...`) running?")
+    """Why a secured session could not open: nothing listens there, something that is not a
+    Zenoh router answers, or the router refused the credentials (Zenoh says only "unable to
+    connect" in every case; :func:`bridge.net.probe_endpoint` tells them apart)."""
+    from omniwheel.bridge.net import probe_endpoint
+
+    probe = probe_endpoint(endpoint)
+    if probe.kind in ("nothing", "silent"):
+        return (f"no zenoh router at {endpoint}"
+                + (f" ({probe.detail})" if probe.detail else "")
+                + f": is `omniwheel up --secure {deployment.root}` (or `omniwheel router "
+                  "--secure ...`) running?")
+    if probe.kind == "other":
+        return f"{endpoint} is not a zenoh router: {probe.detail}"
+    if probe.kind == "refused" and probe.detail:
+        return f"the zenoh router at {endpoint} refused the session: {probe.detail}"
     what = "certificate" if deployment.tls else "password"
     return (f"the router at {endpoint} refused {identity.name}: wrong {what}, or credentials "
             f"of another deployment than this router's (re-issue them with `omniwheel secure "

@@ -24,10 +24,19 @@ def plan_summary_text(traj: Trajectory, request: PlanRequest, robot: Robot,
                      f"{s.iterations} iterations, solve {s.solve_time * 1e3:.1f} ms, "
                      f"build {s.build_time * 1e3:.0f} ms, total {s.wall_time * 1e3:.0f} ms")
     env = np.abs(traj.wheel_torque + limits.envelope_slope * traj.wheel_speed)
+    asked = request.limits.wheel_speed if request.limits is not None else None
+    own = robot.limits.wheel_speed
+    if asked is not None and asked <= limits.wheel_speed + 1e-12:
+        why = "the request's"
+    elif limits.wheel_speed < own:
+        why = (f"the robot's {own:g} rad/s less the planner's "
+               f"{1 - limits.wheel_speed / own:.0%} tracking reserve")
+    else:
+        why = "the robot's"
     lines.append(f"  peak wheel speed {np.abs(traj.wheel_speed).max():.3f} rad/s "
-                 f"(limit {limits.wheel_speed:g}), peak torque {np.abs(traj.wheel_torque).max():.4f}"
-                 f" N m (limit {limits.wheel_torque:.4g}), envelope use "
-                 f"{env.max() / limits.envelope_torque:.1%}")
+                 f"(limit {limits.wheel_speed:g} rad/s: {why}), peak torque "
+                 f"{np.abs(traj.wheel_torque).max():.4f} N m (limit {limits.wheel_torque:.4g}), "
+                 f"torque-speed envelope use {env.max() / limits.envelope_torque:.1%}")
     x, y, phi = traj.pose[-1]
     lines.append(f"  end pose ({x:.4f} m, {y:.4f} m, {phi:.4f} rad)")
     timing = traj.extra.get("timing")

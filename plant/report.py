@@ -10,12 +10,18 @@ from omniwheel.plant.robot import Robot
 __all__ = ["robot_summary", "robot_summary_text"]
 
 
-def robot_summary(robot: Robot) -> dict:
+def robot_summary(robot: Robot, plan_limits: dict | None = None) -> dict:
     """The robot's description and what follows from it (``omniwheel robot show --json``):
-    eq. 6's kinematic matrix, eq. 5's mass matrix, limits, motor and PID. Keys: docs/cli.md."""
+    eq. 6's kinematic matrix, eq. 5's mass matrix, limits, motor and PID. Keys: docs/cli.md.
+
+    plan_limits : what the planner's plans keep of the limits, ``{"wheel_speed": rad/s,
+        "speed_fraction": 1, "supply_fraction": 1}`` (the planner's tracking reserve: the
+        caller knows the planner; this layer does not), or None."""
     model = model_for(robot)
     m = robot.motor
+    extra = {} if plan_limits is None else {"plan_limits": dict(plan_limits)}
     return {
+        **extra,
         "name": robot.name,
         "wheels": robot.n_wheels,
         "kinematic_matrix": robot.kinematic_matrix.tolist(),
@@ -74,6 +80,12 @@ def robot_summary_text(s: dict) -> str:
                  f"(no-load {s['no_load_wheel_speed']:.3f} rad/s)")
     lines.append(f"wheel torque limit  {s['wheel_torque_limit']:.4f} N m "
                  f"(stall {s['stall_wheel_torque']:.4f} N m)")
+    plan = s.get("plan_limits")
+    if plan:
+        lines.append(f"plans keep {plan['speed_fraction']:.0%} of the wheel speed limit "
+                     f"({plan['wheel_speed']:g} rad/s) and {plan['supply_fraction']:.0%} of "
+                     "the supply voltage for their torque envelope: the rest is the MPC's "
+                     "tracking reserve (docs/planner.md)")
     m = s["motor"]
     lines.append(f"motor: {m['supply_voltage']} V, R {m['resistance']} Ohm, L {m['inductance']} H "
                  f"(L/R {m['electrical_time_constant'] * 1e3:.2f} ms), C_m {m['torque_constant']}, "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
 import subprocess
 import sys
@@ -136,7 +137,10 @@ def test_plan_errors_print_the_error_object():
                                                  "field": "task.radius"}}
     proc = run("plan", '{"task": {"type": "pose", "goal": [1, 0, 0]}, "obstacles": '
                        '[{"type": "circle", "center": [1, 0], "radius": 0.3}]}')
-    _one_line_error(proc, '"code": "infeasible"', '"field": "task.goal"', status=3)
+    # without --json the error is a sentence naming the field and the kind, not JSON
+    _one_line_error(proc, "error: task.goal: the goal puts the robot's footprint inside "
+                          "obstacle 0", "(infeasible)", status=3)
+    assert "{" not in proc.stderr
     _one_line_error(run("plan", "no-such-file.json"), "cannot read request file")
     _one_line_error(run("plan", "{not json"), "invalid_request")
 
@@ -189,11 +193,12 @@ def test_up_then_track_then_ctrl_c(tmp_path):
     from omniwheel.bridge.demo import free_endpoint
 
     endpoint = free_endpoint()
+    err = open(tmp_path / "up.err", "w")
     up = subprocess.Popen([*_exe(), "up", "--listen", endpoint, "--log-dir", str(tmp_path)],
-                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                          stdout=subprocess.PIPE, stderr=err, text=True)
     try:
         line = up.stdout.readline()
-        assert line.startswith("omniwheel up on"), line
+        assert line.startswith("omniwheel up: ready: router"), line
         proc = run("track", '{"task": {"type": "line", "heading_deg": 120, "speed": 0.5, '
                             '"duration": 1.5}}', "--connect", endpoint, "--json",
                    "--no-progress", "--plot", str(tmp_path / "run.png"))
@@ -212,7 +217,7 @@ def test_up_then_track_then_ctrl_c(tmp_path):
     finally:
         up.send_signal(signal.SIGINT)
         start = time.monotonic()
-        assert up.wait(timeout=10) == 0
+        assert up.wait(timeout=10) == 130  # interrupted (docs/cli.md)
         assert time.monotonic() - start < 5.0  # the supervisor, then each child within 1 s
 
 
@@ -224,7 +229,8 @@ def test_a_busy_router_port_is_one_line_exit_4():
         taken.listen()
         port = taken.getsockname()[1]
         proc = run("router", "--listen", f"tcp/127.0.0.1:{port}")
-    _one_line_error(proc, "cannot listen", f"127.0.0.1:{port}", "in use", status=4)
+    _one_line_error(proc, "port in use", f"127.0.0.1:{port}", f"pid {os.getpid()}",
+                    status=4)
 
 
 def test_version_and_verbosity():

@@ -110,7 +110,8 @@ def test_missing_credentials_and_unknown_robot_are_one_line(tmp_path):
         dep.session_config(Identity("operator", "r1"))
     with pytest.raises(SecurityError, match="not a secured deployment"):
         load_deployment(tmp_path / "nothing")
-    out = _cli("track", "--secure", str(root), "--id", "r7", "{}")
+    out = _cli("track", "--secure", str(root), "--id", "r7",
+               '{"task": {"type": "pose", "goal": [1, 0, 0]}}')
     assert out.returncode == 2 and out.stderr.count("\n") == 1
     assert "--id r7" in out.stderr and "secure init" in out.stderr
 
@@ -265,12 +266,18 @@ def test_anonymous_and_wrong_password_sessions_are_refused(secured, tmp_path):
     root, endpoint, get, _ = secured
     with pytest.raises(zenoh.ZError):
         zenoh.open(zenoh_config([endpoint], mode="client"))
-    out = _cli("track", "--connect", endpoint, "--id", "r1", "--no-progress", "{}")
+    pose = '{"task": {"type": "pose", "goal": [1, 0, 0]}}'
+    out = _cli("track", "--connect", endpoint, "--id", "r1", "--no-progress", "--wait", "0",
+               pose)
     assert out.returncode == 4 and "refused an unauthenticated session" in out.stderr
     other = tmp_path / "other"  # same names, other passwords
     init_deployment(other, ids=["r1", "r2"], endpoint=endpoint)
-    with pytest.raises(SecurityError, match="refused operator-r1: wrong password"):
+    with pytest.raises(ConnectionError, match="refused operator-r1: wrong password"):
         _session(other, endpoint, "operator", "r1")
+    # a refused credential is a router that will not serve us: exit 4 (docs/cli.md), not 2
+    out = _cli("track", "--secure", str(other), "--connect", endpoint, "--id", "r1",
+               "--no-progress", pose)
+    assert out.returncode == 4 and "wrong password" in out.stderr, out.stderr
     # the right credentials do open
     assert get("operator", "r1") is not None
 

@@ -118,6 +118,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CliError as exc:
         return _fail(exc, as_json)
     except KeyboardInterrupt:
+        if not as_json:
+            print("omniwheel: interrupted", file=sys.stderr)
         return ExitCode.INTERRUPTED
     except BrokenPipeError:
         # the reader went away (``| head``): say nothing more, and keep Python's own flush

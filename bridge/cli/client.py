@@ -10,13 +10,16 @@ import sys
 import time
 
 from omniwheel.bridge.cli.common import (
+    CliError,
     ExitCode,
     PlanFailure,
+    RunProgress,
     Unavailable,
     UsageError,
     add_json,
     add_progress,
     add_robot,
+    add_wait,
     add_zenoh,
     load_robot,
     plot_path,
@@ -24,83 +27,169 @@ from omniwheel.bridge.cli.common import (
     read_request_argument,
     record_path,
     robot_id,
+    show_progress,
+    wrote,
 )
 from omniwheel.bridge.cli.services import client_session, session_errors
 
 __all__ = ["register"]
 
 
-@session_errors
-def cmd_track(args) -> int:
-    from omniwheel.bridge.client import track
-    from omniwheel.bridge.keys import Keys
-    from omniwheel.planner import PlanError
+def parse_track_request(text: str) -> dict:
+    """REQUEST of ``track`` as a PlanRequest object, validated before anything connects
+    (a missing ``start`` is filled in later from the robot's state)."""
+    from omniwheel.planner import PlanError, parse_request
 
-    robot = load_robot(args.robot)
-    text = read_request_argument(args.request)
     try:
         request = json.loads(text)
     except json.JSONDecodeError as exc:
         raise PlanFailure(PlanError("invalid_request", f"malformed JSON: {exc}")) from None
-    session = client_session(args)
-    keys = Keys(args.id, args.prefix)
-    recorder = None
     try:
-        if args.record:
-            from omniwheel.bridge.recording import (
-                Recorder,
-                RecordingError,
-                yield_to_control,
-            )
-
-            yield_to_control()
-
-            try:
-                recorder = Recorder(session, keys, args.record,
-                                    {"command": "track", "request": json.dumps(request)})
-            except RecordingError as exc:
-                raise UsageError(str(exc), "record") from None
-        report = track(session, keys, request, robot.n_wheels, robot=robot,
-                       progress=not args.no_progress,
-                       tolerances={"rms_position_error": args.rms_tolerance,
-                                   "max_heading_error_deg": args.heading_tolerance_deg},
-                       recorder=recorder)
+        parse_request(request)
     except PlanError as err:
         raise PlanFailure(err) from None
+    return request
+
+
+def run_line(report) -> str:
+    """One line on a finished run for a reader: id, outcome, duration and errors."""
+    f = report.final
+    state = "cancelled" if report.cancelled else f.get("state")
+    reason = "" if report.cancelled else f.get("reason", "")
+    rms, head = f.get("rms_position_error"), f.get("max_heading_error")
+    return (f"run {report.run}: {state}" + (f" ({reason})" if reason else "")
+            + f", {report.trajectory.duration:.2f} s planned, RMS position error "
+              f"{1e3 * (rms or 0):.2f} mm, max heading error {math.degrees(head or 0):.3f} deg"
+            + ("" if not report.cancelled else "; the robot is at rest" if report.at_rest
+               else "; the robot was NOT seen at rest after it: check it"))
+
+
+@session_errors
+def cmd_track(args) -> int:
+    from omniwheel.bridge.client import WrongRobot, start_detached, track, wait_for_services
+    from omniwheel.bridge.keys import Keys
+    from omniwheel.bridge.net import install_shutdown
+    from omniwheel.planner import PlanError
+
+    robot = load_robot(args.robot)
+    request = parse_track_request(read_request_argument(args.request))
+    if args.detach and (args.record or args.plot):
+        raise UsageError("--detach starts a run and leaves: it cannot --record or --plot it",
+                         "detach")
+    tolerances = {"rms_position_error": args.rms_tolerance,
+                  "max_heading_error_deg": args.heading_tolerance_deg}
+    stop = install_shutdown()
+    session = client_session(args, wait=args.wait, stop=stop)
+    keys = Keys(args.id, args.prefix)
+    recorder = None
+    bar = RunProgress(f"run on {args.id}") if show_progress(args) else None
+    try:
+        wait_for_services(session, keys, ("plant", "mpc", "planner"), args.wait, stop)
+        if args.detach:
+            reply, traj = start_detached(session, keys, request, robot.n_wheels, tolerances)
+            doc = {"run": reply["run"], "state": "tracking", "detached": True,
+                   "duration": traj.duration}
+            print(json.dumps(doc) if args.json else
+                  f"run {reply['run']} started, detached ({traj.duration:.2f} s): it goes on "
+                  f"without this client; stop it with `omniwheel cancel --id {args.id}`")
+            return ExitCode.OK
+        if args.record:
+            recorder = _recorder(session, keys, args.record, request)
+        report = track(session, keys, request, robot.n_wheels, robot=robot,
+                       on_progress=bar.update if bar else None, tolerances=tolerances,
+                       recorder=recorder, cancel=stop)
+    except PlanError as err:
+        raise PlanFailure(err) from None
+    except WrongRobot as exc:
+        raise CliError(str(exc), ExitCode.USAGE, "invalid_robot", "robot") from None
     finally:
+        if bar is not None:
+            bar.close()
         if recorder is not None:
             time.sleep(0.2)  # the run's last setpoints and states, still in flight
             recorder.close()
         session.close()
-    f = report.final
-    doc = {"run": report.run, "state": f.get("state"), "reason": f.get("reason", ""),
-           "duration": report.trajectory.duration,
-           "rms_position_error": f.get("rms_position_error"),
-           "max_heading_error": f.get("max_heading_error")}
+    if recorder is not None:
+        wrote(args.record, "the run's recording")
     if args.plot:
         from omniwheel.bridge.demo import plot_runs
 
-        plot_runs(robot, [("track", request, report)], args.plot)
+        plot_runs(robot, [(_title(request), request, report)], args.plot)
+        wrote(args.plot, "plan, path and errors")
+    _print_outcome(args, report)
+    if report.cancelled:
+        return ExitCode.INTERRUPTED
+    return ExitCode.OK if report.ok else ExitCode.RUN_FAILED
+
+
+def _recorder(session, keys, path: str, request: dict):
+    from omniwheel.bridge.recording import Recorder, RecordingError, yield_to_control
+
+    yield_to_control()
+    try:
+        return Recorder(session, keys, path, {"command": "track",
+                                              "request": json.dumps(request)})
+    except RecordingError as exc:
+        raise UsageError(str(exc), "record") from None
+
+
+def _print_outcome(args, report) -> None:
+    f = report.final
     if args.json:
+        doc = f if report.cancelled else {
+            "run": report.run, "state": f.get("state"), "reason": f.get("reason", ""),
+            "duration": report.trajectory.duration,
+            "rms_position_error": f.get("rms_position_error"),
+            "max_heading_error": f.get("max_heading_error")}
         print(json.dumps(doc))
     else:
-        print(f"run {doc['run']}: {doc['state']}" + (f" ({doc['reason']})" if doc["reason"]
-                                                      else "")
-              + f", {doc['duration']:.2f} s, RMS position error "
-                f"{1e3 * (doc['rms_position_error'] or 0):.2f} mm, max heading error "
-                f"{math.degrees(doc['max_heading_error'] or 0):.3f} deg")
-    return ExitCode.OK if report.ok else ExitCode.RUN_FAILED
+        print(run_line(report))
+
+
+def _title(request: dict) -> str:
+    """A plot title naming the manoeuvre of ``request``."""
+    from omniwheel.bridge.demo import describe
+
+    return describe(request)
+
+
+@session_errors
+def cmd_cancel(args) -> int:
+    from omniwheel.bridge.client import cancel_run, wait_for_services
+    from omniwheel.bridge.keys import Keys
+    from omniwheel.planner import PlanError
+
+    session = client_session(args, wait=args.wait)
+    keys = Keys(args.id, args.prefix)
+    try:
+        wait_for_services(session, keys, ("mpc",), args.wait)
+        reply = cancel_run(session, keys, args.run)
+    except PlanError as err:
+        raise PlanFailure(err) from None
+    finally:
+        session.close()
+    if args.json:
+        print(json.dumps(reply))
+    elif reply.get("run"):
+        print(f"run {reply['run']} on {args.id}: cancelled, the wheels brought to rest")
+    else:
+        print(f"no run on {args.id} to cancel" + (f" (run {args.run} is not the active one)"
+                                                  if args.run else "; the wheels told to rest"))
+    return ExitCode.OK
 
 
 def cmd_demo(args) -> int:
     from omniwheel.bridge.demo import run_demo
+    from omniwheel.bridge.net import install_shutdown
 
     robot = load_robot(args.robot)
+    stop = install_shutdown()
+    progress = RunProgress if show_progress(args) else None
     human = contextlib.redirect_stdout(sys.stderr) if args.json else contextlib.nullcontext()
     with human:  # with --json, stdout carries the JSON alone
         try:
-            results = run_demo(robot, out=args.out, progress=not args.no_progress,
-                               robot_file=args.robot, secure=args.secure)
+            results = run_demo(robot, out=args.out, progress=progress,
+                               robot_file=args.robot, secure=args.secure, stop=stop)
         except ValueError as exc:  # a deployment that cannot be used
             raise UsageError(str(exc)) from None
         except RuntimeError as exc:  # the services did not come up
@@ -132,8 +221,23 @@ def register(sub, parser_class) -> None:
     tr.add_argument("--heading-tolerance-deg", type=positive_float, metavar="DEG",
                     default=0.5, help="max heading error a run may have and still be done "
                                       "[deg] (default 0.5)")
+    tr.add_argument("--detach", action="store_true",
+                    help="start the run and leave: it goes on without this client (stop it "
+                         "with `omniwheel cancel`); without it, the run ends when this client "
+                         "does (Ctrl-C cancels it)")
+    add_wait(tr)
     add_zenoh(tr)
     tr.set_defaults(func=cmd_track, role="operator")
+
+    cn = sub.add_parser("cancel", help="cancel a robot's run (wheels to rest)",
+                        description="Cancel the run a robot's MPC is tracking (a detached "
+                                    "one, say): the wheels are brought to rest.")
+    cn.add_argument("--id", type=robot_id, default="r1", help="robot id (default r1)")
+    cn.add_argument("--run", metavar="RUN", help="cancel only this run (its id)")
+    add_json(cn, "print the MPC's reply as JSON")
+    add_wait(cn)
+    add_zenoh(cn)
+    cn.set_defaults(func=cmd_cancel, role="operator")
 
     demo = sub.add_parser("demo", help="the showcase: everything on one machine, < 1 min",
                           description="The showcase: router, plant, planner and MPC on this "

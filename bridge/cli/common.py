@@ -15,10 +15,11 @@ from typing import Any, NoReturn
 
 from omniwheel.bridge.keys import DEFAULT_ENDPOINT, DEFAULT_PREFIX, Keys
 
-__all__ = ["CliError", "ExitCode", "UsageError", "CliParser", "add_json", "add_progress",
-           "add_robot", "add_zenoh", "emit", "load_robot", "plot_path", "positive_float",
-           "positive_int", "rate_factor", "read_request_argument", "record_path",
-           "recording_file", "robot_id", "seed"]
+__all__ = ["CliError", "ExitCode", "UsageError", "CliParser", "RunProgress", "add_json",
+           "add_progress", "add_robot", "add_wait", "add_zenoh", "emit", "load_robot",
+           "non_negative_float", "plot_path", "positive_float", "positive_int", "rate_factor",
+           "read_request_argument", "record_path", "recording_file", "robot_id", "seed",
+           "show_progress", "wrote"]
 
 
 class ExitCode(enum.IntEnum):
@@ -74,6 +75,12 @@ class CliParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(ExitCode.USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def wrote(path, what: str = "") -> None:
+    """Say where a command wrote a file (stderr: stdout may carry JSON)."""
+    print(f"omniwheel: wrote {path}" + (f" ({what})" if what else ""), file=sys.stderr,
+          flush=True)
 
 
 def emit(obj, as_json: bool, text: str) -> None:
@@ -272,12 +279,64 @@ _PLAN_EXIT = {"invalid_request": ExitCode.USAGE, "infeasible": ExitCode.INFEASIB
 
 
 class PlanFailure(CliError):
-    """A PlanError (the protocol's error object, kept exactly) as a command's failure."""
+    """A PlanError as a command's failure: with ``--json`` the protocol's error object, kept
+    exactly; else a sentence naming the field and the kind (``invalid_request``, ...)."""
 
     def __init__(self, err):
-        super().__init__(json.dumps(err.to_json()), _PLAN_EXIT.get(err.code, ExitCode.USAGE),
-                         err.code, err.field)
+        where = f"{err.field}: " if err.field and not err.message.startswith(err.field) else ""
+        super().__init__(f"{where}{err.message} ({err.code})",
+                         _PLAN_EXIT.get(err.code, ExitCode.USAGE), err.code, err.field)
         self.document = err.to_json()
 
     def to_json(self) -> dict:
         return self.document
+
+
+def add_wait(p: argparse.ArgumentParser) -> None:
+    """``--wait S``: how long a client waits for the router and the services it needs."""
+    p.add_argument("--wait", type=non_negative_float, default=30.0, metavar="S",
+                   help="wait up to S seconds for the router and the services this command "
+                        "needs (default 30; 0: fail at once)")
+
+
+def non_negative_float(text: str) -> float:
+    """An argument that is a finite number >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return value
+
+
+def show_progress(args) -> bool:
+    """Whether a command draws a progress bar: on a terminal only (a log file gets none),
+    and not with ``--no-progress``."""
+    return not getattr(args, "no_progress", False) and sys.stderr.isatty()
+
+
+class RunProgress:
+    """A progress bar on stderr over a run's ``total`` seconds (tqdm), fed by
+    ``update(t, total)``: the ``on_progress`` of :func:`bridge.client.track`."""
+
+    def __init__(self, desc: str):
+        from tqdm import tqdm
+
+        self._tqdm = tqdm
+        self.desc = desc
+        self.bar: Any = None
+
+    def update(self, t: float, total: float) -> None:
+        if self.bar is None:
+            self.bar = self._tqdm(total=round(total, 2), desc=self.desc, unit="s",
+                                  bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s [{elapsed}]")
+        self.bar.n = min(round(t, 2), self.bar.total)
+        self.bar.refresh()
+
+    def close(self, complete: bool = False) -> None:
+        if self.bar is not None:
+            if complete:
+                self.bar.n = self.bar.total
+                self.bar.refresh()
+            self.bar.close()

@@ -12,16 +12,20 @@ import time
 from omniwheel.bridge.cli.common import (
     ExitCode,
     PlanFailure,
+    RunProgress,
     UsageError,
     add_json,
     add_progress,
     add_robot,
+    add_wait,
     add_zenoh,
     load_robot,
     plot_path,
     positive_float,
     record_path,
     robot_id,
+    show_progress,
+    wrote,
 )
 from omniwheel.bridge.cli.services import client_session, session_errors
 
@@ -51,34 +55,25 @@ def cmd_identify(args) -> int:
 
 @session_errors
 def _excite(args) -> int:
-    from omniwheel.bridge.client import latest_state, track
+    from omniwheel.bridge.client import latest_state, track, wait_for_services
     from omniwheel.bridge.keys import Keys
+    from omniwheel.bridge.net import install_shutdown
     from omniwheel.bridge.recording import Recorder, RecordingError
     from omniwheel.planner import PlanError, Planner
     from omniwheel.planner.excitation import excitation
 
     robot = load_robot(args.robot)
     keys = Keys(args.id, args.prefix)
-    session = client_session(args)
+    stop = install_shutdown()
+    session = client_session(args, wait=args.wait, stop=stop)
+    bar = RunProgress("excitation run") if show_progress(args) else None
     try:
         try:
+            wait_for_services(session, keys, ("plant", "mpc"), args.wait, stop)
             state = latest_state(session, keys, robot.n_wheels, timeout=10.0, at_rest=True)
-            bar = None
-            if not args.no_progress:
-                from tqdm import tqdm
-
-                bar = tqdm(desc="planning the excitation", unit="segment")
-
-            def progress(done, total):
-                if bar is not None:
-                    bar.total = total
-                    bar.n = done
-                    bar.refresh()
-
-            traj = excitation(Planner(robot), start_pose=state.pose, reach=args.reach,
-                              progress=progress)
-            if bar is not None:
-                bar.close()
+            traj = _plan_excitation(robot, state, args, excitation, Planner)
+            if stop.is_set():
+                raise KeyboardInterrupt
             try:
                 recorder = Recorder(session, keys, args.record,
                                     {"command": "identify excite",
@@ -87,8 +82,8 @@ def _excite(args) -> int:
                 raise UsageError(str(exc), "record") from None
             try:
                 report = track(session, keys, {}, robot.n_wheels, robot=robot,
-                               progress=not args.no_progress, trajectory=traj,
-                               recorder=recorder,
+                               on_progress=bar.update if bar else None, trajectory=traj,
+                               recorder=recorder, cancel=stop,
                                tolerances={"rms_position_error": args.rms_tolerance,
                                            "max_heading_error_deg": args.heading_tolerance_deg})
             finally:
@@ -97,10 +92,13 @@ def _excite(args) -> int:
         except PlanError as err:
             raise PlanFailure(err) from None
     finally:
+        if bar is not None:
+            bar.close()
         session.close()
+    wrote(args.record, "the excitation run's recording")
     f = report.final
-    doc = {"run": report.run, "state": f.get("state"), "reason": f.get("reason", ""),
-           "duration": traj.duration, "record": args.record,
+    doc = {"run": report.run, "state": "cancelled" if report.cancelled else f.get("state"),
+           "reason": f.get("reason", ""), "duration": traj.duration, "record": args.record,
            "rms_position_error": f.get("rms_position_error"),
            "max_heading_error": f.get("max_heading_error"),
            "states": recorder.writer.counts["state"]}
@@ -110,8 +108,33 @@ def _excite(args) -> int:
         print(f"excitation run {doc['run']}: {doc['state']}"
               + (f" ({doc['reason']})" if doc["reason"] else "")
               + f", {doc['duration']:.1f} s, {doc['states']} states recorded to {args.record}")
-        print(f"next: omniwheel identify {args.record} --out robot-fitted.toml")
+        if not report.cancelled:
+            print(f"next: omniwheel identify {args.record} --out robot-fitted.toml")
+    if report.cancelled:
+        return ExitCode.INTERRUPTED
     return ExitCode.OK if report.ok else ExitCode.RUN_FAILED
+
+
+def _plan_excitation(robot, state, args, excitation, Planner):
+    """The excitation manoeuvre from ``state``'s pose, with a progress bar on a terminal."""
+    bar = None
+    if show_progress(args):
+        from tqdm import tqdm
+
+        bar = tqdm(desc="planning the excitation", unit="segment")
+
+    def progress(done, total):
+        if bar is not None:
+            bar.total = total
+            bar.n = done
+            bar.refresh()
+
+    try:
+        return excitation(Planner(robot), start_pose=state.pose, reach=args.reach,
+                          progress=progress)
+    finally:
+        if bar is not None:
+            bar.close()
 
 
 def _fit(args) -> int:
@@ -211,5 +234,6 @@ def register(sub, parser_class) -> None:
                        help=f"excite: max heading error [deg] (default {EXCITE_HEADING_DEG})")
     add_progress(ident)
     add_json(ident, "print the result as JSON")
+    add_wait(ident)
     add_zenoh(ident)
     ident.set_defaults(func=cmd_identify, role="operator")

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import sys
 from pathlib import Path
 
@@ -19,15 +20,26 @@ from omniwheel.bridge.cli.common import (
     positive_int,
     read_request_argument,
     seed,
+    show_progress,
+    wrote,
 )
 
 __all__ = ["register"]
 
+log = logging.getLogger("omniwheel.cli")
+
 
 def cmd_robot_show(args) -> int:
+    from omniwheel.planner.core import PlannerOptions
+    from omniwheel.planner.limits import limits_for
     from omniwheel.plant.report import robot_summary, robot_summary_text
 
-    summary = robot_summary(load_robot(args.robot))
+    robot = load_robot(args.robot)
+    options = PlannerOptions()
+    planned = limits_for(robot, None, options.supply_fraction, options.speed_fraction)
+    summary = robot_summary(robot, {"wheel_speed": planned.wheel_speed,
+                                    "speed_fraction": options.speed_fraction,
+                                    "supply_fraction": options.supply_fraction})
     emit(summary, args.json, robot_summary_text(summary))
     return 0
 
@@ -36,11 +48,12 @@ def cmd_tune_pid(args) -> int:
     from omniwheel.plant.tuning import tuning_report, tuning_report_text
 
     robot = load_robot(args.robot)
-    report = tuning_report(robot, args.preset, args.seed, progress=not args.no_progress)
+    report = tuning_report(robot, args.preset, args.seed, progress=show_progress(args))
     if args.plot:
         from omniwheel.plant.plots import plot_step_responses
 
         plot_step_responses(robot, args.preset, args.plot, seed=args.seed)
+        wrote(args.plot, "the Figure 7 step responses")
     emit(report, args.json, tuning_report_text(report))
     return 0
 
@@ -52,15 +65,21 @@ def cmd_plan(args) -> int:
     robot = load_robot(args.robot)
     try:
         request = parse_request(read_request_argument(args.request))
+        log.info("planning a %s task (objective %s, %d obstacles) with --solver %s",
+                 request.task.type, request.objective, len(request.obstacles), args.solver)
         planner = Planner(robot, PlannerOptions(solver=args.solver))
         traj = planner.plan(request)
     except PlanError as err:
         raise PlanFailure(err) from None
+    s = traj.solver
+    log.info("planned: %s, %.3f s%s", traj.status, traj.duration,
+             f" ({s.name}, {s.iterations} iterations, {s.wall_time:.2f} s)" if s else "")
     limits = planner.limits(request)
     if args.plot:
         from omniwheel.planner.plots import plot_trajectory
 
         plot_trajectory(robot, traj, args.plot, request, limits)
+        wrote(args.plot, "path, wheel speeds and torques")
     if args.json:
         json.dump(traj.to_json(), sys.stdout, allow_nan=False)
         sys.stdout.write("\n")
@@ -83,7 +102,7 @@ def cmd_experiments_paper(args) -> int:
         raise UsageError(f"--out {args.out}: cannot create it ({exc.strerror})") from None
     robot = load_robot(args.robot)
     seeds = tuple(range(args.seeds))
-    results = run_paper_experiments(robot, seeds=seeds, progress=not args.no_progress,
+    results = run_paper_experiments(robot, seeds=seeds, progress=show_progress(args),
                                     preset=args.preset)
     summaries = [r.summary() for r in results]
     table = markdown_table(summaries)

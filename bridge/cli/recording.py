@@ -12,6 +12,7 @@ from omniwheel.bridge.cli.common import (
     ExitCode,
     UsageError,
     add_json,
+    add_wait,
     add_zenoh,
     plot_path,
     positive_float,
@@ -32,7 +33,7 @@ def cmd_record(args) -> int:
 
     stop = install_shutdown()
     yield_to_control()
-    session = client_session(args)
+    session = client_session(args, wait=args.wait, stop=stop)
     try:
         try:
             recorder = Recorder(session, Keys(args.id, args.prefix), args.file,
@@ -106,6 +107,7 @@ def register(sub, parser_class) -> None:
     rec.add_argument("--duration", type=positive_float, metavar="S",
                      help="stop after S seconds (default: until stopped)")
     add_json(rec, "print the message counts as JSON")
+    add_wait(rec)
     add_zenoh(rec)
     rec.set_defaults(func=cmd_record, role="observer")
 

@@ -4,10 +4,12 @@
 from __future__ import annotations
 
 import functools
+import json
 import sys
 
 from omniwheel.bridge.cli.common import (
     Unavailable,
+    add_json,
     UsageError,
     add_nice,
     add_robot,
@@ -43,15 +45,26 @@ def session_errors(fn):
     return run
 
 
-def client_session(args):
-    """A client-mode session for a command (``track``, ``record``, ``identify excite``): a
-    router that cannot be reached is :class:`Unavailable` (exit 4)."""
+def client_session(args, wait: float = 0.0, stop=None):
+    """A client-mode session for a command (``track``, ``record``, ``identify excite``),
+    waiting up to ``wait`` s for the router (or until ``stop`` is set): a router that cannot
+    be reached is :class:`Unavailable` (exit 4)."""
+    import logging
+
     from omniwheel.bridge.net import open_session
 
     try:
-        return open_session(args, mode="client")
+        session = open_session(args, mode="client", wait=wait, stop=stop)
     except ConnectionError as exc:
         raise Unavailable(str(exc)) from None
+    from omniwheel.bridge.keys import DEFAULT_ENDPOINT
+
+    secure = getattr(args, "secure", None)
+    logging.getLogger("omniwheel.bridge").info(
+        "connected to %s (client session%s)",
+        ", ".join(args.connect or ["the deployment's router" if secure else DEFAULT_ENDPOINT]),
+        f", secured by {secure}" if secure else "")
+    return session
 
 
 def _open_serial(device: str, rate: int):
@@ -97,7 +110,7 @@ def _firmware(args, robot) -> int:
         emu.run(stop)
     finally:
         port.close()
-    return 0
+    return stop.exit_code
 
 
 @session_errors
@@ -138,24 +151,24 @@ def cmd_robot_bridge(args) -> int:
         bridge.close()
         port.close()
         session.close()
-    return 0
+    return stop.exit_code
 
 
 @session_errors
 def cmd_up(args) -> int:
     from omniwheel.bridge.keys import DEFAULT_ENDPOINT
-    from omniwheel.bridge.net import install_shutdown
+    from omniwheel.bridge.net import install_shutdown, port_in_use
     from omniwheel.bridge.processes import Supervisor
 
     if args.fleet and args.secure:
         raise UsageError("--fleet and --secure exclude each other: a secured robot process "
                          "holds one robot's credentials")
-    load_robot(args.robot)  # a bad robot file is reported here, not by four children
+    robot = load_robot(args.robot)  # a bad robot file is reported here, not by four children
     if args.plant_robot:
         plant_robot = load_robot(args.plant_robot)
-        if plant_robot.n_wheels != load_robot(args.robot).n_wheels:
+        if plant_robot.n_wheels != robot.n_wheels:
             raise UsageError(f"--plant-robot {args.plant_robot}: {plant_robot.n_wheels} "
-                             "wheels, not the robot file's", "plant_robot")
+                             f"wheels, the robot file {robot.n_wheels}", "plant_robot")
     ids = args.id or ["r1"]
     if args.secure:
         from omniwheel.bridge.security import load_deployment
@@ -173,27 +186,39 @@ def cmd_up(args) -> int:
 
         endpoint = (args.listen or [DEFAULT_ENDPOINT])[0]
         check_exposure(zenoh_config(listen=[endpoint], mode="router"), args.insecure)
+    busy = port_in_use(endpoint)
+    if busy:
+        raise Unavailable(busy)
     stop = install_shutdown()
     sup = Supervisor(endpoint, ids=ids, robot_file=args.robot,
                      preset=args.preset, rate_factor=args.rate_factor, prefix=args.prefix,
                      log_dir=args.log_dir, secure=args.secure, insecure=args.insecure,
                      fleet=args.fleet, plant_robot_file=args.plant_robot)
+    print(f"omniwheel up: starting router, planner, plant and MPC of {', '.join(ids)} on "
+          f"{endpoint}" + (f", secured by {args.secure}" if args.secure else "") + " ...",
+          file=sys.stderr, flush=True)
     try:
-        sup.start()
+        services = sup.start(stop=stop)
     except RuntimeError as exc:
         raise Unavailable(str(exc)) from None
-    print(f"omniwheel up on {endpoint}" + (f", secured by {args.secure}" if args.secure else "")
-          + f": {', '.join(sup.children)}; Ctrl-C stops", flush=True)
+    if args.json:
+        print(json.dumps({"ready": True, "endpoint": endpoint, "secure": args.secure,
+                          "services": [{"name": n, "key": k} for n, k in services]}),
+              flush=True)
+    else:
+        print("omniwheel up: ready: " + ", ".join(f"{n} {k}" for n, k in services)
+              + "; Ctrl-C stops", flush=True)
     try:
         while not stop.wait(0.2):
-            for name, proc in sup.children.items():
-                if proc.poll() is not None:
-                    print(f"omniwheel up: {name} exited ({proc.returncode}); stopping",
-                          file=sys.stderr)
-                    stop.set()
+            dead = sup.dead()
+            if dead:
+                name, code = next(iter(dead.items()))
+                log = f" (its log: {args.log_dir}/{name}.log)" if args.log_dir else ""
+                raise Unavailable(f"{name} exited with status {code}{log}; stopped the "
+                                  "others")
     finally:
         sup.stop()
-    return 0
+    return stop.exit_code
 
 
 def register(sub, parser_class) -> None:
@@ -278,5 +303,6 @@ def register(sub, parser_class) -> None:
     up.add_argument("--plant-robot", metavar="FILE",
                     help="the robot file the plants simulate, where it is not --robot (a "
                          "robot unlike its file: try omniwheel identify on it)")
+    add_json(up, "print the ready line as JSON: every service and its key")
     add_zenoh(up)
     up.set_defaults(func=cmd_up, role="observer")
