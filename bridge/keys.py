@@ -3,11 +3,22 @@ line validates robot ids and builds keys before any session exists."""
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
-__all__ = ["DEFAULT_ENDPOINT", "DEFAULT_PREFIX", "Keys", "STATE_PERIOD"]
+__all__ = ["DEFAULT_ENDPOINT", "DEFAULT_PREFIX", "ENDPOINT_VARIABLE", "Keys", "STATE_PERIOD",
+           "default_endpoint"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"  # where ``omniwheel router`` listens by default
+#: the environment variable that moves the default endpoint of every command (a second
+#: deployment on one machine, a test on a free port): docs/cli.md
+ENDPOINT_VARIABLE = "OMNIWHEEL_ENDPOINT"
+
+
+def default_endpoint() -> str:
+    """Where the router listens and every process connects unless told otherwise:
+    ``$OMNIWHEEL_ENDPOINT``, else ``tcp/127.0.0.1:7447``."""
+    return os.environ.get(ENDPOINT_VARIABLE) or DEFAULT_ENDPOINT
 DEFAULT_PREFIX = "omniwheel"
 STATE_PERIOD = 0.01  # s between State messages (100 Hz) of the robot's clock
 

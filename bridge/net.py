@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
-from omniwheel.bridge.keys import DEFAULT_ENDPOINT, Keys
+from omniwheel.bridge.keys import DEFAULT_ENDPOINT, ENDPOINT_VARIABLE, Keys, default_endpoint
 
 if TYPE_CHECKING:
     from omniwheel.bridge.security import Deployment, Identity
@@ -78,7 +78,11 @@ def zenoh_config(connect=(), listen=(), config_file: str | None = None,
         if mode == "client":
             conf.insert_json5("transport/link/tx/lease", str(CLIENT_LEASE_MS))
         if not connect and mode != "router":
-            connect = [DEFAULT_ENDPOINT]
+            connect = [default_endpoint()]
+            try:
+                check_endpoint(connect[0])
+            except ValueError as exc:
+                raise ValueError(f"${ENDPOINT_VARIABLE}: {exc}") from None
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     if listen:

@@ -16,9 +16,9 @@ import threading
 import time
 
 import zenoh
+from omniwheel.bridge.keys import default_endpoint
 from omniwheel.bridge.net import (
     CLIENT_LEASE_MS,
-    DEFAULT_ENDPOINT,
     Keys,
     check_exposure,
     install_shutdown,
@@ -62,7 +62,7 @@ def run_router(args) -> int:
         conf = zenoh.Config.from_json5(json.dumps(doc))
         what = f"secured ({dep.transport}, {len(dep.ids)} robots: {', '.join(dep.ids)})"
     else:
-        listen = args.listen or [DEFAULT_ENDPOINT]
+        listen = args.listen or [default_endpoint()]
         conf = zenoh_config(args.connect, listen, args.zenoh_config, mode="router")
         check_exposure(conf, args.insecure)
         what = "unsecured"

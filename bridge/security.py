@@ -41,6 +41,20 @@ __all__ = ["ROLES", "Deployment", "Identity", "SecurityError", "acl_config", "gr
 
 DEPLOYMENT_VERSION = 1
 DEFAULT_SECURE_ENDPOINT = {"usrpwd": "tcp/127.0.0.1:7447", "tls": "tls/localhost:7447"}
+
+
+def default_secure_endpoint(transport: str) -> str:
+    """A new deployment's router endpoint: on the port of ``$OMNIWHEEL_ENDPOINT`` when set
+    (``bridge.keys.default_endpoint``), else 7447; ``tls/localhost`` for TLS."""
+    import os
+
+    from omniwheel.bridge.keys import ENDPOINT_VARIABLE
+
+    moved = os.environ.get(ENDPOINT_VARIABLE)
+    if not moved:
+        return DEFAULT_SECURE_ENDPOINT[transport]
+    port = endpoint_host(moved)[2]
+    return f"tls/localhost:{port}" if transport == "tls" else f"tcp/127.0.0.1:{port}"
 CERT_DAYS = 365
 _ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 ROUTER_STATS = "@router/stats"  # the router's counters (denied messages), under the prefix
@@ -401,7 +415,7 @@ def init_deployment(root, ids=("r1",), tls: bool = False, prefix: str = "omniwhe
         if not force:
             ids = list(dict.fromkeys([*old.ids, *ids]))
     endpoint = endpoint or (old.endpoint if old and not force else
-                            DEFAULT_SECURE_ENDPOINT[transport])
+                            default_secure_endpoint(transport))
     if not force and old is None and any((root / d).exists() for d in ("credentials", "tls",
                                                                            "secrets")):
         raise SecurityError(f"{root} holds secrets but no deployment.json: use --force to "

@@ -84,6 +84,20 @@ class RunResult:
                 "rms_position_error_m": float(np.sqrt(np.mean(e**2))),
                 "final_position_error_m": float(e[-1])}
 
+    def summary(self) -> str:
+        """One line for a reader: the run, its tracking errors against the plan and, closed
+        loop, the MPC's ticks."""
+        m = self.metrics()
+        text = (f"{self.name} ({self.mode}, seed {self.seed}, {self.t[-1]:.2f} s): RMS "
+                f"position error {1e3 * m['rms_position_error_m']:.2f} mm, max heading "
+                f"error {m['max_heading_error_deg']:.3f} deg, final position error "
+                f"{1e3 * m['final_position_error_m']:.2f} mm")
+        if self.ticks:
+            s = self.mpc_stats()
+            text += (f"; MPC: {s['ticks']} ticks, {s['failures']} without an accepted "
+                     f"solution, tick median {1e3 * s['solve_time_median_s']:.2f} ms")
+        return text
+
     def mpc_stats(self) -> dict:
         total = np.array([tk.timings.get("total", np.nan) for tk in self.ticks])
         return {"solve_time_median_s": float(np.nanmedian(total)) if total.size else None,
@@ -196,9 +210,14 @@ def run_closed_loop(robot: Robot, request, *, seed: int = 0, preset: str = "real
 def run_open_loop(robot: Robot, request, *, seed: int = 0, preset: str = "realistic",
                   trajectory: Trajectory | None = None, planner: Planner | None = None,
                   dt: float = 0.02, name: str = "", fault: Fault | None = None) -> RunResult:
-    """Send the eq. 6 wheel speeds of the nominal motion, measured against the plan."""
+    """Send the eq. 6 wheel speeds of the nominal motion, measured against the plan (the
+    paper's line and circle tasks: the others have no nominal body velocity to send)."""
     if not isinstance(request, PlanRequest):
         request = parse_request(request)
+    if request.task.type not in ("line", "circle"):
+        raise ValueError(f"an open-loop run sends the nominal motion of a line or circle task "
+                         f"(eq. 6), and a {request.task.type} task has none: track it closed "
+                         "loop (run_closed_loop)")
     traj = trajectory or (planner or Planner(robot)).plan(request)
     from omniwheel.mpc.reference import Reference
 

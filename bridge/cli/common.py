@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any, NoReturn
 
-from omniwheel.bridge.keys import DEFAULT_ENDPOINT, DEFAULT_PREFIX, Keys
+from omniwheel.bridge.keys import DEFAULT_PREFIX, Keys, default_endpoint
 
 __all__ = ["CliError", "ExitCode", "UsageError", "CliParser", "RunProgress", "add_json",
            "add_progress", "add_robot", "add_wait", "add_zenoh", "emit", "load_robot",
@@ -249,7 +249,8 @@ def add_progress(p: argparse.ArgumentParser) -> None:
 def add_zenoh(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("zenoh")
     g.add_argument("--connect", metavar="ENDPOINT", action="append", default=[],
-                   help=f"endpoint to connect to (repeatable; default {DEFAULT_ENDPOINT})")
+                   help=f"endpoint to connect to (repeatable; default {default_endpoint()}, "
+                        "or $OMNIWHEEL_ENDPOINT)")
     g.add_argument("--listen", metavar="ENDPOINT", action="append", default=[],
                    help="endpoint to listen on (repeatable)")
     g.add_argument("--zenoh-config", metavar="FILE.json5",

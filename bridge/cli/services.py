@@ -57,12 +57,12 @@ def client_session(args, wait: float = 0.0, stop=None):
         session = open_session(args, mode="client", wait=wait, stop=stop)
     except ConnectionError as exc:
         raise Unavailable(str(exc)) from None
-    from omniwheel.bridge.keys import DEFAULT_ENDPOINT
+    from omniwheel.bridge.keys import default_endpoint
 
     secure = getattr(args, "secure", None)
     logging.getLogger("omniwheel.bridge").info(
         "connected to %s (client session%s)",
-        ", ".join(args.connect or ["the deployment's router" if secure else DEFAULT_ENDPOINT]),
+        ", ".join(args.connect or ["the deployment's router" if secure else default_endpoint()]),
         f", secured by {secure}" if secure else "")
     return session
 
@@ -156,7 +156,7 @@ def cmd_robot_bridge(args) -> int:
 
 @session_errors
 def cmd_up(args) -> int:
-    from omniwheel.bridge.keys import DEFAULT_ENDPOINT
+    from omniwheel.bridge.keys import default_endpoint
     from omniwheel.bridge.net import install_shutdown, port_in_use
     from omniwheel.bridge.processes import Supervisor
 
@@ -184,7 +184,7 @@ def cmd_up(args) -> int:
     else:
         from omniwheel.bridge.net import check_exposure, zenoh_config
 
-        endpoint = (args.listen or [DEFAULT_ENDPOINT])[0]
+        endpoint = (args.listen or [default_endpoint()])[0]
         check_exposure(zenoh_config(listen=[endpoint], mode="router"), args.insecure)
     busy = port_in_use(endpoint)
     if busy:
@@ -234,7 +234,7 @@ def register(sub, parser_class) -> None:
         p.set_defaults(func=func, role=role)
         return p
 
-    service("router", "a Zenoh router (default on tcp/127.0.0.1:7447)",
+    service("router", "a Zenoh router (default on tcp/127.0.0.1:7447, or $OMNIWHEEL_ENDPOINT)",
             "A Zenoh router: the rendezvous of every process (with --secure, the deployment's "
             "access control).", cmd_router, robot=False, robot_id_default=None)
     pl = service("plant", "the simulated robot as a process (or its firmware, --serial)",
