@@ -168,7 +168,7 @@ def secure_config(args, identity=None) -> tuple[zenoh.Config, Deployment, Identi
 
 
 def open_session(args, mode: str = "peer", identity=None, wait: float = 0.0,
-                 stop: threading.Event | None = None) -> zenoh.Session:
+                 stop: threading.Event | None = None, on_wait=None) -> zenoh.Session:
     """The session of a command: secured (a client of the router, with this process'
     credentials) with ``--secure``, else ``mode`` as the module doc says. A client waits up
     to ``wait`` s for its router (or until ``stop`` is set)."""
@@ -178,7 +178,7 @@ def open_session(args, mode: str = "peer", identity=None, wait: float = 0.0,
         return open_secure(args, identity, SERVICE_WAIT, stop)
     conf = zenoh_config(args.connect, args.listen, args.zenoh_config, mode)
     check_exposure(conf, getattr(args, "insecure", False))
-    return open_client(conf, wait, stop) if mode == "client" else zenoh.open(conf)
+    return open_client(conf, wait, stop, on_wait) if mode == "client" else zenoh.open(conf)
 
 
 def open_secure(args, identity=None, wait: float = 0.0, stop: threading.Event | None = None,
@@ -213,11 +213,12 @@ def open_secure(args, identity=None, wait: float = 0.0, stop: threading.Event | 
             time.sleep(0.1)
 
 
-def open_client(conf: zenoh.Config, wait: float = 0.0, stop: threading.Event | None = None
-                ) -> zenoh.Session:
+def open_client(conf: zenoh.Config, wait: float = 0.0, stop: threading.Event | None = None,
+                on_wait=None) -> zenoh.Session:
     """Open a client-mode session. A client needs its router at once (a peer keeps trying in
     the background): retried for ``wait`` seconds, then ConnectionError saying what answers
-    at the endpoints (:func:`explain_endpoint`); KeyboardInterrupt once ``stop`` is set."""
+    at the endpoints (:func:`explain_endpoint`); KeyboardInterrupt once ``stop`` is set.
+    ``on_wait(endpoints)`` is called once when the first attempt failed and it waits."""
     deadline = time.monotonic() + wait
     while True:
         try:
@@ -225,6 +226,9 @@ def open_client(conf: zenoh.Config, wait: float = 0.0, stop: threading.Event | N
         except zenoh.ZError as exc:
             if stop is not None and stop.is_set():
                 raise KeyboardInterrupt from None
+            if on_wait is not None and time.monotonic() < deadline:
+                on_wait(json.loads(conf.get_json("connect/endpoints")))
+                on_wait = None
             if time.monotonic() >= deadline:
                 endpoints = json.loads(conf.get_json("connect/endpoints"))
                 waited = f" (waited {wait:.0f} s)" if wait >= 1 else ""

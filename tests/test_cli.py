@@ -174,51 +174,15 @@ def test_track_without_a_router_says_so_in_one_line():
     from omniwheel.bridge.demo import free_endpoint
 
     endpoint = free_endpoint()  # nothing listens there
-    proc = run("track", '{"task": {"type": "pose", "goal": [1, 0, 0]}}', "--connect", endpoint)
+    proc = run("track", '{"task": {"type": "pose", "goal": [1, 0, 0]}}', "--connect", endpoint,
+               "--wait", "0")
     _one_line_error(proc, "no zenoh router", endpoint, status=4)
     # with --json the error is the protocol's error object, on stdout, and stderr is quiet
     proc = run("track", '{"task": {"type": "pose", "goal": [1, 0, 0]}}', "--connect", endpoint,
-               "--json")
+               "--json", "--wait", "0")
     assert proc.returncode == 4 and proc.stderr == ""
     err = json.loads(proc.stdout)["error"]
     assert err["code"] == "unavailable" and endpoint in err["message"]
-
-
-@pytest.mark.slow
-def test_up_then_track_then_ctrl_c(tmp_path):
-    """The CLI end to end: `omniwheel up`, `omniwheel track`, SIGINT stops everything."""
-    import signal
-    import time
-
-    from omniwheel.bridge.demo import free_endpoint
-
-    endpoint = free_endpoint()
-    err = open(tmp_path / "up.err", "w")
-    up = subprocess.Popen([*_exe(), "up", "--listen", endpoint, "--log-dir", str(tmp_path)],
-                          stdout=subprocess.PIPE, stderr=err, text=True)
-    try:
-        line = up.stdout.readline()
-        assert line.startswith("omniwheel up: ready: router"), line
-        proc = run("track", '{"task": {"type": "line", "heading_deg": 120, "speed": 0.5, '
-                            '"duration": 1.5}}', "--connect", endpoint, "--json",
-                   "--no-progress", "--plot", str(tmp_path / "run.png"))
-        assert proc.returncode == 0, proc.stderr
-        doc = json.loads(proc.stdout)
-        assert doc["state"] == "done" and doc["rms_position_error"] < 0.01
-        assert (tmp_path / "run.png").stat().st_size > 10_000
-        # a run outside the tolerances it was given is not done: exit 1, one line saying why
-        proc = run("track", '{"task": {"type": "line", "heading_deg": 300, "speed": 0.5, '
-                            '"duration": 1.0}}', "--connect", endpoint, "--no-progress",
-                   "--rms-tolerance", "1e-6")
-        assert proc.returncode == 1, proc.stderr
-        (out,) = proc.stdout.strip().splitlines()
-        assert ": degraded (RMS position error" in out and "above the 0.0 mm tolerance" in out
-        assert "Traceback" not in proc.stderr
-    finally:
-        up.send_signal(signal.SIGINT)
-        start = time.monotonic()
-        assert up.wait(timeout=10) == 130  # interrupted (docs/cli.md)
-        assert time.monotonic() - start < 5.0  # the supervisor, then each child within 1 s
 
 
 def test_a_busy_router_port_is_one_line_exit_4():

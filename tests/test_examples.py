@@ -274,9 +274,13 @@ def test_robot_file_example_loads(example, robot_table):
     """The excerpt over the shipped robot file (its wheels replace the first ones) is a
     valid robot file: every field it names exists, every value it gives is accepted."""
     import copy
-    import tomllib
 
     import numpy as np
+
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # pragma: no cover
+        import tomli as tomllib
 
     from omniwheel.plant.robot import load_robot, robot_from_dict
 

@@ -3,11 +3,18 @@
 from __future__ import annotations
 
 import math
+import sys
+from importlib import resources
 
 import numpy as np
 import pytest
 
-from omniwheel.plant.robot import RobotFileError, load_robot, robot_from_dict
+from omniwheel.plant.robot import DEFAULT_ROBOT, RobotFileError, load_robot, robot_from_dict
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
 
 # Eq. 6 of the paper, rows = wheels 1..4, columns = v1, v2, omega.
 EQ6 = np.array([
@@ -47,9 +54,11 @@ def test_default_robot_matches_the_papers_geometry(robot):
         assert abs(np.dot(w.roller, [math.cos(ang_a), math.sin(ang_a)])) == pytest.approx(1.0)
 
 
-def test_a_three_wheel_omni_robot_is_a_valid_description(table):
-    """The model is general: a kiwi drive with plain omniwheels (rollers in the wheel plane)."""
-    L, h = 0.2, 0.03
+def three_wheel_table(L: float = 0.2, h: float = 0.03) -> dict:
+    """The shipped robot file with three plain omniwheels in place of its four Mecanum ones:
+    a kiwi drive, axles radial at ``L`` [m], radius ``h`` [m], rollers in the wheel plane."""
+    text = resources.files("omniwheel.plant.robots").joinpath(f"{DEFAULT_ROBOT}.toml")
+    table = tomllib.loads(text.read_text())
     wheels = []
     for k in range(3):
         a = 2 * math.pi * k / 3
@@ -59,7 +68,13 @@ def test_a_three_wheel_omni_robot_is_a_valid_description(table):
         wheels.append(dict(table["wheels"][0], name=f"w{k}", position=r, axis=n, roller=tau,
                            radius=h))
     table["wheels"] = wheels
-    robot = robot_from_dict(table)
+    return table
+
+
+def test_a_three_wheel_omni_robot_is_a_valid_description():
+    """The model is general: a kiwi drive with plain omniwheels (rollers in the wheel plane)."""
+    L, h = 0.2, 0.03
+    robot = robot_from_dict(three_wheel_table(L, h))
     K = robot.kinematic_matrix
     for k in range(3):
         a = 2 * math.pi * k / 3

@@ -53,8 +53,14 @@ def client_session(args, wait: float = 0.0, stop=None):
 
     from omniwheel.bridge.net import open_session
 
+    def waiting(endpoints):
+        if getattr(args, "json", False):  # stderr stays quiet for a machine reader
+            return
+        print(f"omniwheel: waiting up to {wait:g} s for the zenoh router at "
+              f"{', '.join(endpoints)} (--wait)", file=sys.stderr, flush=True)
+
     try:
-        session = open_session(args, mode="client", wait=wait, stop=stop)
+        session = open_session(args, mode="client", wait=wait, stop=stop, on_wait=waiting)
     except ConnectionError as exc:
         raise Unavailable(str(exc)) from None
     from omniwheel.bridge.keys import default_endpoint
