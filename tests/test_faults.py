@@ -190,3 +190,103 @@ def test_a_failed_start_leaves_no_process_behind(tmp_path):
         sup.start(timeout=60)
     assert "router" in sup.children
     assert all(proc.poll() is not None for proc in sup.children.values())
+
+
+class FreezableLink:
+    """A TCP relay to a router that can go silent without closing (a network that is lost,
+    not a process that exits): while ``frozen``, nothing passes either way."""
+
+    def __init__(self, target: int):
+        import socket
+
+        self.target = target
+        self.frozen = threading.Event()
+        self.server = socket.socket()
+        self.server.bind(("127.0.0.1", 0))
+        self.server.listen()
+        self.endpoint = f"tcp/127.0.0.1:{self.server.getsockname()[1]}"
+        self.sockets = [self.server]
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self):
+        import socket
+
+        while True:
+            try:
+                near, _ = self.server.accept()
+            except OSError:
+                return
+            far = socket.create_connection(("127.0.0.1", self.target))
+            self.sockets += [near, far]
+            for a, b in ((near, far), (far, near)):
+                threading.Thread(target=self._pipe, args=(a, b), daemon=True).start()
+
+    def _pipe(self, a, b):
+        while True:
+            try:
+                data = a.recv(65536)
+            except OSError:
+                return
+            if not data:
+                return
+            while self.frozen.is_set():
+                time.sleep(0.05)
+            try:
+                b.sendall(data)
+            except OSError:
+                return
+
+    def close(self):
+        self.frozen.clear()
+        for s in self.sockets:
+            try:
+                s.close()
+            except OSError:
+                pass
+
+
+def test_a_client_that_loses_its_network_loses_its_run(deployment, robot):
+    """The client's session announces a short lease (net.CLIENT_LEASE_MS): when its network
+    goes silent, the router drops it, its liveliness token goes, and the MPC aborts the run
+    it owned: reason `client gone`, the wheels brought to rest."""
+    from omniwheel.bridge.net import CLIENT_LEASE_MS
+
+    sup, session, endpoint = deployment
+    link = FreezableLink(int(endpoint.rsplit(":", 1)[1]))
+    far = zenoh.open(zenoh_config([link.endpoint], mode="client"))
+    keys = Keys("r1")
+    finals, got = [], threading.Event()
+
+    def on_status(sample):
+        doc = json.loads(payload_bytes(sample))
+        if doc.get("state") in ("done", "degraded", "aborted"):
+            finals.append(doc)
+            got.set()
+
+    sub = session.declare_subscriber(keys.status, on_status)
+    log = StateLog(session, keys, robot.n_wheels)
+    done = threading.Event()
+
+    def client():
+        try:
+            track(far, keys, CIRCLE, robot.n_wheels, on_start=lambda r: started.set())
+        except Exception:  # its session is cut: what it says is not the point here
+            pass
+        done.set()
+
+    started = threading.Event()
+    threading.Thread(target=client, daemon=True).start()
+    try:
+        assert started.wait(60.0)
+        assert log.wait(lambda s: np.hypot(*s.velocity[:2]) > 0.3, 10.0) is not None
+        link.frozen.set()
+        assert got.wait(CLIENT_LEASE_MS / 1e3 + 10.0)  # bounded wait, not a timing claim
+        assert finals[0]["state"] == "aborted"
+        assert finals[0]["reason"].startswith("client gone"), finals[0]
+        with log.lock:
+            aborted_at = log.states[-1].stamp
+        assert log.wait(lambda s: s.stamp > aborted_at and wheels_at_rest(robot)(s), 10.0)
+    finally:
+        sub.undeclare()
+        link.close()
+        far.close()

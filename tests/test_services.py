@@ -231,6 +231,17 @@ def test_bad_track_requests_name_the_field(deployment, client_session):
                                           "rotate": True}}}, "plan.task.radius"),
         ({"version": 1, "colour": 1}, "colour"),
         ({"version": 2, "cancel": True}, "version"),
+        # a run's owner (extension): a live token of this robot's client key space, or none
+        ({"version": 1, "plan": {"task": {"type": "pose", "goal": [0.1, 0, 0]}},
+          "client": "omniwheel/r1/alive/client/nobody-holds-this"}, "client"),
+        ({"version": 1, "plan": {"task": {"type": "pose", "goal": [0.1, 0, 0]}},
+          "client": "omniwheel/r1/alive/mpc"}, "client"),
+        ({"version": 1, "plan": {"task": {"type": "pose", "goal": [0.1, 0, 0]}},
+          "client": "omniwheel/r2/alive/client/x"}, "client"),
+        ({"version": 1, "plan": {"task": {"type": "pose", "goal": [0.1, 0, 0]}},
+          "client": "omniwheel/r1/alive/client/x", "detach": True}, "detach"),
+        ({"version": 1, "plan": {"task": {"type": "pose", "goal": [0.1, 0, 0]}},
+          "run": "abc"}, "run"),
     ]
     for doc, field in cases:
         (reply,) = list(client_session.get(keys.track, payload=json.dumps(doc).encode(),
@@ -252,3 +263,23 @@ def test_a_trajectory_far_from_the_robot_is_refused(deployment, client_session):
                                              "obstacles": [{"type": "circle",
                                                             "center": [1, 0], "radius": 0.3}]})
     assert info.value.code == "infeasible"
+
+
+def test_a_cancel_names_its_run_and_cancels_no_other(deployment, client_session, robot):
+    """``{"cancel": true, "run": id}`` (extension) cancels that run only: a client whose run
+    is over cannot stop the next client's run by cancelling its own."""
+    from omniwheel.bridge.client import cancel_run
+
+    keys = Keys("r2")
+    seen = {}
+
+    def on_start(reply):
+        seen["other"] = cancel_run(client_session, keys, "not-this-run")
+        seen["own"] = cancel_run(client_session, keys, reply["run"])
+
+    report = track(client_session, keys, {"task": {"type": "line", "heading_deg": 0,
+                                                   "speed": 0.5, "duration": 2.0}},
+                   robot.n_wheels, on_start=on_start)
+    assert seen["other"] == {"version": 1, "run": None, "accepted": True, "cancelled": False}
+    assert seen["own"]["run"] == report.run and seen["own"]["cancelled"] is True
+    assert report.final["state"] == "aborted" and report.final["reason"] == "cancelled"
