@@ -20,7 +20,7 @@ import numpy as np
 
 from omniwheel.planner import PlanError
 
-__all__ = ["SHOWCASE", "describe", "free_endpoint", "plot_runs", "run_demo"]
+__all__ = ["SHOWCASE", "free_endpoint", "plot_runs", "run_demo"]
 
 SHOWCASE: list[tuple[str, dict]] = [
     ("circle with rotation (paper, Figure 10)",
@@ -68,36 +68,6 @@ def secure_endpoint(secure: str) -> str:
                          f"has not: add it with `omniwheel secure init {secure} --id r1`")
     port = free_endpoint().rsplit(":", 1)[1]
     return f"tls/localhost:{port}" if dep.tls else f"tcp/127.0.0.1:{port}"
-
-
-def describe(request: dict) -> str:
-    """A short title naming the manoeuvre of a PlanRequest object, for plots and lines."""
-    task = request.get("task", {})
-    kind = task.get("type")
-    if kind == "circle":
-        what = (f"circle R = {task.get('radius')} m at {task.get('speed')} m/s, "
-                + ("with rotation" if task.get("rotate") else "constant orientation")
-                + (f", {task['laps']} laps" if task.get("laps", 1) != 1 else ""))
-    elif kind == "line":
-        what = (f"line at {task.get('heading_deg')} deg, {task.get('speed')} m/s for "
-                f"{task.get('duration')} s")
-    elif kind == "pose":
-        goal = task.get("goal", [0, 0, 0])
-        what = f"pose to ({goal[0]:g} m, {goal[1]:g} m, {goal[2]:g} rad)"
-    elif kind == "waypoints":
-        what = f"{len(task.get('points', []))} waypoints"
-    else:
-        what = str(kind)
-    obstacles = len(request.get("obstacles", []))
-    if obstacles:
-        what += f" past {obstacles} obstacle{'s' if obstacles > 1 else ''}"
-    objective = request.get("objective")
-    if objective == "time" or (objective is None and kind in ("pose", "waypoints")):
-        what += ", minimum time"
-    elif objective == "energy":
-        what += ", least copper loss" + (f" in {task['duration']:g} s"
-                                         if task.get("duration") else "")
-    return what
 
 
 def run_demo(robot, out: str = "demo.png", endpoint: str | None = None,
@@ -182,21 +152,20 @@ def _line(row: dict) -> str:
 
 
 def plot_runs(robot, reports, out) -> None:
-    """One column per tracked run: the plan and the robot's path (over Zenoh) with start,
-    goal, obstacles, footprints and travel direction; below it the position and heading
-    errors over the run."""
+    """One column per tracked run ``(title, request, report)``: the robot's path (over Zenoh)
+    with the plan dashed on top, start, goal, obstacles, footprints and travel direction;
+    below it the position and heading errors against the plan over the run."""
     from matplotlib.figure import Figure
 
     from omniwheel.planner.plots import below, draw_errors, draw_path
     from omniwheel.planner.request import parse_request
 
-    fig = Figure(figsize=(6 * len(reports), 7.5), layout="constrained")
-    grid = fig.add_gridspec(2, len(reports), height_ratios=(3, 1))
+    fig = Figure(figsize=(6.5 * len(reports), 7.0), layout="constrained")
+    grid = fig.add_gridspec(2, len(reports), height_ratios=(2.6, 1))
     for i, (title, request, report) in enumerate(reports):
         ax = fig.add_subplot(grid[0, i])
         traj = report.trajectory
         req = parse_request({**request, "start": {"pose": list(traj.pose[0])}})
-        ax.plot(traj.pose[:, 0], traj.pose[:, 1], "k--", lw=1, label="plan")
         keep = (report.path_t >= report.t0) & (report.path_t <= report.t0 + traj.duration
                                                + 0.05) if len(report.path) else []
         if len(report.path) and np.any(keep):
@@ -204,9 +173,10 @@ def plot_runs(robot, reports, out) -> None:
         else:
             draw_path(ax, robot, traj, req, label="plan (no states received)", color="0.3")
         f = report.final
-        ax.set_title(f"{title}\n{f.get('state')}: RMS {1e3 * (f.get('rms_position_error') or 0):.1f}"
-                     f" mm, max heading {math.degrees(f.get('max_heading_error') or 0):.2f} deg",
-                     fontsize=9)
+        state = "cancelled" if getattr(report, "cancelled", False) else f.get("state")
+        ax.set_title(f"{title}\n{state}: RMS position error "
+                     f"{1e3 * (f.get('rms_position_error') or 0):.1f} mm, max heading error "
+                     f"{math.degrees(f.get('max_heading_error') or 0):.2f} deg", fontsize=9)
         below(ax)
         err = fig.add_subplot(grid[1, i])
         if len(report.path):

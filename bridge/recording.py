@@ -387,50 +387,127 @@ def read_recording(path: str | Path) -> Recording:
 
 
 def plot_recording(rec: Recording, out: str | Path) -> None:
-    """The recording at a glance: the path against the plan, wheel speeds (setpoints dashed
-    against measured), motor currents, and the run's tracking errors from its statuses."""
+    """The recording at a glance, on the robot's clock: the path with the plan dashed on top,
+    start, goal or waypoints and obstacles (from the recorded request, else the plan's end);
+    each wheel's speed (setpoints dashed) and motor current; the run's position [mm] and
+    heading [deg] errors from its statuses; the run's span marked."""
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(12, 8), layout="constrained")
+    from omniwheel.planner.plots import draw_plan, draw_scene, wheel_style
+
+    fig = Figure(figsize=(13, 8), layout="constrained")
     grid = fig.add_gridspec(3, 2, width_ratios=(1, 1.4))
     ax = fig.add_subplot(grid[:, 0])
-    plans = rec.messages.get("plan", [])
-    if plans:
-        pose = np.asarray(plans[-1][1].get("pose", []), float).reshape(-1, 3)
-        ax.plot(pose[:, 0], pose[:, 1], "k--", lw=1, label="plan")
     st = rec.states() if rec.count("state") else None
+    plan = _recorded_plan(rec)
     if st is not None:
-        ax.plot(st["pose"][:, 0], st["pose"][:, 1], lw=1.5, label="robot (recorded states)")
+        ax.plot(st["pose"][:, 0], st["pose"][:, 1], lw=1.8, color="C0",
+                label="robot (recorded states)", zorder=3)
+    request = _recorded_request(rec, plan)
+    start = st["pose"][0] if st is not None else (plan[0] if plan is not None else None)
+    draw_scene(ax, None, request, start=start)
+    if plan is not None:
+        draw_plan(ax, plan)
+        if request is None:
+            ax.plot(plan[-1, 0], plan[-1, 1], "x", color="C3", ms=9, mew=2,
+                    label="end of the plan", zorder=5)
     ax.set_aspect("equal", "datalim")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=2,
+              frameon=False)
     ax.set_title(f"{rec.path.name}: robot {rec.robot_id}"
                  + ("" if rec.complete else " (cut short)"), fontsize=9)
-    t0 = st["received"][0] if st is not None else 0.0
+    origin = st["t"][0] if st is not None else 0.0
     speeds = fig.add_subplot(grid[0, 1])
+    currents = fig.add_subplot(grid[1, 1], sharex=speeds)
+    errors = fig.add_subplot(grid[2, 1], sharex=speeds)
     if st is not None:
         for i, column in enumerate(st["wheel_speed"].T):
-            speeds.plot(st["received"] - t0, column, lw=1, color=f"C{i}", label=f"wheel {i + 1}")
+            speeds.plot(st["t"] - origin, column, lw=1, color=wheel_style(i)["color"],
+                        label=f"wheel {i + 1}")
+        for i, column in enumerate(st["wheel_current"].T):
+            color = wheel_style(i)["color"]
+            currents.plot(st["t"] - origin, column, lw=0.5, alpha=0.35, color=color)
+            mean = np.convolve(np.nan_to_num(column), np.ones(10) / 10, mode="same")
+            currents.plot(st["t"] - origin, mean, lw=1.2, color=color)
     if rec.count("setpoint"):
         sp = rec.setpoints()
         for i, column in enumerate(sp["wheel_speed"].T):
-            speeds.plot(sp["received"] - t0, column, "--", lw=0.8, color=f"C{i}")
-    speeds.set_ylabel("wheel speed [rad/s]\n(dashed: setpoints)")
-    speeds.legend(fontsize=7, ncol=4)
-    currents = fig.add_subplot(grid[1, 1], sharex=speeds)
-    if st is not None:
-        for i, column in enumerate(st["wheel_current"].T):
-            currents.plot(st["received"] - t0, column, lw=0.8, color=f"C{i}")
-    currents.set_ylabel("current [A]")
-    errors = fig.add_subplot(grid[2, 1], sharex=speeds)
-    status = [(t, d) for t, d in rec.messages.get("status", []) if "position_error" in d]
-    if status:
-        ts = np.array([t for t, _ in status]) - t0
-        errors.plot(ts, [1e3 * d["position_error"] for _, d in status], label="position [mm]")
-        errors.plot(ts, [math.degrees(d.get("heading_error", 0.0)) * 10 for _, d in status],
-                    label="heading [0.1 deg]")
-        errors.legend(fontsize=7)
-    errors.set_ylabel("tracking error")
-    errors.set_xlabel("time since the first state [s] (recorder's clock)")
+            speeds.plot(sp["t"] - origin, column, "--", lw=0.8, color=wheel_style(i)["color"])
+    speeds.plot([], [], "k--", lw=0.8, label="setpoints")
+    speeds.set_ylabel("wheel speed [rad/s]")
+    speeds.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    currents.set_ylabel("motor current [A]\n(bold: 0.1 s mean)")
+    _draw_status_errors(errors, rec, origin)
+    for panel in (speeds, currents, errors):
+        _mark_runs(panel, rec, origin)
+    errors.set_xlabel("t [s] on the robot's clock, from the first recorded state")
     fig.savefig(out, dpi=110)
+
+
+def _recorded_plan(rec: Recording) -> np.ndarray | None:
+    """The last recorded plan's poses (k, 3), or None."""
+    plans = rec.messages.get("plan", [])
+    if not plans:
+        return None
+    pose = np.asarray(plans[-1][1].get("pose", []), float).reshape(-1, 3)
+    return pose if len(pose) else None
+
+
+def _recorded_request(rec: Recording, plan: np.ndarray | None):
+    """The PlanRequest the recording was made for (its metadata, from the plan's start), or
+    None when it has none or it does not read."""
+    from omniwheel.planner.request import PlanError, parse_request
+
+    text = rec.metadata.get("omniwheel", {}).get("request")
+    if not text or plan is None:
+        return None
+    try:
+        doc = json.loads(text)
+        doc["start"] = {"pose": [float(v) for v in plan[0]]}
+        return parse_request(doc)
+    except (ValueError, TypeError, PlanError):
+        return None
+
+
+def _run_spans(rec: Recording) -> list[tuple[float, float]]:
+    """(t0, t0 + duration) of each recorded run on the robot's clock (its TrackReply)."""
+    out = []
+    for _, doc in rec.messages.get("track", []):
+        t0, duration = doc.get("t0"), doc.get("duration")
+        if isinstance(t0, (int, float)) and isinstance(duration, (int, float)):
+            out.append((float(t0), float(t0) + float(duration)))
+    return out
+
+
+def _mark_runs(ax, rec: Recording, origin: float) -> None:
+    for k, (a, b) in enumerate(_run_spans(rec)):
+        ax.axvspan(a - origin, b - origin, color="0.92", zorder=0,
+                   label="the run" if k == 0 else None)
+
+
+def _draw_status_errors(ax, rec: Recording, origin: float) -> None:
+    """Position [mm] (left) and heading [deg] (right) errors of the statuses, placed on the
+    robot's clock by their run's start (``t`` is the run's time)."""
+    from matplotlib.lines import Line2D
+
+    starts = {doc.get("run"): doc.get("t0") for _, doc in rec.messages.get("track", [])}
+    rows = [(starts.get(d.get("run")), d) for _, d in rec.messages.get("status", [])
+            if isinstance(d, dict) and "position_error" in d]
+    rows = [(t0 + d["t"], d) for t0, d in rows if isinstance(t0, (int, float))
+            and isinstance(d.get("t"), (int, float))]
+    ax.set_ylabel("position error [mm]", color="C0")
+    right = ax.twinx()
+    right.set_ylabel("heading error [deg]", color="C1")
+    if not rows:
+        ax.text(0.5, 0.5, "no run statuses recorded", transform=ax.transAxes, ha="center",
+                color="0.4")
+        return
+    t = np.array([t for t, _ in rows]) - origin
+    ax.plot(t, [1e3 * float(d["position_error"]) for _, d in rows], color="C0", lw=1.2)
+    right.plot(t, [math.degrees(float(d.get("heading_error") or 0.0)) for _, d in rows],
+               color="C1", lw=1.0, ls="--")
+    ax.legend(handles=[Line2D([], [], color="C0", label="position"),
+                       Line2D([], [], color="C1", ls="--", label="heading")],
+              fontsize=7, loc="upper left")

@@ -168,17 +168,21 @@ def plot_figures(results: list[ExperimentResult], robot: Robot, out: Path) -> li
         for i, res in enumerate(group):
             t = res.closed_loop[0].t
             th = _theory(res.name, np.r_[0.0, t])
-            ax.plot(th[:, 0], th[:, 1], "k--", lw=0.8, label="theoretical" if i == 0 else None)
             _band(ax, res.open_loop, "C3", "open loop (eq. 6), mean and 95 % band"
                   if i == 0 else None)
             _band(ax, res.closed_loop, "C0", "closed loop (MPC), mean and 95 % band"
                   if i == 0 else None)
-        ax.add_patch(Circle((0, 0), robot.body.footprint_radius, fill=False, color="0.5"))
+            # on top, dashed: where the closed loop lies on it, it still shows
+            ax.plot(th[:, 0], th[:, 1], color="k", ls=(0, (4, 3)), lw=0.9, zorder=6,
+                    label="theoretical" if i == 0 else None)
+        ax.add_patch(Circle((0, 0), robot.body.footprint_radius, fill=False, color="0.5",
+                            label="the robot's footprint at the start"))
         ax.set_aspect("equal")
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         ax.set_title(title)
-        ax.legend(loc="best", fontsize=8)
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=2, fontsize=8,
+                  frameon=False)
         path = out / fname
         fig.savefig(path, dpi=120)
         files.append(path)

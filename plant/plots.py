@@ -54,10 +54,11 @@ def plot_identification(fit, path) -> None:
                 label="the fit's model, run free for 0.5 s from each window's start")
         ax.set_ylabel(labels[row])
         if row == 0:
-            ax.legend(fontsize=8)
-            ax.set_title(f"{fit.samples} states over {fit.duration:.1f} s; residual RMS "
-                         + ", ".join(f"{v:.1e}" for v in fit.residual_rms["dynamic"]),
-                         fontsize=9)
+            ax.legend(fontsize=8, loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=2,
+                      frameon=False)
+    v1, v2, om = fit.residual_rms["dynamic"]
+    fig.suptitle(f"{fit.samples} states over {fit.duration:.1f} s; velocity residual RMS "
+                 f"{v1:.1e} m/s, {v2:.1e} m/s, {om:.1e} rad/s", fontsize=10)
     ax.set_xlabel("t [s]")
     est = fig.add_subplot(grid[:2, 1])
     names = list(fit.estimates)
@@ -70,10 +71,14 @@ def plot_identification(fit, path) -> None:
     est.invert_yaxis()
     est.set_xlabel("change from the robot file [%] (95 % interval)")
     wheel = fig.add_subplot(grid[2, 1])
-    k = slice(0, min(len(fit.measured_wheel_speed), 1500))
-    wheel.plot(fit.measured_wheel_speed[k, 0], lw=0.6, label="measured (wheel 1)")
-    wheel.plot(fit.predicted_wheel_speed[k, 0], lw=1.0, label="eq. 3 of the velocity")
-    wheel.set_xlabel("sample")
-    wheel.set_ylabel("rad/s")
-    wheel.legend(fontsize=7)
+    k = slice(0, min(len(fit.measured_wheel_speed), 1500))  # the first 15 s at 100 Hz
+    wheel.plot(t[k], fit.measured_wheel_speed[k, 0], lw=0.6, label="measured (wheel 1)")
+    wheel.plot(t[k], fit.predicted_wheel_speed[k, 0], lw=1.0,
+               label="eq. 3 of the measured velocity, fitted radii")
+    wheel.set_xlabel("t [s]")
+    wheel.set_ylabel("wheel speed [rad/s]")
+    wheel.legend(fontsize=7, loc="lower left", bbox_to_anchor=(0.0, 1.0), frameon=False,
+                 title="wheel speed residual RMS "
+                       + ", ".join(f"{v:.3f}" for v in fit.residual_rms["kinematic"])
+                       + " rad/s", title_fontsize=7)
     fig.savefig(path, dpi=110)

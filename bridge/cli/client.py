@@ -148,9 +148,10 @@ def _print_outcome(args, report) -> None:
 
 def _title(request: dict) -> str:
     """A plot title naming the manoeuvre of ``request``."""
-    from omniwheel.bridge.demo import describe
+    from omniwheel.planner.plots import describe
+    from omniwheel.planner.request import parse_request
 
-    return describe(request)
+    return describe(parse_request(request))
 
 
 @session_errors
