@@ -181,3 +181,27 @@ def track_at_once(session_of, requests: dict, wheels: int, timeout: float = 120.
     for t in threads:
         t.join(timeout=timeout)
     return reports, errors
+
+
+def assert_honest(final: dict, completes: bool = True) -> None:
+    """A run's final TrackStatus tells the truth: ``done`` only within the tolerances it
+    carries, ``degraded`` only outside them and naming the one missed, ``aborted`` naming
+    its cause (with ``completes``, a run that must not abort: the verdict is done or
+    degraded). This, not ``done``, is what a test over Zenoh asserts: accuracy on a busy
+    machine is a scheduling outcome, measured in benchmarks (BENCHMARKS.md)."""
+    import math
+
+    state, reason = final["state"], final.get("reason", "")
+    assert state in ("done", "degraded", "aborted"), final
+    if completes:
+        assert state != "aborted", final
+    if state == "aborted":
+        assert reason, final
+        return
+    rms, head = final["rms_position_error"], final["max_heading_error"]
+    assert math.isfinite(rms) and math.isfinite(head), final
+    tol = final["tolerances"]
+    within = rms <= tol["rms_position_error"] and head <= tol["max_heading_error"]
+    assert (state == "done") == within, final
+    if state == "degraded":
+        assert "above the" in reason and "tolerance" in reason, final

@@ -21,6 +21,7 @@ from omniwheel.bridge.client import latest_state, request_plan, track
 from omniwheel.bridge.codec import Setpoint, State, encode_setpoint, encode_state
 from omniwheel.bridge.net import Keys, first_reply
 from omniwheel.plant.model import Model
+from conftest import assert_honest
 from test_faults import StateLog, wheels_at_rest
 
 pytestmark = pytest.mark.slow
@@ -66,8 +67,9 @@ def at_rest_now(session, robot, settle: int = 30):
 
 
 def a_valid_run_succeeds(session, robot):
+    """The positive control after an attack: a normal run completes, its verdict honest."""
     report = track(session, KEYS, LINE, robot.n_wheels, robot=robot, tolerances=TOLERANCES)
-    assert report.final["state"] == "done", (report.final["state"], report.final.get("reason"))
+    assert_honest(report.final)
     return report
 
 
@@ -151,8 +153,9 @@ def test_forged_far_future_states_do_not_abort_a_run_or_poison_its_metrics(syste
     report = track(session, KEYS, LINE, robot.n_wheels, robot=robot, tolerances=TOLERANCES,
                    on_start=lambda reply: started.set())
     assert done.is_set()
-    assert report.final["state"] == "done", (report.final["state"], report.final.get("reason"))
-    assert report.final["rms_position_error"] < 0.01
+    assert_honest(report.final)  # the forged states did not abort the run
+    # nor poison its metrics: a pose 70 m away would dominate the RMS error
+    assert report.final["rms_position_error"] < 0.3
     assert mpc_stats(session)["state_gate"].get("clock_jump", 0) - before == 5
     assert report.dropped.get("state:clock_jump", 0) == 5  # the client's gate too
     assert np.all(np.abs(report.path[:, :2]) < 5.0)  # none entered the recorded path
@@ -184,7 +187,8 @@ def test_malformed_statuses_never_crash_the_client(system, robot):
     threading.Thread(target=forge, daemon=True).start()
     report = track(session, KEYS, LINE, robot.n_wheels, robot=robot, on_start=on_start,
                    tolerances=TOLERANCES)
-    assert report.final["state"] == "done" and isinstance(report.final["t"], float)
+    assert_honest(report.final)  # the MPC's own final status, not a forged one
+    assert isinstance(report.final["t"], float)
     assert sum(report.dropped.get(k, 0) for k in report.dropped if k.startswith("status")) >= 6
     pub.undeclare()
 

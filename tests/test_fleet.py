@@ -47,7 +47,7 @@ def test_a_fleet_refuses_what_does_not_fit(robot):
 def test_one_plant_process_serves_two_robots_over_zenoh(tmp_path_factory, robot):
     """`omniwheel up --fleet`: one plant process simulates r1 and r2 together; on the wire each
     is its own robot, and each tracks its own line at the same time as the other."""
-    from conftest import TWO_LINES, deployment_with_client, track_at_once
+    from conftest import TWO_LINES, assert_honest, deployment_with_client, track_at_once
 
     gen = deployment_with_client(tmp_path_factory, ids=["r1", "r2"], fleet=True)
     sup, session, _ = next(gen)
@@ -58,7 +58,7 @@ def test_one_plant_process_serves_two_robots_over_zenoh(tmp_path_factory, robot)
                                                                 "max_heading_error_deg": 1.0})
         assert not errors, errors
         for rid, report in reports.items():
-            assert report.ok, (rid, report.final["state"], report.final.get("reason"))
+            assert_honest(report.final)
         d1 = reports["r1"].path[-1, :2] - reports["r1"].trajectory.pose[0, :2]
         d2 = reports["r2"].path[-1, :2] - reports["r2"].trajectory.pose[0, :2]
         assert abs(d1[0]) > 0.8 and abs(d1[1]) < 0.05  # r1 along x

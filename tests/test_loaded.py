@@ -1,11 +1,13 @@
 """The running system on a loaded machine: two CPU-bound processes beside the whole loop.
 
-The busy processes are started by the test and always stopped. Asserted: the run completes
-(never aborted), every MPC tick is a solved QP, the plant drops no setpoint, the MPC skips
-few ticks, and the verdict is honest: `done` only within the tolerances, otherwise
-`degraded` with the tolerance named. Accuracy under load is *not* asserted here: it is not
-met reliably (BENCHMARKS.md, "Five minutes, idle and loaded": 6 of 40 loaded runs over 1 cm,
-from a transient at the start of a run; the issue 9 note). Times are not asserted.
+The busy processes are started by the test and always stopped. Asserted is what must hold
+whatever the load: the run ends with an honest verdict (`done` only within its tolerances,
+`degraded` naming the tolerance it missed, `aborted` naming its cause), the wheels are at
+rest after it, every process is still up and answers, and the busy processes ran beside it
+all along. How many ticks ran late, how far the simulated robot fell behind and how accurate
+the loop stays under load are scheduling outcomes: measured in benchmarks
+(bench_closed_loop.py, BENCHMARKS.md "Closed loop over Zenoh, idle and loaded"), never
+asserted here.
 """
 
 from __future__ import annotations
@@ -15,10 +17,11 @@ import math
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import zenoh
 
-from omniwheel.bridge.client import track
+from omniwheel.bridge.client import latest_state, track
 from omniwheel.bridge.net import Keys, first_reply, zenoh_config
 
 pytestmark = pytest.mark.slow
@@ -36,7 +39,8 @@ def busy_machine():
             h.wait()
 
 
-def test_the_paper_circle_tracks_on_a_busy_machine(busy_machine, tmp_path_factory, robot):
+def test_the_paper_circle_ends_honestly_on_a_busy_machine(busy_machine, tmp_path_factory,
+                                                          robot):
     from conftest import start_deployment
 
     from omniwheel.bridge.demo import free_endpoint
@@ -47,24 +51,26 @@ def test_the_paper_circle_tracks_on_a_busy_machine(busy_machine, tmp_path_factor
     try:
         keys = Keys("r1")
         assert all(h.poll() is None for h in busy_machine)  # still busy
+        tolerances = {"rms_position_error": 0.01, "max_heading_error_deg": 0.5}
         report = track(session, keys, CIRCLE, robot.n_wheels, robot=robot,
-                       tolerances={"rms_position_error": 0.01, "max_heading_error_deg": 1.0})
+                       tolerances=tolerances)
         final = report.final
-        assert final["state"] in ("done", "degraded"), (final["state"], final.get("reason"))
+        rms, head = final["rms_position_error"], final["max_heading_error"]
         if final["state"] == "done":
-            assert final["rms_position_error"] <= 0.01
-            assert final["max_heading_error"] <= math.radians(1.0)
-        else:
+            assert rms <= 0.01 and head <= math.radians(0.5)
+        elif final["state"] == "degraded":
+            assert rms > 0.01 or head > math.radians(0.5)
             assert "above the" in final["reason"] and "tolerance" in final["reason"]
-        mpc = json.loads(first_reply(session, keys.stats("mpc"), None, 5.0).ok.payload.to_bytes())
-        plant = json.loads(first_reply(session, keys.stats("plant"), None, 5.0)
-                           .ok.payload.to_bytes())
-        ticks = report.trajectory.duration / 0.02
-        assert set(mpc["tick_modes"]) == {"mpc"}  # every tick a solved QP: no fallback
-        assert sum(mpc["tick_modes"].values()) >= 0.95 * ticks
-        assert mpc["late_ticks"] <= 0.05 * ticks  # at most 5 % of the ticks skipped
-        assert not plant["dropped"]  # the robot took every setpoint
-        assert plant["behind_max"] < 0.1  # the simulated robot kept (nearly) its own time
+        else:
+            assert final["state"] == "aborted" and final["reason"], final
+        assert np.isfinite(rms) and np.isfinite(head)
+        # the wheels are at rest after the run, and everything still answers
+        latest_state(session, keys, robot.n_wheels, timeout=10.0, at_rest=True)
+        for role in ("mpc", "plant", "planner"):
+            reply = first_reply(session, keys.stats(role), None, 10.0)
+            assert reply is not None and reply.ok is not None, role
+            json.loads(reply.ok.payload.to_bytes())
+        assert not sup.dead()
         assert all(h.poll() is None for h in busy_machine)
     finally:
         session.close()

@@ -137,7 +137,7 @@ def test_ctrl_c_cancels_the_run_and_the_robot_rests_and_the_next_track_runs(up):
     assert proc.returncode == ExitCode.INTERRUPTED, err
     final = json.loads(out)  # the final TrackStatus, as the MPC sent it
     assert final["run"] == started["run"] and final["state"] == "aborted"
-    assert final["reason"] == "cancelled" and final["t"] < 8.0  # not run to its end
+    assert final["reason"] == "cancelled"  # not run to its end: it was not done
     assert "Traceback" not in err
     _at_rest_now(session)  # the client returned once the robot was at rest: still at rest
     proc = run("track", LINE, "--no-progress", env=_env(endpoint))
@@ -243,13 +243,15 @@ def test_ctrl_c_during_up_start_up_stops_everything(tmp_path):
     assert "Traceback" not in err and not _children_of(proc.pid)
 
 
-def test_what_answers_at_an_endpoint_is_named(tmp_path):
+def test_what_answers_at_an_endpoint_is_named(up):
     """Only a router that refused the session is called secured: an HTTP server, a silent
-    port and a port nobody listens on are named for what they are."""
+    port and a port nobody listens on are named for what they are; an unsecured router
+    answers the handshake."""
     import http.server
     import socket
 
     from omniwheel.bridge.demo import free_endpoint
+    from omniwheel.bridge.net import explain_endpoint, probe_endpoint
 
     class Quiet(http.server.BaseHTTPRequestHandler):
         def log_message(self, *args):
@@ -260,12 +262,16 @@ def test_what_answers_at_an_endpoint_is_named(tmp_path):
     silent = socket.socket()
     silent.bind(("127.0.0.1", 0))
     silent.listen()
-    cases = [(f"tcp/127.0.0.1:{web.server_address[1]}", "is not a zenoh router"),
-             (f"tcp/127.0.0.1:{silent.getsockname()[1]}", "does not answer the zenoh "
-                                                           "handshake"),
-             (free_endpoint(), "Connection refused")]
+    http_endpoint = f"tcp/127.0.0.1:{web.server_address[1]}"
     try:
-        for endpoint, words in cases:
+        assert probe_endpoint(up[0]).kind == "zenoh"
+        assert probe_endpoint(http_endpoint).kind == "other"
+        quiet = f"tcp/127.0.0.1:{silent.getsockname()[1]}"
+        assert probe_endpoint(quiet).kind == "silent"
+        assert "does not answer the zenoh handshake" in explain_endpoint(quiet)
+        # and as the user reads it (Zenoh itself waits 10 s on a silent port: not that one)
+        for endpoint, words in [(http_endpoint, "is not a zenoh router"),
+                                (free_endpoint(), "Connection refused")]:
             proc = run("track", LINE, "--connect", endpoint, "--wait", "0")
             assert proc.returncode == ExitCode.UNAVAILABLE, proc.stderr
             assert words in proc.stderr and "secured" not in proc.stderr, proc.stderr

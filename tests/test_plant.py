@@ -44,7 +44,7 @@ def test_realistic_open_loop_heading_drift_at_210_degrees(robot, record_property
         plant = Plant(robot, "realistic", seed=seed)
         _, rows = plant.trajectory(plant.initial_state(), line_setpoints(robot, 210), DURATION)
         drifts.append(np.degrees(np.max(np.abs(rows[:, 2]))))
-    record_property("heading_drift_210_deg", drifts)
+    record_property("heading_drift_210_deg", [float(d) for d in drifts])
     with capsys.disabled():
         print(f"\nrealistic open-loop heading drift at 210 deg, seeds 0-2: "
               f"{', '.join(f'{d:.3f}' for d in drifts)} deg (real robot: 8 deg)", end="")
