@@ -57,10 +57,29 @@ def manoeuvre(robot, planner):
     return excitation(planner)
 
 
+_RUNS: dict = {}
+
+
 def excitation_run(robot, manoeuvre, plant_robot, seed):
-    run = run_closed_loop(robot, REST, trajectory=manoeuvre, plant_robot=plant_robot,
-                          sample_period=0.01, seed=seed)
-    return Measurements.from_states(run.samples)
+    """The excitation tracked in-process on ``plant_robot`` (seed ``seed``), as a recording
+    would hold it; each (plant, seed) simulated once per session (34 s of MPC and plant)."""
+    key = (repr(plant_robot), seed)
+    if key not in _RUNS:
+        run = run_closed_loop(robot, REST, trajectory=manoeuvre, plant_robot=plant_robot,
+                              sample_period=0.01, seed=seed)
+        _RUNS[key] = Measurements.from_states(run.samples)
+    return _RUNS[key]
+
+
+_FITS: dict = {}
+
+
+def fit_of(robot, manoeuvre, plant_robot, seed):
+    """``identify`` of :func:`excitation_run`, once per (plant, seed)."""
+    key = (repr(plant_robot), seed)
+    if key not in _FITS:
+        _FITS[key] = identify(robot, excitation_run(robot, manoeuvre, plant_robot, seed))
+    return _FITS[key]
 
 
 def test_the_manoeuvre_keeps_the_limits_and_returns_home(robot, manoeuvre):
@@ -111,7 +130,7 @@ def test_recovers_the_true_parameters(robot, manoeuvre, seed):
     """The issue's goal: inertia and radius within 3 %, friction within 10 %, on a realistic
     plant (per-wheel spreads, encoder quantisation, noise) of three seeds."""
     true = true_robot(robot)
-    fit = identify(robot, excitation_run(robot, manoeuvre, true, seed))
+    fit = fit_of(robot, manoeuvre, true, seed)
     truth = truth_of(robot, true, seed)
     assert set(fit.estimates) == set(parameter_names(robot.n_wheels))
     est = {k: e.value for k, e in fit.estimates.items()}
@@ -132,7 +151,7 @@ def test_the_fitted_robot_tracks_at_least_twice_as_well(robot, planner, manoeuvr
     """A time-optimal plan of the fitted robot, tracked on the true plant, against the same
     task planned and controlled with the robot file."""
     true = true_robot(robot)
-    fit = identify(robot, excitation_run(robot, manoeuvre, true, seed=1))
+    fit = fit_of(robot, manoeuvre, true, 1)
     task = {"task": {"type": "pose", "goal": [1.0, -0.5, -1.5]}}
     nominal = run_closed_loop(robot, task, plant_robot=true, seed=11, planner=planner)
     fitted = run_closed_loop(fit.robot, task, plant_robot=true, seed=11)
@@ -177,7 +196,7 @@ def test_refuses_what_it_cannot_fit(robot, manoeuvre):
     except IdentificationError as exc:
         assert any(name in str(exc) for name in parameter_names(robot.n_wheels))
     else:  # determined after all: then its intervals must be wider than the full run's
-        full = identify(robot, data)
+        full = fit_of(robot, manoeuvre, true_robot(robot), 1)
         assert fit.estimates["rotor_inertia"].ci95 > full.estimates["rotor_inertia"].ci95
 
 
