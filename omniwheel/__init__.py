@@ -38,7 +38,7 @@ _EXPORTS = {
     "Plant": "omniwheel.plant.simulator",
     "Preset": "omniwheel.plant.simulator",
     "Planner": "omniwheel.planner.core",
-    "PlannerOptions": "omniwheel.planner.core",
+    "PlannerOptions": "omniwheel.planner.options",
     "PlanError": "omniwheel.planner.request",
     "PlanRequest": "omniwheel.planner.request",
     "parse_request": "omniwheel.planner.request",
@@ -63,7 +63,8 @@ if TYPE_CHECKING:
     from omniwheel.mpc.controller import Mpc, MpcSettings
     from omniwheel.mpc.scenario import RunResult, run_closed_loop, run_open_loop
     from omniwheel.planner.checker import check_trajectory
-    from omniwheel.planner.core import Planner, PlannerOptions
+    from omniwheel.planner.core import Planner
+    from omniwheel.planner.options import PlannerOptions
     from omniwheel.planner.request import PlanError, PlanRequest, parse_request
     from omniwheel.planner.trajectory import Trajectory
     from omniwheel.plant.model import Model, model_for

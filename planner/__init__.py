@@ -3,13 +3,56 @@
     from omniwheel.planner import Planner, parse_request, check_trajectory
 """
 
-from omniwheel.planner.checker import Violation, check_trajectory
-from omniwheel.planner.core import Planner, PlannerOptions
-from omniwheel.planner.limits import EffectiveLimits, limits_for
-from omniwheel.planner.request import PlanError, PlanRequest, parse_request
-from omniwheel.planner.trajectory import Control, SolverStats, Trajectory
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+_EXPORTS = {
+    "Violation": "omniwheel.planner.checker",
+    "check_trajectory": "omniwheel.planner.checker",
+    "Planner": "omniwheel.planner.core",
+    "PlannerOptions": "omniwheel.planner.options",
+    "EffectiveLimits": "omniwheel.planner.limits",
+    "limits_for": "omniwheel.planner.limits",
+    "PlanError": "omniwheel.planner.request",
+    "PlanRequest": "omniwheel.planner.request",
+    "parse_request": "omniwheel.planner.request",
+    "Control": "omniwheel.planner.trajectory",
+    "SolverStats": "omniwheel.planner.trajectory",
+    "Trajectory": "omniwheel.planner.trajectory",
+}
 
 __all__ = [
-    "Control", "EffectiveLimits", "PlanError", "PlanRequest", "Planner", "PlannerOptions",
-    "SolverStats", "Trajectory", "Violation", "check_trajectory", "limits_for", "parse_request",
+    "Control",
+    "EffectiveLimits",
+    "PlanError",
+    "PlanRequest",
+    "Planner",
+    "PlannerOptions",
+    "SolverStats",
+    "Trajectory",
+    "Violation",
+    "check_trajectory",
+    "limits_for",
+    "parse_request",
 ]
+
+if TYPE_CHECKING:
+    from omniwheel.planner.checker import Violation, check_trajectory
+    from omniwheel.planner.core import Planner
+    from omniwheel.planner.options import PlannerOptions
+    from omniwheel.planner.limits import EffectiveLimits, limits_for
+    from omniwheel.planner.request import PlanError, PlanRequest, parse_request
+    from omniwheel.planner.trajectory import Control, SolverStats, Trajectory
+
+
+def __getattr__(name: str) -> Any:
+    """The names above load on first use: importing one module of the package (the client's
+    message models, say) does not import the solvers."""
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value

@@ -142,6 +142,21 @@ def start_deployment(endpoint, tmp_path_factory, **kw):
     return sup
 
 
+@pytest.fixture(scope="session")
+def shared_deployment(tmp_path_factory):
+    """One deployment of robots r1 and r2 on a free loopback port for every test that only
+    uses it (runs, requests, recordings): (supervisor, endpoint). It is stopped at the end,
+    every process with status 0. A test that kills, stops or floods its processes starts its
+    own (start_deployment)."""
+    from omniwheel.bridge.demo import free_endpoint as pick
+
+    endpoint = pick()
+    sup = start_deployment(endpoint, tmp_path_factory, ids=["r1", "r2"])
+    yield sup, endpoint
+    codes = sup.stop()
+    assert all(c == 0 for c in codes.values()), codes
+
+
 @pytest.fixture(scope="module")
 def client_session(free_endpoint):
     import zenoh

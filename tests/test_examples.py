@@ -9,7 +9,8 @@ the fence says what else to do with it:
 
 - ``<!-- not run: REASON -->``: not run (another machine, a serial device, an install), the
   reason shown;
-- ``<!-- needs: deployment -->``: run against a deployment the test starts first;
+- ``<!-- needs: deployment -->``: run against the session's deployment (robots r1 and r2,
+  conftest.shared_deployment);
 - ``<!-- synopsis -->``: command lines with placeholders: every command and option must exist;
 - ``<!-- message: PlanRequest | PlanReply | TrackRequest | TrackReply | TrackStatus -->``:
   a JSON message, decoded by its model;
@@ -97,18 +98,17 @@ def _env(endpoint: str) -> dict:
 
 
 @pytest.fixture
-def deployment_for(tmp_path_factory):
-    """start(endpoint): a deployment on ``endpoint``, stopped after the test."""
-    started = []
+def endpoint_for(request):
+    """endpoint(example): the session's shared deployment for an example that needs one
+    (``<!-- needs: deployment -->``), else a free port of its own."""
+    from omniwheel.bridge.demo import free_endpoint
 
-    def start(endpoint):
-        from conftest import start_deployment
+    def endpoint(example):
+        if example.marker == "needs":
+            return request.getfixturevalue("shared_deployment")[1]
+        return free_endpoint()
 
-        started.append(start_deployment(endpoint, tmp_path_factory, ids=["r1"]))
-
-    yield start
-    for sup in started:
-        sup.stop()
+    return endpoint
 
 
 def _run(cmd, text: str, cwd: Path, env: dict):
@@ -130,24 +130,16 @@ def _run(cmd, text: str, cwd: Path, env: dict):
 
 @pytest.mark.slow
 @_select(("python",))
-def test_python_example_runs(example, tmp_path, deployment_for):
-    from omniwheel.bridge.demo import free_endpoint
-
-    endpoint = free_endpoint()
-    if example.marker == "needs":
-        deployment_for(endpoint)
+def test_python_example_runs(example, tmp_path, endpoint_for):
+    endpoint = endpoint_for(example)
     code, out = _run([sys.executable, "-"], example.body, tmp_path, _env(endpoint))
     assert code == 0, f"{example.id} failed:\n{out[-3000:]}"
 
 
 @pytest.mark.slow
 @_select(("sh", "bash"))
-def test_shell_example_runs(example, tmp_path, deployment_for):
-    from omniwheel.bridge.demo import free_endpoint
-
-    endpoint = free_endpoint()
-    if example.marker == "needs":
-        deployment_for(endpoint)
+def test_shell_example_runs(example, tmp_path, endpoint_for):
+    endpoint = endpoint_for(example)
     script, commands = _instrumented(example.body)
     code, out = _run(["bash", "-s"], script, tmp_path, _env(endpoint))
     assert "Traceback" not in out, out[-3000:]

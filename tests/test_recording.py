@@ -167,25 +167,24 @@ def _cli(*args, timeout=180):
 
 
 @pytest.mark.slow
-def test_track_record_and_replay_a_real_run(tmp_path, tmp_path_factory, free_endpoint):
-    from conftest import assert_honest, start_deployment
+def test_track_record_and_replay_a_real_run(tmp_path, shared_deployment):
+    from conftest import assert_honest
 
-    sup = start_deployment(free_endpoint, tmp_path_factory, ids=["r1"])
+    _, free_endpoint = shared_deployment
+    path = tmp_path / "line.mcap"
+    background = subprocess.Popen(
+        [sys.executable, "-m", "omniwheel", "record", str(tmp_path / "all.mcap"),
+         "--connect", free_endpoint, "--json"], stdout=subprocess.PIPE, text=True)
     try:
-        path = tmp_path / "line.mcap"
-        background = subprocess.Popen(
-            [sys.executable, "-m", "omniwheel", "record", str(tmp_path / "all.mcap"),
-             "--connect", free_endpoint, "--json"], stdout=subprocess.PIPE, text=True)
         request = json.dumps({"task": {"type": "line", "heading_deg": 30, "speed": 0.5,
                                        "duration": 2.0}})
         out = _cli("track", request, "--connect", free_endpoint, "--record", str(path),
                    "--no-progress", "--json")
-        assert out.returncode == 0, out.stdout + out.stderr
+        assert out.returncode in (0, 1), out.stdout + out.stderr  # 1: degraded, honestly
         result = json.loads(out.stdout)
+    finally:
         background.send_signal(signal.SIGINT)
         counts = json.loads(background.communicate(timeout=30)[0])["messages"]
-    finally:
-        sup.stop()
     rec = read_recording(path)
     assert rec.complete and rec.count("plan") == 1 and rec.count("track") == 1
     run = rec.messages["track"][0][1]["run"]

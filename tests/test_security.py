@@ -459,3 +459,20 @@ def test_insecure_allows_a_network_listener_with_a_warning(capsys):
     assert err.count("\n") == 1 and "warning" in err and "tcp/0.0.0.0:7447" in err
     check_exposure(zenoh_config(["tcp/10.0.0.5:7447"], mode="client"), insecure=False)  # a
     # client listens on nothing, wherever its router is
+
+
+def test_the_secured_demo_writes_its_deployment_and_picks_its_scheme(tmp_path):
+    """`omniwheel demo --secure DIR` (docs/security.md): a DIR without a deployment gets one
+    for r1; the endpoint is a free loopback port in the deployment's scheme; a deployment
+    without r1 is refused by name. (The demo's runs are those of docs/services.md, and its
+    secured sessions those of the quick start: both run in tests/test_examples.py.)"""
+    from omniwheel.bridge.demo import secure_endpoint
+
+    fresh = tmp_path / "fresh"
+    endpoint = secure_endpoint(str(fresh))
+    assert endpoint.startswith("tcp/127.0.0.1:") and load_deployment(fresh).ids == ("r1",)
+    init_deployment(tmp_path / "tls", ids=["r1"], tls=True)
+    assert secure_endpoint(str(tmp_path / "tls")).startswith("tls/localhost:")
+    init_deployment(tmp_path / "other", ids=["r2"])
+    with pytest.raises(ValueError, match="drives robot r1"):
+        secure_endpoint(str(tmp_path / "other"))

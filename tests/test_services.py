@@ -1,7 +1,7 @@
 """The system over Zenoh: router, plants, planner and MPCs as real processes on loopback.
 
-One deployment (two robots, r1 and r2) serves the module's tests in order; every wait is on
-an event with a timeout.
+The session's shared deployment (two robots, r1 and r2: conftest.shared_deployment) serves
+the module's tests in order; every wait is on an event with a timeout.
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ from conftest import TWO_LINES, assert_honest, track_at_once
 
 from omniwheel.bridge.client import request_plan, track
 from omniwheel.bridge.codec import Setpoint, encode_setpoint
-from omniwheel.bridge.demo import SHOWCASE
 from omniwheel.bridge.net import Keys, zenoh_config
 from omniwheel.planner import PlanError, check_trajectory, parse_request
 
@@ -30,13 +29,13 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def deployment(free_endpoint, tmp_path_factory):
-    from conftest import start_deployment
+def free_endpoint(shared_deployment):
+    return shared_deployment[1]
 
-    sup = start_deployment(free_endpoint, tmp_path_factory, ids=["r1", "r2"])
-    yield sup
-    codes = sup.stop()
-    assert all(c == 0 for c in codes.values()), codes
+
+@pytest.fixture(scope="module")
+def deployment(shared_deployment):
+    return shared_deployment[0]
 
 
 def stats(session, keys: Keys, role: str) -> dict:
@@ -44,16 +43,6 @@ def stats(session, keys: Keys, role: str) -> dict:
         if reply.ok is not None:
             return json.loads(reply.ok.payload.to_bytes())
     raise AssertionError(f"no stats from {role}")
-
-
-@pytest.mark.parametrize("index", [0, 1], ids=["circle_with_rotation", "slalom"])
-def test_demo_scenario_over_zenoh_completes_honestly(deployment, client_session, robot, index):
-    title, request = SHOWCASE[index]
-    report = track(client_session, Keys("r1"), request, robot.n_wheels)
-    # the verdict is honest and the run completes; whether it is within the goals on this
-    # machine's load is measured (BENCHMARKS.md), and the in-process loop is held to them
-    # (tests/test_closed_loop.py)
-    assert_honest(report.final)  # not aborted: it stayed within 0.3 m of the plan
 
 
 def test_two_robots_at_once_without_cross_talk(deployment, client_session, robot):

@@ -30,7 +30,7 @@ log = logging.getLogger("omniwheel.cli")
 
 
 def cmd_robot_show(args) -> int:
-    from omniwheel.planner.core import PlannerOptions
+    from omniwheel.planner.options import PlannerOptions
     from omniwheel.planner.limits import limits_for
     from omniwheel.plant.report import robot_summary, robot_summary_text
 
