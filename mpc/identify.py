@@ -21,6 +21,8 @@ robot's State message does not carry, and would make the QP five times larger.
 
 from __future__ import annotations
 
+import threading
+
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -127,6 +129,24 @@ def identify(robot: Robot, dt: float = 0.02, seconds: float = 30.0, seed: int = 
         the top speed along the worst direction and an eighth of the top rotation rate
         (0.27 m/s and 0.81 rad/s for the paper's robot)
     """
+    if amplitude is None:  # the MPC's own identification: once per robot and settings
+        key = (robot, float(dt), float(seconds), int(seed), int(horizon), str(preset))
+        with _LOCK:
+            cached = _IDENTIFIED.get(key)
+        if cached is None:
+            cached = _identify(robot, dt, seconds, seed, None, horizon, preset)
+            with _LOCK:
+                _IDENTIFIED[key] = cached
+        return cached
+    return _identify(robot, dt, seconds, seed, amplitude, horizon, preset)
+
+
+_IDENTIFIED: dict = {}  # (robot, dt, seconds, seed, horizon, preset) -> WheelResponse
+_LOCK = threading.Lock()
+
+
+def _identify(robot: Robot, dt: float, seconds: float, seed: int, amplitude, horizon: int,
+              preset: str) -> WheelResponse:
     if amplitude is None:
         K = robot.kinematic_matrix
         v = robot.limits.wheel_speed / np.max(np.linalg.norm(K[:, :2], axis=1))

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
-from omniwheel.plant.compiled import bind_buffers, compile_function
+from omniwheel.plant.compiled import SYMBOLIC_LOCK, bind_buffers, compile_function
 from omniwheel.plant.model import model_for, rk4, to_world
 from omniwheel.plant.motor import (
     MotorParameters,
@@ -49,6 +49,8 @@ __all__ = ["Plant", "PlantState", "Preset", "Simulator", "SpeedNoise", "built_ro
            "draw_parameters"]
 
 _NOISE_BLOCK = 1024  # ticks of noise drawn together (a function of seed and block index)
+_TICKS: dict = {}  # (robot, built robot, realistic, substeps) -> (tick, compiled tick)
+_TICKS_KEPT = 64
 
 
 # Layout of the flat state vector: name -> size (n: number of wheels).
@@ -229,9 +231,9 @@ class Plant:
         self.layout = _layout(self.n)
         self.size = 6 + 10 * self.n
         self.params = draw_parameters(robot, self.preset, self.seed)
-        self.tick_function = self._build_tick()
+        self.tick_function, compiled = self._tick()
         self._speed_noise = SpeedNoise(robot, self.preset, self.seed)
-        self._bind(compile_function(self.tick_function))
+        self._bind(compiled)
 
     # ------------------------------------------------------------------ construction
 
@@ -276,6 +278,20 @@ class Plant:
             psi_dot,
             current,
         )
+
+    def _tick(self) -> tuple[ca.Function, ca.Function]:
+        """The PID tick (symbolic, and compiled), built once per robot as built, preset kind
+        and substeps in this process: the seed enters only as parameters and noise, so the
+        plants of one robot share it (a sweep over seeds builds it once)."""
+        key = (self.robot, self.built, self.realistic, self.substeps)
+        with SYMBOLIC_LOCK:
+            cached = _TICKS.get(key)
+            if cached is None:
+                tick = self._build_tick()
+                cached = _TICKS[key] = (tick, compile_function(tick))
+                while len(_TICKS) > _TICKS_KEPT:
+                    del _TICKS[next(iter(_TICKS))]
+        return cached
 
     def _build_tick(self) -> ca.Function:
         n, L = self.n, self.layout

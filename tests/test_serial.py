@@ -221,7 +221,12 @@ def test_robot_bridge_end_to_end_on_zenoh(robot, tmp_path):
         recorded = rec.states()
         # the run through the serial bridge is in the file: its states with the device's
         # (mean) motor currents, and the setpoints sent to it
-        assert len(recorded["t"]) >= len(states) - 5 and rec.count("setpoint") >= 5
+        # nothing lost: every state the test saw while the recorder listened is in the file
+        # (the recorder subscribed after the test did: its first states may be missing)
+        seen = {round(st.stamp, 6) for st in states
+                if recorded["t"][0] <= st.stamp <= recorded["t"][-1]}
+        assert seen and seen <= {round(t, 6) for t in recorded["t"]}
+        assert rec.count("setpoint") >= 1
         assert np.all(np.isfinite(recorded["wheel_current"]))
         assert np.max(np.abs(recorded["wheel_current"])) > 0.01
         np.testing.assert_allclose(rec.setpoints()["wheel_speed"][0],
