@@ -142,19 +142,23 @@ def start_deployment(endpoint, tmp_path_factory, **kw):
     return sup
 
 
-@pytest.fixture(scope="session")
-def shared_deployment(tmp_path_factory):
-    """One deployment of robots r1 and r2 on a free loopback port for every test that only
-    uses it (runs, requests, recordings): (supervisor, endpoint). It is stopped at the end,
-    every process with status 0. A test that kills, stops or floods its processes starts its
-    own (start_deployment)."""
+def _deployment(tmp_path_factory, ids):
     from omniwheel.bridge.demo import free_endpoint as pick
 
     endpoint = pick()
-    sup = start_deployment(endpoint, tmp_path_factory, ids=["r1", "r2"])
+    sup = start_deployment(endpoint, tmp_path_factory, ids=ids)
     yield sup, endpoint
     codes = sup.stop()
     assert all(c == 0 for c in codes.values()), codes
+
+
+@pytest.fixture
+def one_deployment(tmp_path_factory):
+    """A deployment of robot r1 on a free loopback port for this test alone: (supervisor,
+    endpoint); stopped after it, every process with status 0. (A deployment starts in about
+    2 s and 4 s of CPU, and idles at about 20 % of a core: one kept for a whole module or
+    session costs more than one per test that needs it.)"""
+    yield from _deployment(tmp_path_factory, ["r1"])
 
 
 @pytest.fixture(scope="module")
@@ -220,3 +224,15 @@ def assert_honest(final: dict, completes: bool = True) -> None:
     assert (state == "done") == within, final
     if state == "degraded":
         assert "above the" in reason and "tolerance" in reason, final
+
+
+def pytest_collection_modifyitems(config, items):
+    """With xdist's ``--dist loadgroup`` (pyproject.toml): the tests of a module that use a
+    module-scoped fixture (a deployment, a planned manoeuvre) run on one worker, so that it is
+    made once; every other test goes to whichever worker is free."""
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        if info is None:
+            continue
+        if any(d.scope == "module" for defs in info.name2fixturedefs.values() for d in defs):
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))

@@ -9,8 +9,7 @@ the fence says what else to do with it:
 
 - ``<!-- not run: REASON -->``: not run (another machine, a serial device, an install), the
   reason shown;
-- ``<!-- needs: deployment -->``: run against the session's deployment (robots r1 and r2,
-  conftest.shared_deployment);
+- ``<!-- needs: deployment -->``: run against a deployment of robot r1 started for it;
 - ``<!-- synopsis -->``: command lines with placeholders: every command and option must exist;
 - ``<!-- message: PlanRequest | PlanReply | TrackRequest | TrackReply | TrackStatus -->``:
   a JSON message, decoded by its model;
@@ -99,13 +98,13 @@ def _env(endpoint: str) -> dict:
 
 @pytest.fixture
 def endpoint_for(request):
-    """endpoint(example): the session's shared deployment for an example that needs one
-    (``<!-- needs: deployment -->``), else a free port of its own."""
+    """endpoint(example): a deployment started for an example that needs one (``<!-- needs:
+    deployment -->``), else a free port of its own."""
     from omniwheel.bridge.demo import free_endpoint
 
     def endpoint(example):
         if example.marker == "needs":
-            return request.getfixturevalue("shared_deployment")[1]
+            return request.getfixturevalue("one_deployment")[1]
         return free_endpoint()
 
     return endpoint

@@ -265,13 +265,13 @@ class FreezableLink:
                 pass
 
 
-def test_a_client_that_loses_its_network_loses_its_run(shared_deployment, robot):
+def test_a_client_that_loses_its_network_loses_its_run(one_deployment, robot):
     """The client's session announces a short lease (net.CLIENT_LEASE_MS): when its network
     goes silent, the router drops it, its liveliness token goes, and the MPC aborts the run
     it owned: reason `client gone`, the wheels brought to rest."""
     from omniwheel.bridge.net import CLIENT_LEASE_MS
 
-    _, endpoint = shared_deployment
+    _, endpoint = one_deployment
     session = zenoh.open(zenoh_config([endpoint], mode="client"))
     link = FreezableLink(int(endpoint.rsplit(":", 1)[1]))
     far = zenoh.open(zenoh_config([link.endpoint], mode="client"))

@@ -167,10 +167,10 @@ def _cli(*args, timeout=180):
 
 
 @pytest.mark.slow
-def test_track_record_and_replay_a_real_run(tmp_path, shared_deployment):
+def test_track_record_and_replay_a_real_run(tmp_path, one_deployment):
     from conftest import assert_honest
 
-    _, free_endpoint = shared_deployment
+    _, free_endpoint = one_deployment
     path = tmp_path / "line.mcap"
     background = subprocess.Popen(
         [sys.executable, "-m", "omniwheel", "record", str(tmp_path / "all.mcap"),

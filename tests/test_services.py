@@ -1,7 +1,7 @@
 """The system over Zenoh: router, plants, planner and MPCs as real processes on loopback.
 
-The session's shared deployment (two robots, r1 and r2: conftest.shared_deployment) serves
-the module's tests in order; every wait is on an event with a timeout.
+One deployment (two robots, r1 and r2) serves the module's tests in order; every wait is on
+an event with a timeout.
 """
 
 from __future__ import annotations
@@ -29,13 +29,13 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def free_endpoint(shared_deployment):
-    return shared_deployment[1]
+def deployment(free_endpoint, tmp_path_factory):
+    from conftest import start_deployment
 
-
-@pytest.fixture(scope="module")
-def deployment(shared_deployment):
-    return shared_deployment[0]
+    sup = start_deployment(free_endpoint, tmp_path_factory, ids=["r1", "r2"])
+    yield sup
+    codes = sup.stop()
+    assert all(c == 0 for c in codes.values()), codes
 
 
 def stats(session, keys: Keys, role: str) -> dict:
