@@ -65,10 +65,12 @@ def planner(robot):
 @pytest.fixture(scope="session")
 def ipopt_planner(robot):
     """A planner on IPOPT only (the general form): the reference the Fatrop path is
-    compared with, and the solver of transcription comparisons."""
-    from omniwheel.planner import Planner, PlannerOptions
+    compared with, and the solver of transcription comparisons. On CasADi's VM: each of its
+    shapes is solved once or twice in the suite, and compiling them costs more than it saves
+    (the circle's general form: 34 s of gcc for a 7 MB source, against seconds on the VM)."""
+    from omniwheel.planner import PlannerOptions
 
-    return Planner(robot, PlannerOptions(solver="ipopt"))
+    return VmPlanner(robot, PlannerOptions(solver="ipopt"))
 
 
 class VmPlanner:
@@ -77,10 +79,11 @@ class VmPlanner:
     more than it saves (a 0.8 s VM solve against 0.3 s compiled). Only its own problems:
     ``OMNIWHEEL_JIT=0`` is set while it plans, never around the shared planner."""
 
-    def __init__(self, robot):
+    def __init__(self, robot, options=None):
         from omniwheel.planner import Planner
 
-        self.planner = Planner(robot)
+        self.planner = Planner(robot, options)
+        self.robot = robot
 
     def plan(self, request, **kwargs):
         before = os.environ.get("OMNIWHEEL_JIT")

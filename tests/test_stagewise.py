@@ -200,12 +200,15 @@ def test_a_request_fatrop_never_returns_from_is_answered(robot):
     )
 
     request = json.loads((Path(__file__).parent / "fatrop_hang_request.json").read_text())
+    moved = {**request, "start": {"pose": [0.0, 0.0, 0.0]}}
     planner = Planner(robot, PlannerOptions(fatrop_deadline=2.0))
     try:
+        # the child builds the shape on a request it solves (so that the hanging one gets
+        # the 2 s deadline alone, not the first build's allowance as well)
+        assert planner.plan(moved).solver.name == "fatrop"
         traj = planner.plan(request)  # without the deadline, this never returns
         assert traj.solver.name == "ipopt" and planner.solver.isolated.kills == 1
         assert not check_trajectory(robot, traj, parse_request(request))
-        moved = {**request, "start": {"pose": [0.0, 0.0, 0.0]}}
         again = planner.plan(moved)
         assert again.solver.name == "fatrop" and planner.solver.isolated.kills == 1
     finally:
