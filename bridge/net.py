@@ -23,6 +23,7 @@ peer links would pass around the router's access control.
 
 from __future__ import annotations
 
+import faulthandler
 import json
 import os
 import signal
@@ -470,8 +471,11 @@ class Shutdown(threading.Event):
 
 
 def install_shutdown() -> Shutdown:
-    """An event set by SIGINT or SIGTERM (the main thread's handlers)."""
+    """An event set by SIGINT or SIGTERM (the main thread's handlers). SIGUSR1 writes every
+    thread's Python stack to stderr (a service's log): what a supervisor sends a process that
+    does not stop, before it kills it."""
     stop = Shutdown()
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
 
     def handler(signum, frame):
         if stop.signum is None:

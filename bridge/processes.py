@@ -388,28 +388,44 @@ class Supervisor:
             raise RuntimeError(f"{name} exited with status {code} at start-up{log}")
 
     def stop(self, timeout: float = 3.0) -> dict[str, int]:
-        """SIGTERM to every child (MPCs first, so that they command rest while the plants
-        still listen), then SIGKILL whatever is left after ``timeout``."""
-        order = sorted(self.children, key=lambda n: (not n.startswith("mpc"),
-                                                     n.startswith("router")))
-        for name in order:
-            proc = self.children[name]
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-            if name.startswith("mpc"):
+        """SIGTERM to every child: the MPCs first (they command rest while the plants still
+        listen), then the planner and the plants, the router last, once the others have
+        closed their sessions. A child still running ``timeout`` s after its SIGTERM is sent
+        SIGUSR1 first (a service then writes every thread's stack to its log: where it hung)
+        and SIGKILL; its status is then -9."""
+        def term(names):
+            for name in names:
+                if self.children[name].poll() is None:
+                    self.children[name].send_signal(signal.SIGTERM)
+
+        def wait(names, limit):
+            deadline = time.monotonic() + limit
+            for name in names:
+                proc = self.children[name]
                 try:
-                    proc.wait(timeout=1.5)
+                    codes[name] = proc.wait(timeout=max(0.0, deadline - time.monotonic()))
                 except subprocess.TimeoutExpired:
-                    pass
-        deadline = time.monotonic() + timeout
-        codes = {}
-        for name, proc in self.children.items():
-            try:
-                codes[name] = proc.wait(timeout=max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                codes[name] = proc.wait()
-        return codes
+                    if proc.poll() is None:
+                        proc.send_signal(signal.SIGUSR1)
+                        time.sleep(0.2)
+                    proc.kill()
+                    codes[name] = proc.wait()
+                    log = f"; its stacks are in {os.path.join(self.log_dir, name + '.log')}" \
+                        if self.log_dir else ""
+                    print(f"omniwheel: {name} did not stop within {limit:g} s of SIGTERM: "
+                          f"killed{log}", file=sys.stderr, flush=True)
+
+        codes: dict[str, int] = {}
+        mpcs = [n for n in self.children if n.startswith("mpc")]
+        routers = [n for n in self.children if n.startswith("router")]
+        rest = [n for n in self.children if n not in mpcs and n not in routers]
+        term(mpcs)
+        wait(mpcs, timeout)
+        term(rest)
+        wait(rest, timeout)
+        term(routers)
+        wait(routers, timeout)
+        return {name: codes[name] for name in self.children}
 
     def __enter__(self):
         self.start()

@@ -359,3 +359,43 @@ def test_the_run_line_reads_in_millimetres_and_degrees():
                                        "max_heading_error": math.radians(0.3)})
     assert run_line(report) == ("run abc: done, 2.00 s planned, RMS position error 2.00 mm, "
                                 "max heading error 0.300 deg")
+
+
+def test_a_service_that_does_not_stop_is_killed_with_its_stacks_in_its_log(tmp_path, capfd):
+    """Supervisor.stop: a child that ignores SIGTERM is killed after the timeout (status -9),
+    and its log holds every thread's Python stack (SIGUSR1 via install_shutdown), so that
+    whoever reads the log sees where it hung; the router is stopped after the others."""
+    from omniwheel.bridge.processes import Supervisor
+
+    hung = ("import signal, sys, time\n"
+            "from omniwheel.bridge.net import install_shutdown\n"
+            "install_shutdown()\n"
+            "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+            "def stuck_in_close():\n"
+            "    print('up', flush=True)\n"
+            "    time.sleep(60)\n"
+            "stuck_in_close()\n")
+    polite = ("import signal, sys, time\n"
+              "signal.signal(signal.SIGTERM, lambda *a: (print('term', time.time_ns(), "
+              "flush=True), sys.exit(0)))\n"
+              "print('up', flush=True)\n"
+              "time.sleep(60)\n")
+    sup = Supervisor("tcp/127.0.0.1:1", log_dir=str(tmp_path))
+    for name, code in (("plant-r1", hung), ("router", polite)):
+        with open(tmp_path / f"{name}.log", "w") as log:
+            sup.children[name] = subprocess.Popen([sys.executable, "-c", code], stdout=log,
+                                                  stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not all(
+            (tmp_path / f"{n}.log").read_text().startswith("up") for n in sup.children):
+        time.sleep(0.05)
+    asked = time.time_ns()
+    codes = sup.stop(timeout=1.0)
+    assert codes == {"plant-r1": -9, "router": 0}
+    log = (tmp_path / "plant-r1.log").read_text()
+    assert "stuck_in_close" in log, log
+    term = (tmp_path / "router.log").read_text().split()
+    assert term[1] == "term" and int(term[2]) - asked >= 1.0e9  # only after the plant's 1 s
+    err = capfd.readouterr().err
+    assert "plant-r1 did not stop within 1 s of SIGTERM: killed" in err
+    assert str(tmp_path / "plant-r1.log") in err
