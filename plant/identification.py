@@ -63,7 +63,17 @@ MAX_RELATIVE_STD = 0.25
 #: speeds' own noise puts measured velocities some 1e-2 away from odometry
 ODOMETRY_MATCH = 1e-4
 _SUBSTEPS = 4
-_MAX_GAP = 0.05  # s: an interval longer than this (lost states) is not used
+#: an interval longer than this many of the recording's median state periods spans a lost
+#: state, and is not used: a State carries the mean current over its own period only, so the
+#: current over the lost one is unknown (one 50 ms gap, four states lost on a busy machine,
+#: fitted with the next state's current, put a residual 50 times the typical into the fit and
+#: took a viscous friction's standard deviation from 4 % to 41 %, measured)
+_GAP_PERIODS = 1.5
+
+
+def _gap(t: np.ndarray) -> float:
+    """s: the longest interval between samples that spans no lost state."""
+    return _GAP_PERIODS * float(np.median(np.diff(t)))
 
 
 class IdentificationError(ValueError):
@@ -295,7 +305,7 @@ def identify(robot: Robot, data: Measurements, *, max_iter: int = 50,
                 "without them (--fix-radius), or record with an external pose source "
                 "(robot-bridge serial --pose external)")
     H = np.diff(t)
-    keep = H <= _MAX_GAP
+    keep = H <= _gap(t)
     layout = _layout(n, per_wheel)
     names = parameter_names(n, per_wheel)
     free = np.ones(len(names), bool)
@@ -374,12 +384,13 @@ def _simulated(res, theta, t, X, I, window):
     predicts, not one interval ahead but half a second (NaN across gaps in the samples)."""
     out = np.full_like(X, np.nan)
     step = res.dynamic
+    gap = _gap(t)
     start = t[0]
     xi = X[0]
     out[0] = xi
     for k in range(1, t.size):
         h = t[k] - t[k - 1]
-        if h > _MAX_GAP or t[k] - start >= window:
+        if h > gap or t[k] - start >= window:
             start, xi = t[k], X[k]  # a new window from the measurement
             out[k] = xi
             continue
