@@ -22,8 +22,9 @@ cheap; each one is documented where it is defined.
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from omniwheel._lazy import lazy_exports
 
 __version__ = "0.2.0"
 
@@ -72,14 +73,4 @@ if TYPE_CHECKING:
     from omniwheel.plant.simulator import Plant, Preset
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'omniwheel' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -5,8 +5,9 @@
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from omniwheel._lazy import lazy_exports
 
 _EXPORTS = {
     "Violation": "omniwheel.planner.checker",
@@ -47,12 +48,4 @@ if TYPE_CHECKING:
     from omniwheel.planner.trajectory import Control, SolverStats, Trajectory
 
 
-def __getattr__(name: str) -> Any:
-    """The names above load on first use: importing one module of the package (the client's
-    message models, say) does not import the solvers."""
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -100,8 +100,9 @@ def test_mypy_finds_the_package_clean(tmp_path):
     tree.mkdir()
     for name in FOLDERS:
         (tree / name).symlink_to(ROOT / name)
-    for name in ("__init__.py", "__main__.py", "py.typed"):
-        (tree / name).symlink_to(ROOT / "omniwheel" / name)
+    for path in (ROOT / "omniwheel").iterdir():
+        if path.suffix in (".py", ".typed"):
+            (tree / path.name).symlink_to(path)
     cache = Path(os.environ.get("OMNIWHEEL_CACHE", tmp_path)) / "mypy"
     out = subprocess.run([sys.executable, "-m", "mypy", "--config-file",
                           str(ROOT / "pyproject.toml"), "--cache-dir", str(cache),
