@@ -13,6 +13,7 @@ Cache directory: ``$OMNIWHEEL_CACHE``, else ``$XDG_CACHE_HOME/omniwheel``, else
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import os
@@ -73,7 +74,9 @@ def compile_code(name: str, code: str, optimisation: str = "-O2",
     if not library.exists():
         try:
             directory.mkdir(parents=True, exist_ok=True)
-            _build(cc, flags, code, library)
+            with _one_builder(library):
+                if not library.exists():  # another process built it while this one waited
+                    _build(cc, flags, code, library)
         except (OSError, subprocess.SubprocessError) as exc:
             log.warning("native compilation of %s failed (%s); using CasADi's VM", name, exc)
             return None
@@ -92,6 +95,26 @@ def compile_function(f: ca.Function) -> ca.Function:
     except RuntimeError as exc:  # a corrupt or foreign cache entry
         log.warning("cannot load %s (%s); using CasADi's VM", library, exc)
         return f
+
+
+@contextlib.contextmanager
+def _one_builder(library: Path):
+    """Held while ``library`` is built: processes that start together on an empty cache (a
+    deployment's services, test workers) compile each function once, the others wait for it
+    and load the result. An advisory lock on a file beside it, released by the system if
+    its holder dies; where there is no ``fcntl``, no lock (each builds; the rename keeps
+    the file whole)."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        yield
+        return
+    with open(library.with_suffix(".lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 def _build(cc: str, flags: tuple, code: str, library: Path) -> None:

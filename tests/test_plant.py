@@ -144,6 +144,31 @@ def test_native_code_and_casadi_vm_agree(robot, tmp_path):
     np.testing.assert_allclose(outs[0], outs[1], rtol=1e-12, atol=1e-12)
 
 
+def test_processes_that_start_together_compile_a_function_once(tmp_path):
+    """Three processes ask for the same function on an empty cache at once (a deployment's
+    services, test workers): the compiler runs once, each loads the same library, and it
+    evaluates. The compiler is a wrapper that counts its runs and takes a second, so that
+    the three overlap."""
+    real = next(p for p in ("cc", "gcc", "clang") if __import__("shutil").which(p))
+    wrapper = tmp_path / "cc"
+    wrapper.write_text(f"#!/bin/sh\necho run >> {tmp_path / 'runs'}\nsleep 1\nexec {real} \"$@\"\n")
+    wrapper.chmod(0o755)
+    code = ("import casadi as ca, sys\n"
+            "from omniwheel.plant.compiled import compile_function\n"
+            "x = ca.SX.sym('x')\n"
+            "f = compile_function(ca.Function('twice', [x], [2 * x]))\n"
+            "print(float(f(21)), type(f).__name__, flush=True)\n")
+    env = dict(os.environ, CC=str(wrapper), OMNIWHEEL_CACHE=str(tmp_path / "cache"),
+               OMNIWHEEL_JIT="1")
+    procs = [subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(3)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert all(p.returncode == 0 for p in procs), outs
+    assert all(out.split()[0] == "42.0" for out, _ in outs), outs
+    assert (tmp_path / "runs").read_text().split() == ["run"]
+    assert len(list((tmp_path / "cache").glob("twice-*.so"))) == 1
+
+
 def test_initial_state_at_a_pose(ideal_plant):
     s = ideal_plant.initial_state(pose=(1.0, -2.0, 0.5))
     assert isinstance(s, PlantState)
