@@ -64,6 +64,11 @@ def test_the_built_wheel_installs_and_runs(tmp_path):
     subprocess.run([sys.executable, "-m", "pip", "--python", str(py), "install", "-q",
                     "--no-deps", "--no-index", str(wheel)], check=True, timeout=300,
                    capture_output=True)
+    # no install: from the clone's root the import root is a folder with the four packages
+    spec = subprocess.run([str(py), "-c", "import importlib.util as u; "
+                           "print(u.find_spec('omniwheel.planner').origin)"],
+                          capture_output=True, text=True, cwd=ROOT, check=True)
+    assert spec.stdout.strip() == str(ROOT / "omniwheel" / "planner" / "__init__.py")
     site = subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()"
                            "['purelib'])"], capture_output=True, text=True, check=True
                           ).stdout.strip()
@@ -91,22 +96,31 @@ def test_the_built_wheel_installs_and_runs(tmp_path):
     plan = run("plan", '{"task": {"type": "pose", "goal": [0.5, 0.2, 0.3]}}', "--json")
     assert plan.returncode == 0, plan.stderr
     assert '"status": "optimal"' in plan.stdout
+    # installed (not editable) and run from the clone's root: the checkout's import root is
+    # first on the path and is whole, so nothing is shadowed half-way
+    root_run = subprocess.run([str(py), "-c", "import omniwheel; print(omniwheel.Planner, "
+                               "omniwheel.Mpc)"], capture_output=True, text=True, cwd=ROOT,
+                              env=env, timeout=120)
+    assert root_run.returncode == 0, root_run.stderr
 
 
 @pytest.mark.slow
-def test_mypy_finds_the_package_clean(tmp_path):
-    # mypy cannot follow setuptools' package-dir mapping: give it the installed layout
-    tree = tmp_path / "omniwheel"
-    tree.mkdir()
-    for name in FOLDERS:
-        (tree / name).symlink_to(ROOT / name)
-    for path in (ROOT / "omniwheel").iterdir():
-        if path.suffix in (".py", ".typed"):
-            (tree / path.name).symlink_to(path)
+def test_mypy_finds_the_package_clean_on_the_checkout(tmp_path):
+    """mypy run on the checkout as it is (``omniwheel/`` links to the four folders): no
+    symlink tree, no install hook, every module of the package checked."""
     cache = Path(os.environ.get("OMNIWHEEL_CACHE", tmp_path)) / "mypy"
-    out = subprocess.run([sys.executable, "-m", "mypy", "--config-file",
-                          str(ROOT / "pyproject.toml"), "--cache-dir", str(cache),
-                          "-p", "omniwheel"], capture_output=True, text=True, cwd=tmp_path,
+    out = subprocess.run([sys.executable, "-m", "mypy", "--cache-dir", str(cache),
+                          "-p", "omniwheel"], capture_output=True, text=True, cwd=ROOT,
                          timeout=600)
     assert out.returncode == 0, out.stdout[-4000:]
     assert "Success: no issues found" in out.stdout
+    checked = int(out.stdout.split("in ")[1].split()[0])
+    modules = sum(1 for folder in FOLDERS for _ in (ROOT / folder).rglob("*.py"))
+    assert checked >= modules, (checked, modules)  # the links were followed
+
+
+def test_the_import_root_links_the_four_folders():
+    """``omniwheel.X`` is a folder on disk for every tool: a link to the design's folder."""
+    for name in FOLDERS:
+        link = ROOT / "omniwheel" / name
+        assert link.is_symlink() and link.resolve() == (ROOT / name).resolve(), name
