@@ -34,6 +34,7 @@ from omniwheel.bridge.messages import status_problem
 from omniwheel.bridge.net import Keys, first_reply, payload_bytes
 from omniwheel.mpc.tracking import RunState, StateGate
 from omniwheel.planner import PlanError, Trajectory
+from omniwheel.plant.errors import OmniwheelError
 
 _FINAL = {s.value for s in RunState if s.final}
 STATUS_SILENCE = 1.0  # s without a status: ask the MPC for the run's outcome
@@ -47,11 +48,11 @@ __all__ = ["MissingService", "RunReport", "WrongRobot", "cancel_run",
 log = logging.getLogger(__name__)
 
 
-class MissingService(ConnectionError):
+class MissingService(OmniwheelError, ConnectionError):
     """A service a command needs did not appear within the wait (names it)."""
 
 
-class WrongRobot(ValueError):
+class WrongRobot(OmniwheelError, ValueError):
     """The robot on the wire is not the one the robot file describes (``field``: robot)."""
 
     field = "robot"

@@ -32,6 +32,7 @@ from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
+from omniwheel.plant.errors import OmniwheelError
 
 __all__ = [
     "VERSION", "SETPOINT_SEQUENCE_VERSION", "SETPOINT_STOP", "STATE_EXPIRED", "STATE_SATURATED",
@@ -53,7 +54,7 @@ _STATE_HEAD = struct.Struct("<BBHId6d")  # 16 + 48 bytes
 MAX_WHEELS = 255
 
 
-class CodecError(ValueError):
+class CodecError(OmniwheelError, ValueError):
     """A message that must be dropped; ``reason`` is a short stable tag for counters."""
 
     def __init__(self, reason: str, detail: str):

@@ -40,6 +40,7 @@ from omniwheel.bridge.codec import CodecError, decode_setpoint, decode_state
 from omniwheel.bridge.keys import Keys
 
 from omniwheel import __version__
+from omniwheel.plant.errors import OmniwheelError
 
 __all__ = ["FLUSH_PERIOD", "RECORDER_NICE", "Recorder", "Recording", "RecordingError",
            "RecordingWriter", "plot_recording", "read_recording", "yield_to_control"]
@@ -101,7 +102,7 @@ SCHEMAS: dict[str, dict] = {
 }
 
 
-class RecordingError(ValueError):
+class RecordingError(OmniwheelError, ValueError):
     """A file that is not a readable omniwheel recording (the message says why)."""
 
 

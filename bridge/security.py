@@ -35,6 +35,7 @@ import re
 import secrets
 from dataclasses import dataclass
 from pathlib import Path
+from omniwheel.plant.errors import OmniwheelError
 
 __all__ = ["ROLES", "Deployment", "Identity", "SecurityError", "acl_config", "grants",
            "init_deployment", "is_loopback", "load_deployment"]
@@ -60,7 +61,7 @@ _ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 ROUTER_STATS = "@router/stats"  # the router's counters (denied messages), under the prefix
 
 
-class SecurityError(ValueError):
+class SecurityError(OmniwheelError, ValueError):
     """A secured deployment cannot be used as asked; the message names the file or flag."""
 
 

@@ -32,6 +32,7 @@ __version__ = "0.2.0"
 _EXPORTS = {
     "Robot": "omniwheel.plant.robot",
     "RobotFileError": "omniwheel.plant.robot",
+    "OmniwheelError": "omniwheel.plant.errors",
     "load_robot": "omniwheel.plant.robot",
     "robot_from_dict": "omniwheel.plant.robot",
     "Model": "omniwheel.plant.model",
@@ -54,7 +55,7 @@ _EXPORTS = {
 
 __all__ = [
     "__version__",
-    "Model", "Mpc", "MpcSettings", "PlanError", "PlanRequest", "Planner", "PlannerOptions",
+    "Model", "Mpc", "MpcSettings", "OmniwheelError", "PlanError", "PlanRequest", "Planner", "PlannerOptions",
     "Plant", "Preset", "Robot", "RobotFileError", "RunResult", "Trajectory", "check_trajectory",
     "load_robot", "model_for", "parse_request", "robot_from_dict", "run_closed_loop",
     "run_open_loop",
@@ -69,6 +70,7 @@ if TYPE_CHECKING:
     from omniwheel.planner.request import PlanError, PlanRequest, parse_request
     from omniwheel.planner.trajectory import Trajectory
     from omniwheel.plant.model import Model, model_for
+    from omniwheel.plant.errors import OmniwheelError
     from omniwheel.plant.robot import Robot, RobotFileError, load_robot, robot_from_dict
     from omniwheel.plant.simulator import Plant, Preset
 

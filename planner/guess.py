@@ -13,6 +13,7 @@ import math
 import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
+from omniwheel.plant.errors import OmniwheelError
 
 __all__ = ["polyline", "trapezoid", "NoPath"]
 
@@ -20,7 +21,7 @@ _SIDES = 12
 _INFLATE = 1.08
 
 
-class NoPath(Exception):
+class NoPath(OmniwheelError):
     """No collision-free polyline exists (the goal is walled in)."""
 
 

@@ -19,6 +19,7 @@ from typing import Annotated, Any, Literal, Optional, Union
 
 import msgspec
 from msgspec import UNSET, Meta, Struct, UnsetType, field
+from omniwheel.plant.errors import OmniwheelError
 
 __all__ = ["MAX_INTERVALS", "MAX_LAPS", "MAX_OBSTACLES", "MAX_WAYPOINTS", "MessageError",
            "PlanReplyMessage", "PlanRequestMessage", "decode", "explain", "register_wording",
@@ -149,7 +150,7 @@ def _schema(model, title: str) -> dict:
 # ----------------------------------------------------------------------------- decoding
 
 
-class MessageError(ValueError):
+class MessageError(OmniwheelError, ValueError):
     """A message the models refuse: ``field`` (dotted, ``task.points[1]``, or None for the
     whole message) and the message as the protocol words it."""
 

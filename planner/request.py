@@ -21,6 +21,7 @@ from msgspec import UNSET
 from omniwheel.planner.messages import (MAX_OBSTACLES, MAX_WAYPOINTS,
                                         CircleMessage, LineMessage, MessageError, PlanRequestMessage,
                                         PoseMessage, TaskMessage, decode)
+from omniwheel.plant.errors import OmniwheelError
 
 __all__ = [
     "CircleTask",
@@ -45,7 +46,7 @@ Objective = Literal["time", "energy", "track"]
 Transcription = Literal["multiple_shooting", "collocation"]
 
 
-class PlanError(Exception):
+class PlanError(OmniwheelError):
     """A request that cannot be served, as the protocol's error object (docs/protocol.md)."""
 
     def __init__(self, code: ErrorCode, message: str, field: str | None = None):

@@ -50,6 +50,7 @@ from omniwheel.plant.model import Model, rk4
 from omniwheel.plant.motor import MotorParameters, friction_torque, torque_per_amp
 from omniwheel.plant.ops import CASADI
 from omniwheel.plant.robot import Robot
+from omniwheel.plant.errors import OmniwheelError
 
 __all__ = ["Estimate", "Fit", "IdentificationError", "MAX_RELATIVE_STD", "MIN_DURATION",
            "ODOMETRY_MATCH",
@@ -76,7 +77,7 @@ def _gap(t: np.ndarray) -> float:
     return _GAP_PERIODS * float(np.median(np.diff(t)))
 
 
-class IdentificationError(ValueError):
+class IdentificationError(OmniwheelError, ValueError):
     """The recording cannot determine what was asked; the message says which and why."""
 
 

@@ -24,6 +24,7 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
+from omniwheel.plant.errors import OmniwheelError
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -88,7 +89,7 @@ PAPER_TOLERANCES = {
 }
 
 
-class RobotFileError(ValueError):
+class RobotFileError(OmniwheelError, ValueError):
     """A robot description is invalid. ``field`` names the offending entry (dotted path)."""
 
     def __init__(self, field: str, message: str):

@@ -124,3 +124,28 @@ def test_the_import_root_links_the_four_folders():
     for name in FOLDERS:
         link = ROOT / "omniwheel" / name
         assert link.is_symlink() and link.resolve() == (ROOT / name).resolve(), name
+
+
+def test_every_error_of_the_package_derives_from_one_base():
+    """Each exception class defined anywhere in the package derives from OmniwheelError (one
+    ``except`` catches them all), and the ones for bad input stay ValueErrors."""
+    import pkgutil
+
+    from omniwheel.plant.errors import OmniwheelError
+
+    found = {}
+    for info in pkgutil.walk_packages(omniwheel.__path__, "omniwheel."):
+        if info.name.endswith("__main__"):  # runs the command line
+            continue
+        module = importlib.import_module(info.name)
+        for name, value in vars(module).items():
+            if (inspect.isclass(value) and issubclass(value, BaseException)
+                    and value.__module__ == info.name):
+                found[f"{info.name}.{name}"] = value
+    assert len(found) >= 10, sorted(found)  # the walk did reach the four folders
+    strays = sorted(name for name, cls in found.items() if not issubclass(cls, OmniwheelError))
+    assert strays == []
+    from omniwheel.plant.robot import RobotFileError
+    from omniwheel.planner.messages import MessageError
+
+    assert issubclass(RobotFileError, ValueError) and issubclass(MessageError, ValueError)

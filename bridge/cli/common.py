@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from omniwheel.bridge.keys import DEFAULT_PREFIX, Keys, default_endpoint
+from omniwheel.plant.errors import OmniwheelError
 
 __all__ = ["CliError", "ExitCode", "UsageError", "CliParser", "RunProgress", "add_json",
            "add_progress", "add_robot", "add_wait", "add_zenoh", "emit", "load_robot",
@@ -39,7 +40,7 @@ class ExitCode(enum.IntEnum):
     BROKEN_PIPE = 141
 
 
-class CliError(Exception):
+class CliError(OmniwheelError):
     """A failure a user can act on: printed as one line (or as the protocol's error object
     with ``--json``), no traceback. ``code`` is the error object's code."""
 
