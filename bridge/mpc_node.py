@@ -50,6 +50,7 @@ from omniwheel.bridge.messages import (CLIENT_TOKEN, TrackRequestMessage,
 from omniwheel.mpc.tracking import RunState, StateGate, TrackRun
 from omniwheel.plant.robot import Robot
 from omniwheel.planner import PlanError, Trajectory, parse_request
+from omniwheel.plant.angles import wrap_angle
 
 __all__ = ["MpcNode"]
 
@@ -297,7 +298,7 @@ class MpcNode:
                 raise PlanError("invalid_request", "the trajectory is for another robot",
                                 "trajectory.wheel_speed")
             gap = float(np.hypot(*(traj.pose[0, :2] - state.pose[:2])))
-            turn = abs(math.remainder(traj.pose[0, 2] - state.pose[2], 2 * math.pi))
+            turn = abs(wrap_angle(traj.pose[0, 2] - state.pose[2]))
             if gap > START_TOLERANCE[0] or turn > START_TOLERANCE[1]:
                 raise PlanError("invalid_request", f"the trajectory starts {gap:.3f} m and "
                                                    f"{turn:.3f} rad from the robot",
@@ -437,7 +438,7 @@ class MpcNode:
         run.next_tick = due + self.dt * (missed + 1)
         self._send_plan(tick.setpoints, plan, state.stamp)
         err = float(np.hypot(*(state.pose[:2] - ref_pose[0, :2])))
-        head = float(abs(math.remainder(state.pose[2] - ref_pose[0, 2], 2 * math.pi)))
+        head = float(abs(wrap_angle(state.pose[2] - ref_pose[0, 2])))
         run.record(state.stamp, err, head)
         t_run = state.stamp - run.t0
         if tick.mode == "rest":

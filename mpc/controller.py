@@ -49,6 +49,7 @@ from omniwheel.mpc.prediction import NX, PredictionModel
 from omniwheel.mpc.qp import QpLayout
 from omniwheel.mpc.reference import Reference
 from omniwheel.planner.trajectory import Trajectory
+from omniwheel.plant.angles import wrap_angle
 
 __all__ = ["Mpc", "MpcSettings", "MpcTick", "TickMode"]
 
@@ -368,7 +369,7 @@ class Mpc:
         # measured state in the reference's heading branch
         phi_ref = pose_ref[1, 2]
         x0 = asm.x0
-        x0[0:2], x0[2] = pose[:2], phi_ref + math.remainder(pose[2] - phi_ref, 2 * math.pi)
+        x0[0:2], x0[2] = pose[:2], phi_ref + wrap_angle(pose[2] - phi_ref)
         x0[3:6] = velocity
         x0[6:9] = self._xi_prev if self._xi_prev is not None else velocity
         self._xi_prev = velocity

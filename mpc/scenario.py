@@ -15,7 +15,6 @@ tangent), stepped from rest at t = 0, updated at the MPC's rate.
 from __future__ import annotations
 
 import enum
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,6 +26,7 @@ from omniwheel.planner.core import Planner
 from omniwheel.planner.nominal import nominal_twist
 from omniwheel.planner.request import PlanRequest, parse_request
 from omniwheel.planner.trajectory import Trajectory
+from omniwheel.plant.angles import wrap_angle
 
 __all__ = ["Fault", "RunMode", "RunResult", "run_closed_loop", "run_open_loop"]
 
@@ -75,8 +75,7 @@ class RunResult:
 
     @property
     def heading_error(self) -> np.ndarray:
-        return np.remainder(self.pose[:, 2] - self.reference[:, 2] + math.pi,
-                            2 * math.pi) - math.pi
+        return wrap_angle(self.pose[:, 2] - self.reference[:, 2])
 
     def metrics(self) -> dict:
         e = self.position_error

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from enum import Enum
 
 import numpy as np
+from omniwheel.plant.angles import wrap_angle
 
 __all__ = ["RunState", "StateGate", "Tolerances", "TrackRun"]
 
@@ -154,7 +155,7 @@ class StateGate:
             elif dt > (wall - last[0]) * self.clock_rate + self.skew:
                 reason = "clock_jump"
             elif (math.hypot(*(pose[:2] - last[2][:2])) > self.max_speed * dt + self.margin
-                  or abs(math.remainder(pose[2] - last[2][2], 2 * math.pi))
+                  or abs(wrap_angle(pose[2] - last[2][2]))
                   > self.max_rate * dt + self.margin):
                 reason = "pose_jump"
         if reason is not None:

@@ -48,6 +48,7 @@ from omniwheel.planner.trajectory import Trajectory
 from omniwheel.plant.compiled import SYMBOLIC_LOCK
 from omniwheel.plant.model import model_for
 from omniwheel.plant.robot import Robot
+from omniwheel.plant.angles import wrap_angle
 
 __all__ = ["Violation", "check_trajectory"]
 
@@ -126,7 +127,7 @@ def check_trajectory(robot: Robot, traj: Trajectory, request: PlanRequest | None
     at_samples = states[np.searchsorted(grid, traj.t)]
     sampled = np.c_[traj.pose, traj.velocity]
     diff = sampled - at_samples
-    diff[:, 2] = np.remainder(diff[:, 2] + math.pi, 2 * math.pi) - math.pi
+    diff[:, 2] = wrap_angle(diff[:, 2])
     defect = np.max(np.abs(diff), axis=1)
     k = int(np.argmax(defect))
     if defect[k] > state_tolerance:
@@ -182,7 +183,7 @@ def check_trajectory(robot: Robot, traj: Trajectory, request: PlanRequest | None
                                  float(grid[deepest]), i))
     start = np.r_[request.start_pose, request.start_velocity]
     d0 = np.abs(x0 - start)
-    d0[2] = abs(math.remainder(x0[2] - start[2], 2 * math.pi))
+    d0[2] = abs(wrap_angle(x0[2] - start[2]))
     if d0.max() > goal_tolerance:
         out.append(Violation("start", float(d0.max()), goal_tolerance, float(traj.t[0])))
     end = states[-1]
@@ -194,7 +195,7 @@ def check_trajectory(robot: Robot, traj: Trajectory, request: PlanRequest | None
                              float(grid[-1]), detail="not at rest"))
     if isinstance(task, PoseTask):
         miss = max(float(np.linalg.norm(end[0:2] - np.array(task.goal[0:2]))),
-                   abs(math.remainder(end[2] - task.goal[2], 2 * math.pi)))
+                   abs(wrap_angle(end[2] - task.goal[2])))
         if miss > goal_tolerance:
             out.append(Violation("end", float(miss), goal_tolerance, float(grid[-1]),
                                  detail="goal pose missed"))
@@ -205,7 +206,7 @@ def check_trajectory(robot: Robot, traj: Trajectory, request: PlanRequest | None
             # position alone may come while the robot still turns towards that heading
             miss_at = np.linalg.norm(states[j0:, 0:2] - np.array(p[:2]), axis=1)
             if len(p) == 3:
-                turn = np.remainder(states[j0:, 2] - p[2] + math.pi, 2 * math.pi) - math.pi
+                turn = wrap_angle(states[j0:, 2] - p[2])
                 miss_at = np.maximum(miss_at, np.abs(turn))
             nearest = j0 + int(np.argmin(miss_at))
             miss = float(miss_at[nearest - j0])

@@ -22,6 +22,7 @@ from omniwheel.planner.request import (
 )
 from omniwheel.planner.trajectory import Trajectory
 from omniwheel.plant.robot import Robot
+from omniwheel.plant.angles import wrap_angle
 
 __all__ = ["below", "describe", "draw_errors", "draw_path", "draw_plan", "draw_scene",
            "plot_trajectory", "wheel_style"]
@@ -146,8 +147,7 @@ def draw_errors(ax, traj: Trajectory, t: np.ndarray, pose: np.ndarray, t0: float
     ref = np.column_stack([np.interp(np.clip(tau, 0, traj.duration), traj.t, traj.pose[:, j])
                            for j in range(3)])
     pos = 1e3 * np.hypot(pose[:, 0] - ref[:, 0], pose[:, 1] - ref[:, 1])
-    head = np.degrees(np.abs(np.remainder(pose[:, 2] - ref[:, 2] + math.pi, 2 * math.pi)
-                             - math.pi))
+    head = np.degrees(np.abs(wrap_angle(pose[:, 2] - ref[:, 2])))
     ax.plot(tau, pos, color="C0", lw=1.2)
     ax.set_ylabel("position error [mm]", color="C0")
     ax.set_xlabel("t [s]")

@@ -24,6 +24,7 @@ from omniwheel.planner.request import (
 from omniwheel.planner.trajectory import Trajectory
 from omniwheel.plant.model import Model, to_body
 from omniwheel.plant.robot import Robot
+from omniwheel.plant.angles import wrap_angle
 from scipy.optimize import linprog
 
 __all__ = ["MAX_DURATION", "MIN_DURATION", "Setup", "TaskSetup", "path_timing"]
@@ -369,7 +370,7 @@ def path_timing(request: PlanRequest, traj: Trajectory, setup: Setup) -> dict:
 
 def _nearest_angle(target: float, reference: float) -> float:
     """``target`` + 2 pi k closest to ``reference``."""
-    return reference + math.remainder(target - reference, 2 * math.pi)
+    return reference + wrap_angle(target - reference)
 
 
 def _as_time_request(request: PlanRequest) -> PlanRequest:

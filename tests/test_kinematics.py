@@ -48,3 +48,24 @@ def test_paper_line_wheel_speeds_at_210_degrees(model):
     th = np.radians(210)
     psi = np.array(model.wheel_speeds_fn([0.5 * np.cos(th), 0.5 * np.sin(th), 0.0])).ravel()
     np.testing.assert_allclose(np.sort(np.abs(psi))[:2], [3.853, 3.853], atol=1e-3)
+
+
+def test_wrap_angle_is_the_shortest_signed_turn():
+    """plant.angles.wrap_angle, the one helper every layer wraps headings with: numbers and
+    arrays alike land in [-pi, pi] and differ from the input by whole turns."""
+    import math
+
+    from omniwheel.plant.angles import wrap_angle
+
+    rng = np.random.default_rng(3)
+    angles = rng.uniform(-50, 50, 1000)
+    wrapped = wrap_angle(angles)
+    assert wrapped.shape == angles.shape
+    assert np.all((wrapped >= -math.pi) & (wrapped < math.pi))
+    turns = (angles - wrapped) / (2 * math.pi)
+    np.testing.assert_allclose(turns, np.round(turns), atol=1e-9)
+    for a in angles[:50]:
+        w = wrap_angle(float(a))
+        assert isinstance(w, float) and -math.pi <= w <= math.pi
+        assert abs(w - wrap_angle(np.array([a]))[0]) < 1e-9
+    assert wrap_angle(3 * math.pi / 2) == -math.pi / 2 and wrap_angle(0.25) == 0.25
