@@ -83,12 +83,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--horizons", type=int, nargs="*", default=[10, 25, 50, 100])
     args = ap.parse_args()
-    from omniwheel.mpc.identify import identify
+    from omniwheel.mpc.wheel_response import identify_wheel_response
     from omniwheel.planner import Planner
     from omniwheel.plant.robot import load_robot
 
     robot = load_robot()
-    response = identify(robot, dt=0.02)
+    response = identify_wheel_response(robot, dt=0.02)
     traj = Planner(robot).plan(CIRCLE)
     out = {}
     for horizon in args.horizons:

@@ -72,7 +72,7 @@ class PlannerNode:
         reply_json(query, self.keys.stats("planner"), doc)
 
     def _work(self) -> None:
-        # Fatrop in a child process with a deadline: a service must answer (planner.isolated)
+        # Fatrop in a child process with a deadline: a service must answer (planner.fatrop_process)
         planner = Planner(self.robot, PlannerOptions(fatrop_deadline=FATROP_DEADLINE))
         while not self._stop.is_set():
             try:

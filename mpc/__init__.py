@@ -13,8 +13,8 @@ _EXPORTS = {
     "Mpc": "omniwheel.mpc.controller",
     "MpcSettings": "omniwheel.mpc.controller",
     "MpcTick": "omniwheel.mpc.controller",
-    "WheelResponse": "omniwheel.mpc.identify",
-    "identify": "omniwheel.mpc.identify",
+    "WheelResponse": "omniwheel.mpc.wheel_response",
+    "identify_wheel_response": "omniwheel.mpc.wheel_response",
     "Fault": "omniwheel.mpc.scenario",
     "RunResult": "omniwheel.mpc.scenario",
     "run_closed_loop": "omniwheel.mpc.scenario",
@@ -28,14 +28,14 @@ __all__ = [
     "MpcTick",
     "RunResult",
     "WheelResponse",
-    "identify",
+    "identify_wheel_response",
     "run_closed_loop",
     "run_open_loop",
 ]
 
 if TYPE_CHECKING:
     from omniwheel.mpc.controller import Mpc, MpcSettings, MpcTick
-    from omniwheel.mpc.identify import WheelResponse, identify
+    from omniwheel.mpc.wheel_response import WheelResponse, identify_wheel_response
     from omniwheel.mpc.scenario import Fault, RunResult, run_closed_loop, run_open_loop
 
 

@@ -43,8 +43,8 @@ import scipy.sparse as sp
 from omniwheel.plant.compiled import bind_buffers
 from omniwheel.plant.model import model_for
 from omniwheel.plant.robot import Robot
-from omniwheel.mpc.assembly import TickAssembly
-from omniwheel.mpc.identify import WheelResponse, identify
+from omniwheel.mpc.tick_function import TickAssembly
+from omniwheel.mpc.wheel_response import WheelResponse, identify_wheel_response
 from omniwheel.mpc.prediction import NX, PredictionModel
 from omniwheel.mpc.qp import QpLayout
 from omniwheel.mpc.reference import Reference
@@ -151,7 +151,7 @@ class Mpc:
                  response: WheelResponse | None = None):
         self.robot = robot
         self.settings = s = settings or MpcSettings()
-        self.response = response or identify(robot, dt=s.dt)
+        self.response = response or identify_wheel_response(robot, dt=s.dt)
         if abs(self.response.dt - s.dt) > 1e-12:
             raise ValueError("the wheel response was identified at a different period")
         self.n = robot.n_wheels
@@ -378,7 +378,7 @@ class Mpc:
         asm.disturbance[:], asm.last[:] = self.disturbance, last
         asm.limits[0], asm.limits[1] = lim, rate
         t_lin = time.perf_counter()
-        asm.evaluate()  # reference, linearisation, bounds, cost, matrix values (mpc.assembly)
+        asm.evaluate()  # reference, linearisation, bounds, cost, matrix values (mpc.tick_function)
         t_upd = time.perf_counter()
         x_ref, r_ref = asm.x_ref, asm.r_ref
         k = int(round((t - self.reference.t0) / dt))

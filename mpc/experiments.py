@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from omniwheel.mpc.controller import Mpc, MpcSettings, TickMode
 from omniwheel.mpc.scenario import RunResult, run_closed_loop, run_open_loop
-from omniwheel.planner.core import Planner
+from omniwheel.planner.planner import Planner
 from omniwheel.planner.nominal import nominal_path
 from omniwheel.planner.request import CircleTask, LineTask, parse_request
 from omniwheel.plant.robot import Robot

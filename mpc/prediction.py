@@ -6,7 +6,7 @@ deficit of the real wheels (friction, spread, faults; the controller's disturban
 observer). One period ``dt``::
 
     u      = K^+ r + d                               (eq. 3, least squares)
-    xi+    = A1 xi + A2 xi- + B u                    (mpc.identify)
+    xi+    = A1 xi + A2 xi- + B u                    (mpc.wheel_response)
     pose+  = pose + dt * pose_rate(pose_mid, xi_mid) (explicit midpoint; pose_rate is
                                                       plant.model.Model.pose_rate)
 
@@ -22,7 +22,7 @@ import numpy as np
 from omniwheel.plant.compiled import compile_function
 from omniwheel.plant.model import Model
 from omniwheel.plant.robot import Robot
-from omniwheel.mpc.identify import WheelResponse
+from omniwheel.mpc.wheel_response import WheelResponse
 
 __all__ = ["PredictionModel"]
 
@@ -46,7 +46,7 @@ class PredictionModel:
         # passes the stored entries only
         lin = ca.Function("linearise", [x, r, d], [f, ca.densify(ca.jacobian(f, x)),
                                                     ca.densify(ca.jacobian(f, r))])
-        self.linearise_sx = lin  # one period, symbolic: mpc.assembly maps it into the tick
+        self.linearise_sx = lin  # one period, symbolic: mpc.tick_function maps it into the tick
         self.linearise = compile_function(
             ca.Function("mpc_linearise", [x, r, d], lin.call([x, r, d])).map(horizon))
         self.horizon = horizon

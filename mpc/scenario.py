@@ -22,7 +22,7 @@ import numpy as np
 from omniwheel.plant.robot import Robot
 from omniwheel.plant.simulator import Plant
 from omniwheel.mpc.controller import Mpc, MpcSettings, TickMode
-from omniwheel.planner.core import Planner
+from omniwheel.planner.planner import Planner
 from omniwheel.planner.nominal import nominal_twist
 from omniwheel.planner.request import PlanRequest, parse_request
 from omniwheel.planner.trajectory import Trajectory

@@ -39,7 +39,7 @@ _EXPORTS = {
     "model_for": "omniwheel.plant.model",
     "Plant": "omniwheel.plant.simulator",
     "Preset": "omniwheel.plant.simulator",
-    "Planner": "omniwheel.planner.core",
+    "Planner": "omniwheel.planner.planner",
     "PlannerOptions": "omniwheel.planner.options",
     "PlanError": "omniwheel.planner.request",
     "PlanRequest": "omniwheel.planner.request",
@@ -65,7 +65,7 @@ if TYPE_CHECKING:
     from omniwheel.mpc.controller import Mpc, MpcSettings
     from omniwheel.mpc.scenario import RunResult, run_closed_loop, run_open_loop
     from omniwheel.planner.checker import check_trajectory
-    from omniwheel.planner.core import Planner
+    from omniwheel.planner.planner import Planner
     from omniwheel.planner.options import PlannerOptions
     from omniwheel.planner.request import PlanError, PlanRequest, parse_request
     from omniwheel.planner.trajectory import Trajectory

@@ -12,7 +12,7 @@ from omniwheel._lazy import lazy_exports
 _EXPORTS = {
     "Violation": "omniwheel.planner.checker",
     "check_trajectory": "omniwheel.planner.checker",
-    "Planner": "omniwheel.planner.core",
+    "Planner": "omniwheel.planner.planner",
     "PlannerOptions": "omniwheel.planner.options",
     "EffectiveLimits": "omniwheel.planner.limits",
     "limits_for": "omniwheel.planner.limits",
@@ -41,7 +41,7 @@ __all__ = [
 
 if TYPE_CHECKING:
     from omniwheel.planner.checker import Violation, check_trajectory
-    from omniwheel.planner.core import Planner
+    from omniwheel.planner.planner import Planner
     from omniwheel.planner.options import PlannerOptions
     from omniwheel.planner.limits import EffectiveLimits, limits_for
     from omniwheel.planner.request import PlanError, PlanRequest, parse_request

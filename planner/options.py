@@ -34,7 +34,7 @@ class PlannerOptions:
     max_iter: int = 1000
     solver: Literal["auto", "ipopt", "fatrop"] = "auto"
     #: s: run each Fatrop solve in a child process and stop it after this long (then IPOPT
-    #: answers, in ``auto``): Fatrop can loop forever (``planner.isolated``). None (the
+    #: answers, in ``auto``): Fatrop can loop forever (``planner.fatrop_process``). None (the
     #: default): in this process, no deadline. The planner service sets it.
     fatrop_deadline: float | None = None
 

@@ -8,12 +8,12 @@ import math
 import time
 
 import numpy as np
-from omniwheel.planner.isolated import IsolatedFatrop
+from omniwheel.planner.fatrop_process import IsolatedFatrop
 from omniwheel.planner.limits import EffectiveLimits
 from omniwheel.planner.problem import Problem, Shape
 from omniwheel.planner.propagate import Propagator
 from omniwheel.planner.request import PlanError
-from omniwheel.planner.setup import Setup
+from omniwheel.planner.tasks import Setup
 from omniwheel.planner.stagewise import StageProblem
 from omniwheel.planner.trajectory import Control, SolverStats, Trajectory
 from omniwheel.plant.model import Model
@@ -61,7 +61,7 @@ class Solver:
         self.propagator = propagator
         self._last: dict[Shape, dict] = {}
         self._last_stagewise: dict[Shape, np.ndarray] = {}
-        #: an :class:`omniwheel.planner.isolated.IsolatedFatrop`, or None: Fatrop in-process
+        #: an :class:`omniwheel.planner.fatrop_process.IsolatedFatrop`, or None: Fatrop in-process
         self.isolated: IsolatedFatrop | None = None
 
     def solve(self, problem: Problem, setup: Setup, limits: EffectiveLimits, warm: bool,

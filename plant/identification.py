@@ -48,7 +48,7 @@ import casadi as ca
 import numpy as np
 from omniwheel.plant.model import Model, rk4
 from omniwheel.plant.motor import MotorParameters, friction_torque, torque_per_amp
-from omniwheel.plant.ops import CASADI
+from omniwheel.plant.array_ops import CASADI
 from omniwheel.plant.robot import Robot
 from omniwheel.plant.errors import OmniwheelError
 

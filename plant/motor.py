@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from omniwheel.plant.ops import NUMPY, Ops
+from omniwheel.plant.array_ops import NUMPY, Ops
 from omniwheel.plant.robot import Motor
 
 #: a per-wheel number: a float, an array of shape (n,) or a CasADi expression

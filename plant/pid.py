@@ -9,7 +9,7 @@ oscillation period in samples, see docs/pid.md)::
 
 Anti-windup by clamping: S is held (not advanced) on a tick where the unclamped output is
 beyond the PWM range and the error pushes it further out. The law is written once against
-:class:`plant.ops.Ops`, so it runs in the simulator's CasADi tick and vectorised in NumPy.
+:class:`plant.array_ops.Ops`, so it runs in the simulator's CasADi tick and vectorised in NumPy.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from typing import Any, NamedTuple
 
-from omniwheel.plant.ops import NUMPY, Ops
+from omniwheel.plant.array_ops import NUMPY, Ops
 
 __all__ = ["RPM_PER_RAD_S", "PidOutput", "pid_update"]
 
@@ -43,7 +43,7 @@ def pid_update(kp, ki, kd, pwm_max, integral, prev_error, setpoint_rpm, measured
     integral : S_{k-1}, the error sum [r/min sample]
     prev_error : e_{k-1} [r/min]
     setpoint_rpm, measured_rpm : r_k and y_k [r/min]
-    ops : :data:`plant.ops.NUMPY` or :data:`plant.ops.CASADI`
+    ops : :data:`plant.array_ops.NUMPY` or :data:`plant.array_ops.CASADI`
     """
     error = setpoint_rpm - measured_rpm
     derivative = error - prev_error

@@ -27,7 +27,7 @@ from omniwheel.plant.motor import (
     friction_torque,
     motor_torque,
 )
-from omniwheel.plant.ops import CASADI, NUMPY, Ops
+from omniwheel.plant.array_ops import CASADI, NUMPY, Ops
 from omniwheel.plant.pid import RPM_PER_RAD_S, pid_update
 from omniwheel.plant.robot import Preset, Robot
 

@@ -11,14 +11,14 @@ import pytest
 
 from omniwheel.mpc.controller import Mpc
 from omniwheel.mpc.experiments import SCENARIOS
-from omniwheel.mpc.identify import identify
+from omniwheel.mpc.wheel_response import identify_wheel_response
 from omniwheel.mpc.scenario import Fault, run_closed_loop, run_open_loop
 from omniwheel.planner import parse_request
 
 
 @pytest.fixture(scope="module")
 def mpc(robot):
-    return Mpc(robot, response=identify(robot))
+    return Mpc(robot, response=identify_wheel_response(robot))
 
 
 @pytest.mark.slow

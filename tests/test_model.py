@@ -13,7 +13,7 @@ import pytest
 
 from omniwheel.plant.model import J, Model
 from omniwheel.plant.motor import friction_torque
-from omniwheel.plant.ops import CASADI
+from omniwheel.plant.array_ops import CASADI
 from omniwheel.plant.robot import robot_from_dict
 
 

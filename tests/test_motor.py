@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from omniwheel.plant.motor import MotorParameters, current_rate, motor_torque, torque_envelope
-from omniwheel.plant.ops import CASADI
+from omniwheel.plant.array_ops import CASADI
 from omniwheel.plant.wheel_air import WheelRig
 
 # As stated in docs/motor.md (derived from Table 1 with C_e = C_m and eta = 0.9).

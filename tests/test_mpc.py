@@ -8,14 +8,14 @@ import pytest
 import scipy.linalg
 
 from omniwheel.mpc.controller import Mpc, MpcSettings
-from omniwheel.mpc.identify import identify
+from omniwheel.mpc.wheel_response import identify_wheel_response
 from omniwheel.mpc.prediction import NX
 from omniwheel.planner import Trajectory
 
 
 @pytest.fixture(scope="session")
 def response(robot):
-    return identify(robot)
+    return identify_wheel_response(robot)
 
 
 def rest_trajectory(n=4, duration=10.0):
@@ -239,7 +239,7 @@ def test_the_tick_fills_the_qp_as_the_layout_says(robot, response, planner):
 
 
 def test_the_compiled_tick_builds_the_qp_of_the_formulas(robot, response, planner):
-    """The assembly (mpc/assembly.py) against the QP written out in NumPy from the
+    """The assembly (mpc/tick_function.py) against the QP written out in NumPy from the
     linearisation: dynamics right-hand side with the measured state, setpoint and rate
     bounds, linear cost, matrix values; with a rate limit, a disturbance, off the path."""
     mpc = Mpc(robot, MpcSettings(rate_limit=2.0), response)

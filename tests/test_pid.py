@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from omniwheel.plant.ops import CASADI, NUMPY
+from omniwheel.plant.array_ops import CASADI, NUMPY
 from omniwheel.plant.pid import pid_update
 from omniwheel.plant.tuning import PAPER_FIGURE_7
 from omniwheel.plant.wheel_air import WheelRig, settling, step_response

@@ -69,7 +69,7 @@ def test_a_fatrop_failure_falls_back_to_ipopt(robot, monkeypatch, tmp_path):
         for variant in options.values():
             variant["fatrop"]["max_iter"] = 2
         return options
-    monkeypatch.setattr("omniwheel.planner.core.fatrop_options", starved)
+    monkeypatch.setattr("omniwheel.planner.planner.fatrop_options", starved)
     monkeypatch.setenv("OMNIWHEEL_CACHE", str(tmp_path))  # an empty compile cache
     auto = Planner(robot)
     traj = auto.plan(CASES["pose_obstacles"])

@@ -8,7 +8,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from omniwheel.plant.ops import CASADI
+from omniwheel.plant.array_ops import CASADI
 from omniwheel.plant.pid import RPM_PER_RAD_S, pid_update
 from omniwheel.plant.tuning import PAPER_CHOICE, grid_search, paper_grid, ziegler_nichols
 from omniwheel.plant.wheel_air import WheelRig, settling, step_response

@@ -114,7 +114,7 @@ def _horizon_rms(A1, A2, B, U, Y, horizon: int) -> np.ndarray:
     return np.sqrt(np.mean(np.square(errors), axis=0))
 
 
-def identify(robot: Robot, dt: float = 0.02, seconds: float = 30.0, seed: int = 100,
+def identify_wheel_response(robot: Robot, dt: float = 0.02, seconds: float = 30.0, seed: int = 100,
              amplitude=None, horizon: int = 25, preset: str = "realistic") -> WheelResponse:
     """Identify the wheels' closed-loop response of ``robot`` at period ``dt``.
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from omniwheel.mpc.identify import WheelResponse
+from omniwheel.mpc.wheel_response import WheelResponse
 from omniwheel.mpc.prediction import NX, PredictionModel
 from omniwheel.mpc.qp import QpLayout
 from omniwheel.plant.compiled import bind_buffers, compile_function

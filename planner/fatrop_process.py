@@ -113,7 +113,7 @@ class IsolatedFatrop:
         ours, theirs = socket.socketpair()
         fd = theirs.fileno()
         self._proc = subprocess.Popen(
-            [sys.executable, "-c", f"from omniwheel.planner.isolated import _main; _main({fd})"],
+            [sys.executable, "-c", f"from omniwheel.planner.fatrop_process import _main; _main({fd})"],
             pass_fds=(fd,), stdin=subprocess.DEVNULL)
         theirs.close()
         self._conn = Connection(ours.detach())

@@ -30,7 +30,7 @@ from omniwheel.planner.request import (
     parse_request,
     validate_against_robot,
 )
-from omniwheel.planner.setup import TaskSetup, path_timing
+from omniwheel.planner.tasks import TaskSetup, path_timing
 from omniwheel.planner.solve import (
     INITIAL_BACKOFF,
     TIGHTENINGS,
@@ -67,7 +67,7 @@ class Planner:
         self.tasks = TaskSetup(robot, self.model, lambda request: self.plan(request).duration)
         self.solver = Solver(robot, self.model, self.propagator)
         if self.options.fatrop_deadline is not None:
-            from omniwheel.planner.isolated import IsolatedFatrop
+            from omniwheel.planner.fatrop_process import IsolatedFatrop
 
             self.solver.isolated = IsolatedFatrop(self.options.fatrop_deadline)
         self._problems: dict[tuple[str, Shape], Problem | StageProblem] = {}
