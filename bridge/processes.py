@@ -48,7 +48,8 @@ def run_router(args) -> int:
     control policy of docs/security.md), anywhere it is told to listen; without, on loopback
     unless ``--insecure``."""
     if getattr(args, "secure", None):
-        from omniwheel.bridge.security import ROUTER_STATS, DenialLog, load_deployment
+        from omniwheel.bridge.denials import DenialLog
+        from omniwheel.bridge.security import ROUTER_STATS, load_deployment
 
         if args.zenoh_config:
             raise ValueError("--secure and --zenoh-config exclude each other: the deployment "

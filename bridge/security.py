@@ -27,7 +27,6 @@ Roles (docs/security.md has the full table): ``robot``, ``controller``, ``operat
 
 from __future__ import annotations
 
-import datetime
 import ipaddress
 import json
 import os
@@ -36,6 +35,9 @@ import secrets
 from dataclasses import dataclass
 from pathlib import Path
 from omniwheel.plant.errors import OmniwheelError
+
+from omniwheel.bridge.certificates import (CERT_DAYS, check_certificate, issue_certificates,
+                                           write_public, write_secret)
 
 __all__ = ["ROLES", "Deployment", "Identity", "SecurityError", "acl_config", "grants",
            "init_deployment", "is_loopback", "load_deployment"]
@@ -56,7 +58,6 @@ def default_secure_endpoint(transport: str) -> str:
         return DEFAULT_SECURE_ENDPOINT[transport]
     port = endpoint_host(moved)[2]
     return f"tls/localhost:{port}" if transport == "tls" else f"tcp/127.0.0.1:{port}"
-CERT_DAYS = 365
 _ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 ROUTER_STATS = "@router/stats"  # the router's counters (denied messages), under the prefix
 
@@ -368,29 +369,6 @@ def load_deployment(root) -> Deployment:
         raise SecurityError(f"--secure {root}: cannot read {path}: {exc}") from None
 
 
-def _write_secret(path: Path, data: bytes, force: bool) -> bool:
-    """Write ``data`` to ``path`` with mode 0600, never over an existing file unless
-    ``force``; returns whether it was written."""
-    if path.exists() and not force:
-        return False
-    path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
-    tmp = path.with_name(path.name + ".tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.chmod(tmp, 0o600)
-    os.replace(tmp, path)
-    return True
-
-
-def _write_public(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
-
-
 def init_deployment(root, ids=("r1",), tls: bool = False, prefix: str = "omniwheel",
                     endpoint: str | None = None, hosts=(), days: int = CERT_DAYS,
                     force: bool = False, rotate=()) -> dict:
@@ -435,7 +413,7 @@ def init_deployment(root, ids=("r1",), tls: bool = False, prefix: str = "omniwhe
     creds_dir = root / "credentials"
     creds_dir.mkdir(exist_ok=True, mode=0o700)
     if tls:
-        written += _init_tls(root, identities, hosts, days, force, set(rotate), endpoint)
+        written += issue_certificates(root, identities, hosts, days, force, set(rotate), endpoint)
     for ident in identities:
         path = creds_dir / f"{ident.name}.json"
         doc = {"name": ident.name, "role": ident.role, "robot": ident.robot}
@@ -443,7 +421,7 @@ def init_deployment(root, ids=("r1",), tls: bool = False, prefix: str = "omniwhe
             doc.update(certificate=f"tls/{ident.name}.pem", key=f"tls/{ident.name}.key")
         else:
             doc.update(user=ident.name, password=secrets.token_urlsafe(24))
-        if _write_secret(path, (json.dumps(doc, indent=1) + "\n").encode(),
+        if write_secret(path, (json.dumps(doc, indent=1) + "\n").encode(),
                          force or ident.name in rotate):
             written.append(str(path.relative_to(root)))
     # the router's dictionary, from the credentials as they now are
@@ -452,12 +430,12 @@ def init_deployment(root, ids=("r1",), tls: bool = False, prefix: str = "omniwhe
         for ident in identities:
             doc = json.loads((creds_dir / f"{ident.name}.json").read_text())
             lines.append(f"{doc['user']}:{doc['password']}\n")
-    _write_secret(root / "secrets" / "passwords.txt", "".join(lines).encode(), True)
+    write_secret(root / "secrets" / "passwords.txt", "".join(lines).encode(), True)
     os.chmod(root / "secrets", 0o700)
     os.chmod(creds_dir, 0o700)
     router = _router_config(root, identities, prefix, tls, endpoint)
-    _write_public(root / "router.json5", json.dumps(router, indent=1) + "\n")
-    _write_public(root / "deployment.json", json.dumps({
+    write_public(root / "router.json5", json.dumps(router, indent=1) + "\n")
+    write_public(root / "deployment.json", json.dumps({
         "version": DEPLOYMENT_VERSION, "prefix": prefix, "ids": ids, "transport": transport,
         "endpoint": endpoint}, indent=1) + "\n")
     return {"root": str(root), "ids": ids, "transport": transport, "endpoint": endpoint,
@@ -483,126 +461,6 @@ def _router_config(root: Path, identities, prefix: str, tls: bool, endpoint: str
 # ----------------------------------------------------------------------------- TLS
 
 
-def _init_tls(root: Path, identities, hosts, days: int, force: bool, rotate: set,
-              endpoint: str) -> list[str]:
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
-
-    tls_dir = root / "tls"
-    tls_dir.mkdir(exist_ok=True)
-    written = []
-    now = datetime.datetime.now(datetime.timezone.utc)
-
-    def pem_key(key) -> bytes:
-        return key.private_bytes(serialization.Encoding.PEM,
-                                 serialization.PrivateFormat.PKCS8,
-                                 serialization.NoEncryption())
-
-    def name(cn: str):
-        return x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "omniwheel"),
-                          x509.NameAttribute(NameOID.COMMON_NAME, cn)])
-
-    ca_key_path, ca_path = tls_dir / "ca.key", tls_dir / "ca.pem"
-    new_ca = force or not ca_path.exists() or not ca_key_path.exists()
-    if new_ca:
-        ca_key = ec.generate_private_key(ec.SECP256R1())
-        ca_name = name(f"omniwheel CA {root.name}")
-        ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name)
-              .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
-              .not_valid_before(now - datetime.timedelta(minutes=5))
-              .not_valid_after(now + datetime.timedelta(days=days))
-              .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-              .add_extension(x509.KeyUsage(False, False, False, False, False, True, True, False,
-                                           False), critical=True)
-              .sign(ca_key, hashes.SHA256()))
-        _write_secret(ca_key_path, pem_key(ca_key), True)
-        _write_public(ca_path, ca.public_bytes(serialization.Encoding.PEM).decode())
-        written += ["tls/ca.pem", "tls/ca.key"]
-    else:
-        loaded = serialization.load_pem_private_key(ca_key_path.read_bytes(), None)
-        if not isinstance(loaded, ec.EllipticCurvePrivateKey):
-            raise SecurityError(f"{ca_key_path}: not the EC key `secure init` writes")
-        ca_key = loaded
-        ca = x509.load_pem_x509_certificate(ca_path.read_bytes())
-
-    def issue(cn: str, server: bool, stem: str, replace: bool) -> None:
-        cert_path, key_path = tls_dir / f"{stem}.pem", tls_dir / f"{stem}.key"
-        if not (replace or new_ca) and cert_path.exists() and key_path.exists():
-            return
-        key = ec.generate_private_key(ec.SECP256R1())
-        b = (x509.CertificateBuilder().subject_name(name(cn)).issuer_name(ca.subject)
-             .public_key(key.public_key()).serial_number(x509.random_serial_number())
-             .not_valid_before(now - datetime.timedelta(minutes=5))
-             .not_valid_after(now + datetime.timedelta(days=days))
-             .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-             .add_extension(x509.KeyUsage(True, False, False, False, False, False, False, False,
-                                          False), critical=True)
-             .add_extension(x509.ExtendedKeyUsage(
-                 [ExtendedKeyUsageOID.SERVER_AUTH if server else ExtendedKeyUsageOID.CLIENT_AUTH]),
-                 critical=False))
-        if server:
-            names = ["localhost", *hosts]
-            _, ep_host, _ = endpoint_host(endpoint)
-            names.append(ep_host)
-            alt: list[x509.GeneralName] = []
-            for h in dict.fromkeys(names):
-                try:
-                    alt.append(x509.IPAddress(ipaddress.ip_address(h)))
-                except ValueError:
-                    alt.append(x509.DNSName(h))
-            alt += [x509.IPAddress(ipaddress.ip_address("127.0.0.1")),
-                    x509.IPAddress(ipaddress.ip_address("::1"))]
-            b = b.add_extension(x509.SubjectAlternativeName(list(dict.fromkeys(alt))),
-                                critical=False)
-        cert = b.sign(ca_key, hashes.SHA256())
-        _write_secret(key_path, pem_key(key), True)
-        _write_public(cert_path, cert.public_bytes(serialization.Encoding.PEM).decode())
-        written.extend([f"tls/{stem}.pem", f"tls/{stem}.key"])
-
-    issue("omniwheel router", True, "router", force or "router" in rotate)
-    for ident in identities:
-        issue(ident.name, False, ident.name, force or ident.name in rotate)
-    return written
-
-
-def check_certificate(cert_path: Path, ca_path: Path, name: str | None) -> None:
-    """One line naming what is wrong with a certificate before Zenoh sees it: missing,
-    expired or not yet valid, issued by another CA, or for another identity."""
-    from cryptography import x509
-    from cryptography.exceptions import InvalidSignature
-    from cryptography.x509.oid import NameOID
-
-    for path in (cert_path, ca_path):
-        if not path.is_file():
-            raise SecurityError(f"certificate {path} is missing")
-    try:
-        cert = x509.load_pem_x509_certificate(cert_path.read_bytes())
-        ca = x509.load_pem_x509_certificate(ca_path.read_bytes())
-    except ValueError as exc:
-        raise SecurityError(f"certificate {cert_path}: unreadable ({exc})") from None
-    now = datetime.datetime.now(datetime.timezone.utc)
-    for c, path in ((cert, cert_path), (ca, ca_path)):
-        if c.not_valid_after_utc < now:
-            raise SecurityError(f"certificate {path} expired on "
-                                f"{c.not_valid_after_utc:%Y-%m-%d %H:%M} UTC: rotate it with "
-                                "`omniwheel secure init DIR --rotate NAME` (or --force)")
-        if c.not_valid_before_utc > now:
-            raise SecurityError(f"certificate {path} is not valid before "
-                                f"{c.not_valid_before_utc:%Y-%m-%d %H:%M} UTC (check the clock)")
-    try:
-        cert.verify_directly_issued_by(ca)
-    except (ValueError, TypeError, InvalidSignature):
-        raise SecurityError(f"certificate {cert_path} was not issued by this deployment's CA "
-                            f"({ca_path})") from None
-    if name is not None:
-        cn = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
-        if not cn or cn[0].value != name:
-            raise SecurityError(f"certificate {cert_path} is for "
-                                f"{cn[0].value if cn else 'nobody'!r}, not {name}")
-
-
 # ----------------------------------------------------------------------------- sessions
 
 
@@ -626,105 +484,3 @@ def explain_refusal(endpoint: str, identity: Identity, deployment: Deployment) -
     return (f"the router at {endpoint} refused {identity.name}: wrong {what}, or credentials "
             f"of another deployment than this router's (re-issue them with `omniwheel secure "
             f"init {deployment.root} --rotate {identity.name}` and restart the router)")
-
-
-# ----------------------------------------------------------------------------- denials
-
-_ANSI = re.compile(r"\x1b\[[0-9;]*m")
-_THREAD = re.compile(r"ThreadId\((?P<tid>\d+)\)")
-_FILL = re.compile(r"ACL \((?:ingress|egress)\): caching permissions for `(?P<key>[^`]*)`")
-_DECISION = re.compile(r"(?P<cached>Using cached result: )?(?P<zid>[0-9a-f]+)(?: on "
-                       r"(?P<subject>\S+))? is (?P<un>un)?authorized to (?P<what>.+?) "
-                       r"\((?P<flow>ingress|egress)\) on (?P<key>\S+)")
-_NAME = re.compile(r"(?:Username|CertCommonName)\((?P<name>[^)]*)\)")
-
-
-class DenialLog:
-    """The router's count of the messages its access control denied, read from Zenoh's own
-    record of each decision (its ``access_control`` trace events, which Zenoh writes to the
-    process' standard output): no decision is taken or repeated here. ``denied`` counts what
-    sessions sent and the policy refused (ingress); ``withheld``, what the router did not pass
-    on to a session (egress: mostly declarations a role has no use for).
-
-    ``install()`` (before the router's session opens) routes standard output through a pipe
-    read by a thread: decision lines are counted, every other line is passed on. The first
-    denial of each (identity, message, key) is printed as one line, the rest counted."""
-
-    FILTER = "error,zenoh::net::routing::interceptor::access_control=trace"
-
-    def __init__(self):
-        import threading
-
-        self.denied = 0  # messages a session sent that the policy refused
-        self.withheld = 0  # messages and declarations the router did not pass to a session
-        self.allowed = 0
-        self.by: dict[str, int] = {}
-        self._lock = threading.Lock()
-        self._out = None
-        self._filling: dict[str, str] = {}  # thread -> key whose cache it fills
-        self._names: dict[str, str] = {}  # zid -> user name or certificate common name
-
-    def install(self) -> None:
-        import sys
-        import threading
-
-        import zenoh
-
-        sys.stdout.flush()
-        self._out = os.dup(1)
-        r, w = os.pipe()
-        os.dup2(w, 1)
-        os.close(w)
-        sys.stdout = os.fdopen(os.dup(self._out), "w", buffering=1)
-        threading.Thread(target=self._read, args=(r,), name="acl-denials", daemon=True).start()
-        zenoh.init_log_from_env_or(self.FILTER)
-
-    def _read(self, fd: int) -> None:
-        with os.fdopen(fd, "r", errors="replace") as f:
-            for line in f:
-                self.feed(line)
-
-    def feed(self, line: str) -> None:
-        """One line of the process' output. Zenoh logs a decision twice over: while it fills
-        its per-key cache (every message kind for a key just seen: not messages) and then
-        for each message ("Using cached result", or uncached). Only the latter count."""
-        line = _ANSI.sub("", line)
-        if "access_control" not in line:
-            if self._out is not None:
-                os.write(self._out, line.encode())
-            return
-        t = _THREAD.search(line)
-        tid = t["tid"] if t else ""
-        fill = _FILL.search(line)
-        if fill is not None:
-            self._filling[tid] = fill["key"]
-            return
-        m = _DECISION.search(line)
-        if m is None:
-            return
-        if m["subject"]:
-            name = _NAME.search(m["subject"])
-            if name is not None:
-                self._names[m["zid"]] = name["name"]
-        if not m["cached"] and self._filling.get(tid) == m["key"]:
-            return  # a cache fill
-        self._filling.pop(tid, None)
-        if not m["un"]:
-            self.allowed += 1
-            return
-        if m["flow"] == "egress":  # what the router kept from a session: routing, not attacks
-            self.withheld += 1
-            return
-        who = self._names.get(m["zid"], m["zid"])
-        what = f"{who} {m['what'].lower()} on {m['key']}"
-        with self._lock:
-            self.denied += 1
-            first = what not in self.by
-            self.by[what] = self.by.get(what, 0) + 1
-        if first and self._out is not None:
-            os.write(self._out, f"omniwheel router: denied: {what}\n".encode())
-
-    def snapshot(self) -> dict:
-        with self._lock:
-            return {"denied": self.denied, "withheld": self.withheld, "allowed": self.allowed,
-                    "by": dict(self.by)}

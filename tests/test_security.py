@@ -29,8 +29,10 @@ from omniwheel.bridge.client import track
 from omniwheel.bridge.codec import Setpoint, encode_setpoint
 from omniwheel.bridge.demo import SHOWCASE, free_endpoint
 from omniwheel.bridge.net import Keys, open_secure, zenoh_config
-from omniwheel.bridge.security import (DenialLog, Identity, SecurityError, acl_config, check_certificate,
-                             grants, init_deployment, is_loopback, load_deployment, may)
+from omniwheel.bridge.certificates import check_certificate
+from omniwheel.bridge.denials import DenialLog
+from omniwheel.bridge.security import (Identity, SecurityError, acl_config, grants,
+                                       init_deployment, is_loopback, load_deployment, may)
 
 GOAL_RMS, GOAL_HEADING = 0.01, math.radians(0.5)
 WHEELS = 4

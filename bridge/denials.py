@@ -1,0 +1,108 @@
+"""The router's count of what its access control denied, read from Zenoh's own trace of
+each decision (no decision is taken or repeated here)."""
+
+from __future__ import annotations
+
+import os
+import re
+
+__all__ = ["DenialLog"]
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+_THREAD = re.compile(r"ThreadId\((?P<tid>\d+)\)")
+_FILL = re.compile(r"ACL \((?:ingress|egress)\): caching permissions for `(?P<key>[^`]*)`")
+_DECISION = re.compile(r"(?P<cached>Using cached result: )?(?P<zid>[0-9a-f]+)(?: on "
+                       r"(?P<subject>\S+))? is (?P<un>un)?authorized to (?P<what>.+?) "
+                       r"\((?P<flow>ingress|egress)\) on (?P<key>\S+)")
+_NAME = re.compile(r"(?:Username|CertCommonName)\((?P<name>[^)]*)\)")
+
+
+class DenialLog:
+    """The router's count of the messages its access control denied, read from Zenoh's own
+    record of each decision (its ``access_control`` trace events, which Zenoh writes to the
+    process' standard output): no decision is taken or repeated here. ``denied`` counts what
+    sessions sent and the policy refused (ingress); ``withheld``, what the router did not pass
+    on to a session (egress: mostly declarations a role has no use for).
+
+    ``install()`` (before the router's session opens) routes standard output through a pipe
+    read by a thread: decision lines are counted, every other line is passed on. The first
+    denial of each (identity, message, key) is printed as one line, the rest counted."""
+
+    FILTER = "error,zenoh::net::routing::interceptor::access_control=trace"
+
+    def __init__(self):
+        import threading
+
+        self.denied = 0  # messages a session sent that the policy refused
+        self.withheld = 0  # messages and declarations the router did not pass to a session
+        self.allowed = 0
+        self.by: dict[str, int] = {}
+        self._lock = threading.Lock()
+        self._out = None
+        self._filling: dict[str, str] = {}  # thread -> key whose cache it fills
+        self._names: dict[str, str] = {}  # zid -> user name or certificate common name
+
+    def install(self) -> None:
+        import sys
+        import threading
+
+        import zenoh
+
+        sys.stdout.flush()
+        self._out = os.dup(1)
+        r, w = os.pipe()
+        os.dup2(w, 1)
+        os.close(w)
+        sys.stdout = os.fdopen(os.dup(self._out), "w", buffering=1)
+        threading.Thread(target=self._read, args=(r,), name="acl-denials", daemon=True).start()
+        zenoh.init_log_from_env_or(self.FILTER)
+
+    def _read(self, fd: int) -> None:
+        with os.fdopen(fd, "r", errors="replace") as f:
+            for line in f:
+                self.feed(line)
+
+    def feed(self, line: str) -> None:
+        """One line of the process' output. Zenoh logs a decision twice over: while it fills
+        its per-key cache (every message kind for a key just seen: not messages) and then
+        for each message ("Using cached result", or uncached). Only the latter count."""
+        line = _ANSI.sub("", line)
+        if "access_control" not in line:
+            if self._out is not None:
+                os.write(self._out, line.encode())
+            return
+        t = _THREAD.search(line)
+        tid = t["tid"] if t else ""
+        fill = _FILL.search(line)
+        if fill is not None:
+            self._filling[tid] = fill["key"]
+            return
+        m = _DECISION.search(line)
+        if m is None:
+            return
+        if m["subject"]:
+            name = _NAME.search(m["subject"])
+            if name is not None:
+                self._names[m["zid"]] = name["name"]
+        if not m["cached"] and self._filling.get(tid) == m["key"]:
+            return  # a cache fill
+        self._filling.pop(tid, None)
+        if not m["un"]:
+            self.allowed += 1
+            return
+        if m["flow"] == "egress":  # what the router kept from a session: routing, not attacks
+            self.withheld += 1
+            return
+        who = self._names.get(m["zid"], m["zid"])
+        what = f"{who} {m['what'].lower()} on {m['key']}"
+        with self._lock:
+            self.denied += 1
+            first = what not in self.by
+            self.by[what] = self.by.get(what, 0) + 1
+        if first and self._out is not None:
+            os.write(self._out, f"omniwheel router: denied: {what}\n".encode())
+
+    def snapshot(self) -> dict:
+        with self._lock:
+            return {"denied": self.denied, "withheld": self.withheld, "allowed": self.allowed,
+                    "by": dict(self.by)}
