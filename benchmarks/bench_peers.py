@@ -87,8 +87,8 @@ def peer_env(name: str, python: Path) -> dict:
 
 def export_spec(planner, request, name: str) -> dict:
     """The planner's stage-wise problem of ``request`` as the peers read it."""
-    from omniwheel.planner.problem import REGULARISATION, TRACK_WEIGHTS
-    from omniwheel.planner.solve import INITIAL_BACKOFF, ipopt_options
+    from omniwheel.planner.stages import INITIAL_BACKOFF, REGULARISATION, TRACK_WEIGHTS
+    from omniwheel.planner.solve import ipopt_options
     from omniwheel.planner.stagewise import StageProblem
 
     limits = planner.limits(request)
@@ -115,7 +115,7 @@ def export_spec(planner, request, name: str) -> dict:
         "node_bounds": {"lb": listed(lbZ), "ub": listed(ubZ)},
         "control_bounds": {"lb": listed(lbV), "ub": listed(ubV)},
         "limits": {"wheel_speed": limits.wheel_speed * (1 - backoff["wheel_speed"]),
-                   "envelope": limits.envelope_torque * (1 - backoff["torque_envelope"]),
+                   "envelope": limits.torque_envelope * (1 - backoff["torque_envelope"]),
                    "slope": limits.envelope_slope, "torque_scale": limits.wheel_torque},
         "obstacles": obstacles,
         "path": setup.params["circle"].tolist() if problem.circle else None,

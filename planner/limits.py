@@ -19,14 +19,14 @@ __all__ = ["EffectiveLimits", "limits_for"]
 class EffectiveLimits:
     """The limits a plan keeps: the robot's, tightened by the request and the supply fraction.
 
-    wheel_speed [rad/s], wheel_torque [N m] (box), envelope_torque [N m] and envelope_slope
-    [N m s/rad] (``|tau + slope psi_dot| <= envelope_torque``), body_speed [m/s] and
+    wheel_speed [rad/s], wheel_torque [N m] (box), torque_envelope [N m] and envelope_slope
+    [N m s/rad] (``|tau + slope psi_dot| <= torque_envelope``), body_speed [m/s] and
     body_acceleration [m/s^2] or None.
     """
 
     wheel_speed: float
     wheel_torque: float
-    envelope_torque: float
+    torque_envelope: float
     envelope_slope: float
     body_speed: float | None
     body_acceleration: float | None
@@ -53,7 +53,7 @@ def limits_for(robot: Robot, request: PlanRequest | None = None,
     return EffectiveLimits(
         wheel_speed=tighter(speed_fraction * robot.limits.wheel_speed, req and req.wheel_speed),
         wheel_torque=tighter(robot.wheel_torque_limit, req and req.wheel_torque),
-        envelope_torque=bound,
+        torque_envelope=bound,
         envelope_slope=slope,
         body_speed=tighter(robot.limits.body_speed, req and req.body_speed),
         body_acceleration=tighter(robot.limits.body_acceleration, req and req.body_acceleration),

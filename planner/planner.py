@@ -20,7 +20,7 @@ import time
 import numpy as np
 from omniwheel.planner.checker import check_trajectory
 from omniwheel.planner.limits import EffectiveLimits, limits_for
-from omniwheel.planner.problem import Problem, Shape
+from omniwheel.planner.problem import Problem
 from omniwheel.planner.propagate import Propagator
 from omniwheel.planner.request import (
     CircleTask,
@@ -31,13 +31,8 @@ from omniwheel.planner.request import (
     validate_against_robot,
 )
 from omniwheel.planner.tasks import TaskSetup, path_timing
-from omniwheel.planner.solve import (
-    INITIAL_BACKOFF,
-    TIGHTENINGS,
-    Solver,
-    ipopt_options,
-    tighten,
-)
+from omniwheel.planner.solve import TIGHTENINGS, Solver, ipopt_options
+from omniwheel.planner.stages import INITIAL_BACKOFF, Shape, tighten
 from omniwheel.planner.stagewise import (
     AUTO_MAX_ITER,
     StageProblem,

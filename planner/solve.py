@@ -10,25 +10,32 @@ import time
 import numpy as np
 from omniwheel.planner.fatrop_process import IsolatedFatrop
 from omniwheel.planner.limits import EffectiveLimits
-from omniwheel.planner.problem import Problem, Shape
+from omniwheel.planner.problem import Problem
 from omniwheel.planner.propagate import Propagator
 from omniwheel.planner.request import PlanError
-from omniwheel.planner.tasks import Setup
 from omniwheel.planner.stagewise import StageProblem
+from omniwheel.planner.stages import (
+    BODY_SPEED,
+    OBSTACLE,
+    WHEEL_SPEED,
+    WHEEL_TORQUE,
+    Shape,
+    backed_off,
+    constraint_bounds,
+    parameter_values,
+    state_bounds,
+)
+from omniwheel.planner.tasks import Setup
 from omniwheel.planner.trajectory import Control, SolverStats, Trajectory
 from omniwheel.plant.model import Model
 from omniwheel.plant.robot import Robot
 
-__all__ = ["INITIAL_BACKOFF", "TIGHTENINGS", "Solver", "ipopt_options", "shifted", "tighten"]
+__all__ = ["TIGHTENINGS", "Solver", "ipopt_options", "shifted"]
 
 _SUCCESS = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
 _INFEASIBLE = {"Infeasible_Problem_Detected"}
-# The NLP enforces its limits at the nodes; between nodes a wheel speed held at its limit can
-# bulge over it by O(h^2). The NLP therefore keeps each limit this much (relative) inside the
-# true one, and tightens further, warm-started, if the check of the result still finds a
-# violation (at most TIGHTENINGS times).
-INITIAL_BACKOFF = {"wheel_speed": 5e-4, "torque_envelope": 5e-4, "body_speed": 5e-4,
-                   "body_acceleration": 5e-4, "wheel_torque": 1e-6, "obstacle": 0.0}
+#: how many times a plan whose check finds a limit violated is solved again, warm, with that
+#: limit's back-off tightened (``planner.stages.tighten``)
 TIGHTENINGS = 3
 
 
@@ -65,21 +72,40 @@ class Solver:
         self.isolated: IsolatedFatrop | None = None
 
     def solve(self, problem: Problem, setup: Setup, limits: EffectiveLimits, warm: bool,
-               backoff: dict):
+              backoff: dict):
+        """One IPOPT solve of the general form: cold from the setup's guess, or warm from the
+        previous solution of the shape (primal and dual, its start blended to the new one).
+        Raises PlanError (``infeasible``, ``solver_failed``)."""
         nlp = problem.nlp
+        a = self._general_arrays(problem, setup, limits, backoff)
+        previous = self._last.get(setup.shape) if warm else None
+        if previous is not None:
+            a["x0"] = previous["x"].copy()
+            # the start moved: blend the displacement into the guess, fading to zero at the
+            # end, so that the warm point is nearly feasible again
+            X = nlp.get(a["x0"], "X").copy()
+            X += np.outer(setup.start - X[:, 0], np.linspace(1.0, 0.0, X.shape[1]))
+            nlp.set_w(a, "x0", "X", X)
+            a.update(lam_x0=previous["lam_x"], lam_g0=previous["lam_g"])
+            variant = "warm"
+        else:
+            nlp.set_w(a, "x0", "U", self._guess_torques(setup, problem))
+            if setup.shape.transcription == "collocation":
+                nlp.set_w(a, "x0", "Xc", self._collocation_guess(setup, problem))
+            variant = "cold"
+        return self._run_ipopt(problem, setup, variant, a)
+
+    def _general_arrays(self, problem: Problem, setup: Setup, limits: EffectiveLimits,
+                        backoff: dict) -> dict:
+        """x0 (the setup's guess of states and durations), bounds and parameters of one
+        solve of the general form."""
+        nlp, shape = problem.nlp, setup.shape
         a = nlp.new_arrays()
-        shape = setup.shape
-        N = shape.total_intervals
-        # states: start fixed, phase ends bounded, the rest free
-        lbX = np.full((6, N + 1), -np.inf)
-        ubX = np.full((6, N + 1), np.inf)
-        lbX[:, 0] = ubX[:, 0] = setup.start
-        for (lb, ub), node in zip(setup.bounds_end, problem.node_of_phase_end):
-            lbX[:, node] = np.maximum(lbX[:, node], lb)
-            ubX[:, node] = np.minimum(ubX[:, node], ub)
+        lbX, ubX = state_bounds(setup, problem.node_of_phase_end)
         nlp.set_w(a, "lbx", "X", lbX)
         nlp.set_w(a, "ubx", "X", ubX)
-        tau = limits.wheel_torque * (1 - backoff["wheel_torque"])
+        nlp.set_w(a, "x0", "X", setup.guess_X)
+        tau = backed_off(limits, backoff, WHEEL_TORQUE)
         nlp.set_w(a, "lbx", "U", -tau)
         nlp.set_w(a, "ubx", "U", tau)
         if shape.free_time:
@@ -88,69 +114,30 @@ class Solver:
             nlp.set_w(a, "x0", "T", setup.durations_guess)
         else:
             nlp.set_p(a, "T", setup.fixed_durations)
-        nlp.set_p(a, "envelope_slope", limits.envelope_slope)
-        nlp.set_p(a, "torque_scale", limits.wheel_torque)
-        nlp.set_g(a, "dynamics", 0.0, 0.0)
-        w = limits.wheel_speed * (1 - backoff["wheel_speed"])
-        nlp.set_g(a, "wheel_speed", -w, w)
-        e = limits.envelope_torque * (1 - backoff["torque_envelope"])
-        nlp.set_g(a, "envelope", -e, e)
-        if shape.body_speed:
-            v = limits.body_speed * (1 - backoff["body_speed"])
-            nlp.set_g(a, "body_speed", -np.inf, v**2)
-        if shape.body_acceleration:
-            acc = limits.body_acceleration * (1 - backoff["body_acceleration"])
-            nlp.set_g(a, "body_acceleration", -np.inf, acc**2)
-        if shape.obstacle_slots:
-            nlp.set_p(a, "obstacle_center", np.column_stack([c for c, r in setup.obstacles]))
-            nlp.set_p(a, "obstacle_clearance",
-                      [r + backoff["obstacle"] if r > 0 else 0.0 for c, r in setup.obstacles])
-            nlp.set_g(a, "obstacle", 0.0, np.inf)
-        for name, value in setup.params.items():
-            if name == "winding":
-                continue
+        for name, value in parameter_values(shape, setup, limits, backoff).items():
             nlp.set_p(a, name, value)
+        for name, (lo, hi) in constraint_bounds(shape, limits, backoff,
+                                                setup.params.get("winding")).items():
+            nlp.set_g(a, name, lo, hi)
         # the start is fixed: its own rows constrain nothing the solver chooses, and a start
         # on a limit (a replan from the middle of a plan) would be infeasible against the
         # back-off. Node 0 is the first entry of each node-wise group (and the first of
         # each obstacle's row in the obstacle group, stored column-major)
-        first = {"wheel_speed": self.model.n, "body_speed": 1 if shape.body_speed else 0,
-                 "obstacle": shape.obstacle_slots}
+        first = {WHEEL_SPEED: self.model.n, BODY_SPEED: 1 if shape.body_speed else 0,
+                 OBSTACLE: shape.obstacle_slots}
         for name, count in first.items():
             if count:
                 rows = nlp.g_slice(name)
                 a["lbg"][rows.start:rows.start + count] = -np.inf
                 a["ubg"][rows.start:rows.start + count] = np.inf
-        if shape.path_constrained:
-            nlp.set_g(a, "on_path", 0.0, 0.0)
-        if shape.kind == "circle":
-            nlp.set_g(a, "turn", 0.0, np.inf)
-            nlp.set_g(a, "winding", setup.params["winding"], setup.params["winding"])
-        # initial guess
-        previous = self._last.get(shape) if warm else None
-        if previous is not None:
-            a["x0"] = previous["x"].copy()
-            lam_x, lam_g = previous["lam_x"], previous["lam_g"]
-            # the start moved: blend the displacement into the guess, fading to zero at the
-            # end, so that the warm point is nearly feasible again
-            X = nlp.get(a["x0"], "X").copy()
-            fade = np.linspace(1.0, 0.0, X.shape[1])
-            X += np.outer(setup.start - X[:, 0], fade)
-            nlp.set_w(a, "x0", "X", X)
-            variant = "warm"
-        else:
-            nlp.set_w(a, "x0", "X", setup.guess_X)
-            nlp.set_w(a, "x0", "U", self._guess_torques(setup, problem))
-            if shape.transcription == "collocation":
-                nlp.set_w(a, "x0", "Xc", self._collocation_guess(setup, problem))
-            lam_x = lam_g = None
-            variant = "cold"
+        return a
+
+    def _run_ipopt(self, problem: Problem, setup: Setup, variant: str, a: dict):
+        """IPOPT from the arrays ``a``; its solution kept for the next warm start."""
+        nlp, shape = problem.nlp, setup.shape
         solver = nlp.solver(variant)
-        kwargs = {k: a[k] for k in ("x0", "lbx", "ubx", "lbg", "ubg", "p")}
-        if lam_x is not None:
-            kwargs.update(lam_x0=lam_x, lam_g0=lam_g)
         t0 = time.perf_counter()
-        res = solver(**kwargs)
+        res = solver(**a)
         elapsed = time.perf_counter() - t0
         st = solver.stats()
         status = st.get("return_status", "")
@@ -165,7 +152,7 @@ class Solver:
                              "lam_g": np.array(res["lam_g"]).ravel()}
         stats = SolverStats(name="ipopt", iterations=int(st.get("iter_count", 0)),
                             solve_time=elapsed, transcription=shape.transcription,
-                            intervals=N, warm_start=variant == "warm", return_status=status)
+                            intervals=shape.total_intervals, warm_start=variant == "warm", return_status=status)
         solution = {"X": nlp.get(x, "X"), "U": nlp.get(x, "U"),
                     "T": nlp.get(x, "T").ravel() if shape.free_time else setup.fixed_durations}
         return solution, stats
@@ -281,14 +268,3 @@ def shifted(problem: StageProblem, Z: np.ndarray, V: np.ndarray, start: np.ndarr
     interval = np.clip(np.searchsorted(knots, times[:-1], side="right") - 1, 0, problem.N - 1)
     return Z_new, V[:, interval].copy()
 
-
-def tighten(backoff: dict, violations) -> bool:
-    """Tighten the back-off of every violated limit; False if a violation is not a limit."""
-    for v in violations:
-        if v.kind == "obstacle":
-            backoff["obstacle"] += 2 * v.size + 1e-6
-        elif v.kind in backoff:
-            backoff[v.kind] = min(0.05, backoff[v.kind] + 2 * v.relative)
-        else:
-            return False
-    return True

@@ -20,9 +20,8 @@ stage-local, with the same value at every feasible point:
   about the centre, its final value bounded to the laps' angle.
 
 State ``z = (x, y, phi, v1, v2, omega, h[, theta])``, control ``v = (tau[, dh])``. The
-dynamics are :class:`omniwheel.plant.model.Model`'s, integrated by
-:func:`omniwheel.plant.model.rk4`, as in the general problem; the limits, tracking weights
-and regularisation are those of :mod:`omniwheel.planner.problem`. Only the multiple-shooting
+stage functions (dynamics step, constraints, costs), the constraint names and the bounds
+are :mod:`omniwheel.planner.stages`', shared with the general form. Only the multiple-shooting
 transcription has this form here; collocation stays with IPOPT.
 """
 
@@ -31,17 +30,26 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 from omniwheel.planner.nlp import Nlp
-from omniwheel.planner.problem import (
-    REGULARISATION,
-    SHOOTING_SUBSTEPS,
-    TRACK_WEIGHTS,
+from omniwheel.planner.stages import (
+    BODY_ACCELERATION,
+    BODY_SPEED,
+    DYNAMICS,
+    OBSTACLE,
+    ON_PATH,
+    TORQUE_ENVELOPE,
+    TURN,
+    WHEEL_SPEED,
+    WHEEL_TORQUE,
     Shape,
-    copper_loss_per_torque2,
+    StageFunctions,
+    backed_off,
+    constraint_bounds,
     knot_times,
-    path_error_function,
-    turn_about,
+    parameter_sizes,
+    parameter_values,
+    state_bounds,
 )
-from omniwheel.plant.model import Model, rk4
+from omniwheel.plant.model import Model
 
 __all__ = ["AUTO_MAX_ITER", "StageProblem", "fatrop_options", "takes"]
 
@@ -87,110 +95,27 @@ class StageProblem:
             raise ValueError(f"no stage-wise form for the {shape.transcription} transcription")
         self.shape = shape
         self.model = model
-        n = self.n = model.n
+        self.n = model.n
         N = self.N = shape.total_intervals
-        S = shape.obstacle_slots
         self.circle = shape.kind == "circle"
         self.multiphase = shape.phases > 1
         nz = self.nz = 7 + (1 if self.circle else 0)
-        nv = self.nv = n + (1 if self.multiphase else 0)
+        self.nv = self.n + (1 if self.multiphase else 0)
         self.phase_of = np.repeat(np.arange(shape.phases), shape.intervals)
         self.node_of_phase_end = np.cumsum(shape.intervals)
-
-        # parameters, one vector: envelope slope, torque scale, obstacles, path geometry
-        path = path_error_function(shape) if shape.kind in ("line", "circle") else None
-        sizes = {"envelope_slope": 1, "torque_scale": 1, "obstacle_center": 2 * S,
-                 "obstacle_clearance": S}
-        if path is not None:
-            sizes[shape.kind] = path.size1_in(1)
+        self.fn = StageFunctions(shape, model)
         self.parameters: dict[str, slice] = {}
         start = 0
-        for name, size in sizes.items():
-            self.parameters[name] = slice(start, start + size)
-            start += size
+        for name, (rows, cols) in parameter_sizes(shape).items():
+            self.parameters[name] = slice(start, start + rows * cols)
+            start += rows * cols
         self.np = start
-        p = ca.SX.sym("p", self.np)
-        ke = p[self.parameters["envelope_slope"]]
-        tau_max = p[self.parameters["torque_scale"]]
-        centres = ca.reshape(p[self.parameters["obstacle_center"]], 2, S)
-        clearance = p[self.parameters["obstacle_clearance"]]
-        geometry = p[self.parameters[shape.kind]] if path is not None else None
-
-        z, v = ca.SX.sym("z", nz), ca.SX.sym("v", nv)
-        x, h, u = z[:6], z[6], v[:n]
-        ode = ca.Function("ode", [x, u], [model.ode_fn(x, u)])
-        K = ca.DM(model.kinematic_matrix)
-        x_next = rk4(ode, x, h, u, steps=SHOOTING_SUBSTEPS)
-        z_next = [x_next, h + v[n] if self.multiphase else h]
-        if self.circle:
-            assert geometry is not None
-            c0, sense = geometry[0:2], geometry[4]
-            a, b = x[0:2] - c0, x_next[0:2] - c0
-            turn = turn_about(a, b, sense)
-            z_next.append(z[7] + turn)
-        F = ca.vertcat(*z_next)
-
-        def node(xn, final=False):
-            """Constraints on one node's state, in the order of ``_bounds_template``'s.
-
-            On the path, the last node of a line has no path rows: its pose is fixed by its
-            bounds. The last node of a circle keeps only its cross-track row: its position
-            is left to that row and to the winding (a fixed end position fixes the winding
-            up to whole laps too, a dependent pair), and its heading to the heading rows of
-            the nodes before it and the rest at the end (a heading row there as well, with
-            the rest, is a dependent pair at the last stage). Fatrop stalls on a
-            rank-deficient constraint Jacobian, where IPOPT regularises it."""
-            rows = [K @ xn[3:6]]
-            if shape.body_speed:
-                rows.append(xn[3] ** 2 + xn[4] ** 2)
-            for j in range(S):
-                rows.append(ca.sumsqr(xn[0:2] - centres[:, j]) - clearance[j] ** 2)
-            if shape.path_constrained and not final:
-                assert path is not None and geometry is not None
-                rows.append(path(xn, geometry)[0:2])
-            elif shape.path_constrained and self.circle:
-                assert path is not None and geometry is not None
-                rows.append(path(xn, geometry)[0])
-            return rows
-
-        stage = node(x)
-        stage.append(ca.vertcat(u + ke * (K @ x[3:6]), u + ke * (K @ x_next[3:6])))
-        if shape.body_acceleration:
-            def acc(xs):
-                return ca.sumsqr(model.body_acceleration(xs[3:6], ode(xs, u)[3:6]))
-            stage.append(ca.vertcat(acc(x), acc(x_next)))
-        if self.circle:
-            stage.append(turn)
-
-        reg = h * ca.sumsqr(u) / tau_max**2
-        node_cost = ca.SX(0)  # weighted by the node's share of the trapezoid, below
-        if shape.objective == "time":
-            cost = h + REGULARISATION * reg
-        elif shape.objective == "energy":
-            cost = h * ca.sumsqr(u) * copper_loss_per_torque2(model.robot) \
-                + REGULARISATION * reg
-        else:
-            assert path is not None and geometry is not None
-            weights = ca.DM([TRACK_WEIGHTS["cross"], TRACK_WEIGHTS["heading"],
-                             TRACK_WEIGHTS["speed"]])
-            # the trapezoid sum_k h/2 (s_k + s_k+1) node by node: h s_k, half at both ends
-            # (one phase, h constant along it); no cost through F, which keeps its Hessian
-            # to the dynamics' own
-            node_cost = h * ca.dot(weights, path(x, geometry) ** 2)
-            cost = TRACK_WEIGHTS["torque"] * reg
-        share = ca.SX.sym("share")
-
-        znext_sym = ca.SX.sym("zn", nz)
-        stage_fn = ca.Function("stage", [z, v, znext_sym, p, share],
-                               [ca.vertcat(znext_sym - F, *stage), cost + share * node_cost])
-        final_fn = ca.Function("final", [z, p], [ca.vertcat(*node(z[:6], final=True)),
-                                                 0.5 * node_cost])
-
+        stage_fn, final_fn = self._stage_functions()
         # the variable vector, stage by stage, and the constraints in the same order
-        W = ca.MX.sym("w", N * (nz + nv) + nz)
+        W = ca.MX.sym("w", N * (nz + self.nv) + nz)
         P = ca.MX.sym("p", self.np)
-        blocks = ca.reshape(W[:N * (nz + nv)], nz + nv, N)
-        Z = ca.horzcat(blocks[:nz, :], W[N * (nz + nv):])
+        blocks = ca.reshape(W[:N * (nz + self.nv)], nz + self.nv, N)
+        Z = ca.horzcat(blocks[:nz, :], W[N * (nz + self.nv):])
         V = blocks[nz:, :]
         shares = ca.DM(np.r_[0.5, np.ones(N - 1)]).T
         G, C = stage_fn.map(N)(Z[:, :-1], V, Z[:, 1:], ca.repmat(P, 1, N), shares)
@@ -198,25 +123,84 @@ class StageProblem:
         g = ca.vertcat(ca.vec(G), G_final)
         self.stage_rows = stage_fn.size1_out(0)
         self.final_rows = final_fn.size1_out(0)
-        self._row_bounds = self._bounds_template(nz, n, S)
         nlp = {"x": W, "f": ca.sum2(C) + C_final, "g": g, "p": P}
-        equality = np.r_[np.tile(np.r_[np.ones(nz), self._on_path_rows()], N),
-                         np.zeros(self.final_rows)].astype(bool)
-        # the first node is the start, fixed by its bounds: nothing the solver chooses moves
-        # it, so its own rows (limits, obstacles, path) are free. Held, a start on a limit
-        # (a replan from the middle of a plan) would be infeasible against the back-off, and
-        # two path equalities there would make the constraint Jacobian rank-deficient
-        stage_rows, _ = self._row_bounds
-        node_names = {"wheel_speed", "body_speed", "obstacle", "on_path"}
-        self._first_free = np.flatnonzero(np.concatenate(
-            [np.full(size, name in node_names) for name, size in stage_rows]))
-        equality[nz + self._first_free] = False
-        structure = {"structure_detection": "auto", "equality": [bool(e) for e in equality]}
+        self.nw, self.ng = W.numel(), g.numel()
+        structure = {"structure_detection": "auto",
+                     "equality": [bool(e) for e in self._equality()]}
         self.nlp = Nlp(None, nlp, "fatrop", {variant: {**opts, **structure}
                                              for variant, opts in options.items()},
                        derivatives=lambda reference: self._derivatives(
                            reference, stage_fn, final_fn, shares))
-        self.nw, self.ng = W.numel(), g.numel()
+
+    def _params(self, p):
+        """The named parameters in the parameter vector ``p``."""
+        S = self.shape.obstacle_slots
+        named = {name: p[rows] for name, rows in self.parameters.items()}
+        named["obstacle_center"] = ca.reshape(named["obstacle_center"], 2, S)
+        return named
+
+    def _node_rows(self, x, p, final: bool = False) -> list[tuple[str, object]]:
+        """The constraints on one node's state, named, in order (:meth:`_row_groups`).
+
+        On the path, the last node of a line has no path rows: its pose is fixed by its
+        bounds. The last node of a circle keeps only its cross-track row: its position is
+        left to that row and to the winding (a fixed end position fixes the winding up to
+        whole laps too, a dependent pair), and its heading to the heading rows of the nodes
+        before it and the rest at the end (a heading row there as well, with the rest, is a
+        dependent pair at the last stage). Fatrop stalls on a rank-deficient constraint
+        Jacobian, where IPOPT regularises it."""
+        shape, fn = self.shape, self.fn
+        rows = [(WHEEL_SPEED, fn.wheel_speed(x))]
+        if shape.body_speed:
+            rows.append((BODY_SPEED, fn.body_speed(x)))
+        if shape.obstacle_slots:
+            rows.append((OBSTACLE, fn.obstacle(x[0:2], p["obstacle_center"],
+                                               p["obstacle_clearance"])))
+        if shape.path_constrained and (not final or self.circle):
+            assert fn.path_errors is not None
+            errors = fn.path_errors(x, p[shape.kind])
+            rows.append((ON_PATH, errors[0:1] if final else errors[0:2]))
+        return rows
+
+    def _stage_functions(self) -> tuple[ca.Function, ca.Function]:
+        """``stage(z, v, z_next, p, share)``: the gap and the stage's constraints, and its
+        cost; ``final(z, p)``: the last node's constraints and cost."""
+        shape, fn, n = self.shape, self.fn, self.n
+        z, v = ca.SX.sym("z", self.nz), ca.SX.sym("v", self.nv)
+        p_vector = ca.SX.sym("p", self.np)
+        p = self._params(p_vector)
+        x, h, u = z[:6], z[6], v[:n]
+        x_next = fn.step(x, u, h)
+        z_next = [x_next, h + v[n] if self.multiphase else h]
+        rows = self._node_rows(x, p)
+        rows.append((TORQUE_ENVELOPE, fn.torque_envelope(x, u, x_next, p["envelope_slope"])))
+        if shape.body_acceleration:
+            rows.append((BODY_ACCELERATION, fn.body_acceleration(x, u, x_next)))
+        if self.circle:
+            turn = fn.turn(x[0:2], x_next[0:2], p["circle"])
+            z_next.append(z[7] + turn)
+            rows.append((TURN, turn))
+        self._row_groups = [(name, expr.numel()) for name, expr in rows]
+        cost = fn.running_cost(u, h, p["torque_scale"])
+        if shape.objective == "time":
+            cost += h
+        node_cost = ca.SX(0)  # weighted by the node's share of the trapezoid, below
+        if fn.tracking_cost is not None:
+            # the trapezoid sum_k h/2 (s_k + s_k+1) node by node: h s_k, half at both ends
+            # (one phase, h constant along it); no cost through F, which keeps its Hessian
+            # to the dynamics' own
+            node_cost = h * fn.tracking_cost(x, p[shape.kind])
+        share = ca.SX.sym("share")
+        znext_sym = ca.SX.sym("zn", self.nz)
+        gap = znext_sym - ca.vertcat(*z_next)
+        stage_fn = ca.Function("stage", [z, v, znext_sym, p_vector, share],
+                               [ca.vertcat(gap, *[e for _, e in rows]),
+                                cost + share * node_cost])
+        final = self._node_rows(z[:6], p, final=True)
+        self._final_groups = [(name, expr.numel()) for name, expr in final]
+        final_fn = ca.Function("final", [z, p_vector],
+                               [ca.vertcat(*[e for _, e in final]), 0.5 * node_cost])
+        return stage_fn, final_fn
 
     # ------------------------------------------------------------------ derivatives
 
@@ -281,41 +265,32 @@ class StageProblem:
 
     # ------------------------------------------------------------------ bounds
 
-    def _bounds_template(self, nz, n, S):
-        """Names of the rows of one stage's constraints after the gap, in order."""
-        shape = self.shape
-        rows = [("wheel_speed", n)]
-        if shape.body_speed:
-            rows.append(("body_speed", 1))
-        if S:
-            rows.append(("obstacle", S))
-        if shape.path_constrained:
-            rows.append(("on_path", 2))
-        node_rows = [r for r in rows if r[0] != "on_path"]
-        if shape.path_constrained and self.circle:
-            node_rows.append(("on_path", 1))
-        rows.append(("envelope", 2 * n))
-        if shape.body_acceleration:
-            rows.append(("body_acceleration", 2))
-        if self.circle:
-            rows.append(("turn", 1))
-        return rows, node_rows
+    def _free_at_start(self) -> np.ndarray:
+        """Rows (among a stage's after the gap) that the first stage leaves free.
 
-    def _on_path_rows(self) -> np.ndarray:
-        """Mask of the path rows among one stage's rows after the gap."""
-        stage_rows, _ = self._row_bounds
-        return np.concatenate([np.full(size, name == "on_path") for name, size in stage_rows])
+        The first node is the start, fixed by its bounds: nothing the solver chooses moves
+        it, so its own rows (limits, obstacles, path) are free. Held, a start on a limit (a
+        replan from the middle of a plan) would be infeasible against the back-off, and two
+        path equalities there would make the constraint Jacobian rank-deficient."""
+        node = {WHEEL_SPEED, BODY_SPEED, OBSTACLE, ON_PATH}
+        return np.flatnonzero(np.concatenate([np.full(size, name in node)
+                                              for name, size in self._row_groups]))
+
+    def _equality(self) -> np.ndarray:
+        """Which constraint rows are equalities (Fatrop's structure detection takes them)."""
+        on_path = np.concatenate([np.full(size, name == ON_PATH)
+                                  for name, size in self._row_groups])
+        equality = np.r_[np.tile(np.r_[np.ones(self.nz), on_path], self.N),
+                         np.zeros(self.final_rows)].astype(bool)
+        equality[self.nz + self._free_at_start()] = False
+        return equality
 
     def arrays(self, setup, limits, backoff: dict, guess_U: np.ndarray | None) -> dict:
         """x0, bounds and parameters of one solve (the guess from ``setup`` and ``guess_U``)."""
-        shape, N, n, nz, nv = self.shape, self.N, self.n, self.nz, self.nv
-        lbZ = np.full((nz, N + 1), -np.inf)
-        ubZ = np.full((nz, N + 1), np.inf)
-        lbZ[:6, 0] = ubZ[:6, 0] = setup.start
-        for (lb, ub), k in zip(setup.bounds_end, self.node_of_phase_end):
-            lbZ[:6, k] = np.maximum(lbZ[:6, k], lb)
-            ubZ[:6, k] = np.minimum(ubZ[:6, k], ub)
-        if shape.path_constrained and self.circle:  # see node(): the path rows hold it
+        shape, N, nz = self.shape, self.N, self.nz
+        lbZ, ubZ = np.full((nz, N + 1), -np.inf), np.full((nz, N + 1), np.inf)
+        lbZ[:6], ubZ[:6] = state_bounds(setup, self.node_of_phase_end)
+        if shape.path_constrained and self.circle:  # see _node_rows(): the path rows hold it
             lbZ[:3, N], ubZ[:3, N] = -np.inf, np.inf
         counts = np.array(shape.intervals, float)
         phase_at_node = np.append(self.phase_of, self.phase_of[-1])
@@ -331,61 +306,49 @@ class StageProblem:
         if self.circle:
             lbZ[7, 0] = ubZ[7, 0] = 0.0
             lbZ[7, N] = ubZ[7, N] = setup.params["winding"]
-        tau = limits.wheel_torque * (1 - backoff["wheel_torque"])
-        lbV = np.full((nv, N), -tau)
-        ubV = np.full((nv, N), tau)
-        if self.multiphase:
-            lbV[n] = ubV[n] = 0.0
-            boundary = self.node_of_phase_end[:-1] - 1
-            lbV[n, boundary], ubV[n, boundary] = -np.inf, np.inf
-
-        # constraint rows of a stage: the gap, then the named groups
-        w = limits.wheel_speed * (1 - backoff["wheel_speed"])
-        e = limits.envelope_torque * (1 - backoff["torque_envelope"])
-        values = {"wheel_speed": (-w, w), "envelope": (-e, e), "obstacle": (0.0, np.inf),
-                  "on_path": (0.0, 0.0), "turn": (0.0, np.inf)}
-        if shape.body_speed:
-            values["body_speed"] = (-np.inf, (limits.body_speed
-                                              * (1 - backoff["body_speed"])) ** 2)
-        if shape.body_acceleration:
-            values["body_acceleration"] = (-np.inf, (limits.body_acceleration
-                                                     * (1 - backoff["body_acceleration"])) ** 2)
-        stage_rows, node_rows = self._row_bounds
-
-        def rows(groups):
-            lo = [np.broadcast_to(values[name][0], (size,)) for name, size in groups]
-            hi = [np.broadcast_to(values[name][1], (size,)) for name, size in groups]
-            return np.concatenate(lo), np.concatenate(hi)
-        lo_s, hi_s = rows(stage_rows)
-        lo_f, hi_f = rows(node_rows)
-        lbg = np.r_[np.tile(np.r_[np.zeros(nz), lo_s], N), lo_f]
-        ubg = np.r_[np.tile(np.r_[np.zeros(nz), hi_s], N), hi_f]
-        lbg[nz + self._first_free] = -np.inf
-        ubg[nz + self._first_free] = np.inf
-
+        lbV, ubV = self._control_bounds(limits, backoff)
+        lbg, ubg = self._row_bounds(setup, limits, backoff)
         p = np.zeros(self.np)
-        p[self.parameters["envelope_slope"]] = limits.envelope_slope
-        p[self.parameters["torque_scale"]] = limits.wheel_torque
-        if shape.obstacle_slots:
-            p[self.parameters["obstacle_center"]] = np.column_stack(
-                [c for c, r in setup.obstacles]).ravel(order="F")
-            p[self.parameters["obstacle_clearance"]] = [
-                r + backoff["obstacle"] if r > 0 else 0.0 for c, r in setup.obstacles]
-        if shape.kind in ("line", "circle"):
-            p[self.parameters[shape.kind]] = setup.params[shape.kind]
-
+        for name, value in parameter_values(shape, setup, limits, backoff).items():
+            p[self.parameters[name]] = np.asarray(value, float).ravel(order="F")
         Zg = np.zeros((nz, N + 1))
         Zg[:6] = setup.guess_X
         Zg[6] = h
         if self.circle:
             Zg[7] = self._winding_guess(setup.guess_X, setup.params["circle"])
-        Vg = np.zeros((nv, N))
+        Vg = np.zeros((self.nv, N))
         if guess_U is not None:
-            Vg[:n] = guess_U
+            Vg[:self.n] = guess_U
         if self.multiphase:
-            Vg[n] = np.diff(h)
+            Vg[self.n] = np.diff(h)
         return {"x0": self.pack(Zg, Vg), "lbx": self.pack(lbZ, lbV),
                 "ubx": self.pack(ubZ, ubV), "lbg": lbg, "ubg": ubg, "p": p}
+
+    def _control_bounds(self, limits, backoff: dict) -> tuple[np.ndarray, np.ndarray]:
+        """The torque box, and the step of the interval length free only where a phase
+        ends."""
+        tau = backed_off(limits, backoff, WHEEL_TORQUE)
+        lbV, ubV = np.full((self.nv, self.N), -tau), np.full((self.nv, self.N), tau)
+        if self.multiphase:
+            lbV[self.n] = ubV[self.n] = 0.0
+            boundary = self.node_of_phase_end[:-1] - 1
+            lbV[self.n, boundary], ubV[self.n, boundary] = -np.inf, np.inf
+        return lbV, ubV
+
+    def _row_bounds(self, setup, limits, backoff: dict) -> tuple[np.ndarray, np.ndarray]:
+        """``lbg``, ``ubg``: the gap's zeros, then each stage's named groups."""
+        bounds = constraint_bounds(self.shape, limits, backoff, setup.params.get("winding"))
+
+        def rows(groups):
+            lo = [np.broadcast_to(bounds[name][0], (size,)) for name, size in groups]
+            hi = [np.broadcast_to(bounds[name][1], (size,)) for name, size in groups]
+            return np.concatenate(lo), np.concatenate(hi)
+        lo_s, hi_s = rows([(DYNAMICS, self.nz)] + self._row_groups)
+        lo_f, hi_f = rows(self._final_groups)
+        lbg, ubg = np.r_[np.tile(lo_s, self.N), lo_f], np.r_[np.tile(hi_s, self.N), hi_f]
+        free = self.nz + self._free_at_start()
+        lbg[free], ubg[free] = -np.inf, np.inf
+        return lbg, ubg
 
     @staticmethod
     def _winding_guess(X: np.ndarray, circle: np.ndarray) -> np.ndarray:

@@ -11,7 +11,7 @@ import numpy as np
 from omniwheel.planner import guess as guesslib
 from omniwheel.planner.limits import EffectiveLimits
 from omniwheel.planner.nominal import nominal_twist
-from omniwheel.planner.problem import Shape
+from omniwheel.planner.stages import Shape
 from omniwheel.planner.request import (
     CircleTask,
     LineTask,
@@ -185,7 +185,7 @@ class TaskSetup:
 
     def _cautious_accel(self, limits: EffectiveLimits) -> float:
         K = self.model.kinematic_matrix
-        force = np.sum(np.abs(K[:, 0])) * min(limits.wheel_torque, limits.envelope_torque)
+        force = np.sum(np.abs(K[:, 0])) * min(limits.wheel_torque, limits.torque_envelope)
         a = 0.4 * force / self.model.mass_matrix[0, 0]
         if limits.body_acceleration is not None:
             a = min(a, 0.8 * limits.body_acceleration)
@@ -338,7 +338,7 @@ class TaskSetup:
         n = K.shape[0]
         # variables (tau, s): min s, K^T tau = Q, |tau + k psi| <= s E, |tau| <= s tau_max
         c = np.r_[np.zeros(n), 1.0]
-        E, kt, tmax = limits.envelope_torque, limits.envelope_slope, limits.wheel_torque
+        E, kt, tmax = limits.torque_envelope, limits.envelope_slope, limits.wheel_torque
         A, b = [], []
         for i in range(n):
             e = np.zeros(n + 1)
