@@ -118,7 +118,7 @@ def export_spec(planner, request, name: str) -> dict:
                    "envelope": limits.torque_envelope * (1 - backoff["torque_envelope"]),
                    "slope": limits.envelope_slope, "torque_scale": limits.wheel_torque},
         "obstacles": obstacles,
-        "path": setup.params["circle"].tolist() if problem.circle else None,
+        "path": setup.path.vector().tolist() if problem.circle else None,
         "track_weights": TRACK_WEIGHTS, "regularisation": REGULARISATION,
         "guess": {"Z": Zg.tolist(), "V": Vg.tolist()}, "ipopt": ipopt,
     }

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from omniwheel.plant.errors import OmniwheelError
+from omniwheel.plant.watchdog import SETPOINT_STOP, Setpoint
 
 __all__ = [
     "VERSION", "SETPOINT_SEQUENCE_VERSION", "SETPOINT_STOP", "STATE_EXPIRED", "STATE_SATURATED",
@@ -44,7 +45,6 @@ VERSION = 1
 SETPOINT_SEQUENCE_VERSION = 2
 MAX_SEQUENCE = 50  # rows of a version 2 setpoint
 MAX_STEP = 1.0  # s
-SETPOINT_STOP = 1 << 0
 STATE_EXPIRED = 1 << 0
 STATE_SATURATED = 1 << 1
 
@@ -83,27 +83,6 @@ def _unpack_head(data: bytes, head: struct.Struct, per_wheel: int, wheels: int |
     if wheels is not None and n != wheels:
         raise CodecError("wheels", f"n = {n}, this robot has {wheels} wheels")
     return fields
-
-
-@dataclass(frozen=True, eq=False)
-class Setpoint:
-    """A setpoint; with a ``sequence`` it goes out as version 2.
-
-    wheel_speed : (n,) rad/s, from arrival; stamp : s, the sender's estimate of the robot's
-    clock when the setpoint applies; ttl : s (the robot clamps it); sequence : (k, n) rad/s,
-    row j from arrival + (j + 1) step, or None; step : s between rows."""
-
-    wheel_speed: np.ndarray
-    stamp: float
-    ttl: float
-    seq: int = 0
-    flags: int = 0
-    sequence: np.ndarray | None = None
-    step: float = 0.0
-
-    @property
-    def stop(self) -> bool:
-        return bool(self.flags & SETPOINT_STOP)
 
 
 @dataclass(frozen=True, eq=False)

@@ -24,7 +24,7 @@ from omniwheel.planner.request import PlanError
 
 __all__ = ["CLIENT_TOKEN", "MAX_REQUEST_BYTES", "TolerancesMessage", "TrackReplyMessage", "TrackRequestMessage",
            "TrackStatusMessage", "decode_track_request", "schemas", "status_problem",
-           "tolerances_of", "write_schemas"]
+           "tolerances_of", "wire_doc", "write_schemas"]
 
 MAX_REQUEST_BYTES = 4 << 20  # a TrackRequest, at most
 
@@ -57,6 +57,9 @@ class TrackRequestMessage(Struct, forbid_unknown_fields=True):
 
 
 class TrackReplyMessage(Struct):
+    """TrackReply: a run accepted (its id, duration and robot-clock start), or a cancel's
+    answer."""
+
     version: Literal[1]
     run: Optional[str]
     accepted: bool
@@ -68,9 +71,10 @@ class TrackReplyMessage(Struct):
 Number = Annotated[float, Meta(ge=-1.7976931348623157e308, le=1.7976931348623157e308)]
 
 
-class TrackStatusMessage(Struct):
+class TrackStatusMessage(Struct, kw_only=True):
     """TrackStatus: 10 Hz while tracking, and a final one (done, degraded or aborted)."""
 
+    version: int = 1
     run: str
     state: Literal["tracking", "done", "degraded", "aborted"]
     t: Optional[Number] = None  # s, robot clock
@@ -80,7 +84,19 @@ class TrackStatusMessage(Struct):
     rms_position_error: Optional[Number] = None  # m, final messages
     max_heading_error: Optional[Number] = None  # rad, final messages
     tolerances: Optional[dict[str, Any]] = None  # extension, final messages
-    version: int = 1
+
+
+def wire_doc(msg: Struct) -> dict:
+    """The JSON object a service sends for ``msg``: the model's fields in its order, an
+    optional field that is None or empty left out (a required one always written, null
+    included), as docs/protocol.md shows the messages."""
+    required = {f.name for f in msgspec.structs.fields(msg) if f.required}
+    doc = {}
+    for name in msg.__struct_fields__:
+        value = getattr(msg, name)
+        if name in required or not (value is None or value is msgspec.UNSET or value == ""):
+            doc[name] = msgspec.to_builtins(value)
+    return doc
 
 
 def _tolerance(name):

@@ -36,6 +36,7 @@ import time
 import uuid
 from typing import Any
 
+import msgspec
 import numpy as np
 from msgspec import UNSET
 import zenoh
@@ -44,9 +45,10 @@ from omniwheel.bridge.client import request_plan
 from omniwheel.bridge.codec import (SETPOINT_STOP, CodecError, DropCounter, Setpoint, State,
                                     decode_state, encode_setpoint)
 from omniwheel.bridge.net import GcPauses, Keys, Trace, payload_bytes, publisher, reply_error, reply_json
-from omniwheel.mpc.controller import Mpc, MpcSettings, TickMode
-from omniwheel.bridge.messages import (CLIENT_TOKEN, TrackRequestMessage,
-                                       decode_track_request, tolerances_of)
+from omniwheel.mpc.controller import SINGLE_TTL, Mpc, MpcSettings
+from omniwheel.bridge.messages import (CLIENT_TOKEN, TrackReplyMessage, TrackRequestMessage,
+                                       TrackStatusMessage, decode_track_request,
+                                       tolerances_of, wire_doc)
 from omniwheel.mpc.tracking import RunState, StateGate, TrackRun
 from omniwheel.plant.robot import Robot
 from omniwheel.planner import PlanError, Trajectory, parse_request
@@ -56,8 +58,6 @@ __all__ = ["MpcNode"]
 
 log = logging.getLogger(__name__)
 
-SINGLE_TTL = 0.1  # s, of a setpoint without a sequence (fallback modes, rest)
-SEQUENCE_ROWS = 14  # future rows per setpoint: 0.3 s at the MPC's period
 STATE_TIMEOUT = 0.3  # s of wall time without a believed state: the plant is silent
 LOOP_LATE = 0.3  # s without a pass of the control loop: the MPC itself was late
 NO_PROGRESS = 0.3  # m behind the reference: abort
@@ -199,9 +199,8 @@ class MpcNode:
             msg = decode_track_request(payload_bytes(query))
             if msg.cancel:
                 run = self._cancel(msg.run)
-                reply_json(query, self.keys.track, {
-                    "version": 1, "run": run, "accepted": True,
-                    "cancelled": msg.run is None or run is not None})
+                reply_json(query, self.keys.track, wire_doc(TrackReplyMessage(
+                    1, run, True, cancelled=msg.run is None or run is not None)))
                 return
             with self._work:
                 with self._lock:
@@ -317,8 +316,8 @@ class MpcNode:
                                                "is gone) before its run started", "client")
         run_id = uuid.uuid4().hex[:12]
         t0 = self._start(run_id, traj, prepared, tolerances, owner)
-        reply_json(query, self.keys.track, {"version": 1, "run": run_id, "accepted": True,
-                                            "duration": traj.duration, "t0": t0})
+        reply_json(query, self.keys.track, wire_doc(TrackReplyMessage(
+            1, run_id, True, duration=traj.duration, t0=t0)))
 
     def _plan(self, plan: dict, state) -> Trajectory:
         if not isinstance(plan, dict):
@@ -426,7 +425,7 @@ class MpcNode:
             reference = self.mpc.reference
             assert reference is not None  # the run's trajectory is installed
             ref_pose, _ = reference.states([state.stamp])
-            plan = self.mpc.planned_setpoints if tick.mode is TickMode.MPC else None
+            sp = self.mpc.setpoint(tick, state.stamp, self._seq)
         self.modes[tick.mode.value] += 1
         wall = time.perf_counter() - w0
         self.tick_walls.append(wall)
@@ -436,7 +435,7 @@ class MpcNode:
         if missed > 0:
             self.late_ticks += missed
         run.next_tick = due + self.dt * (missed + 1)
-        self._send_plan(tick.setpoints, plan, state.stamp)
+        self._send_plan(sp)
         err = float(np.hypot(*(state.pose[:2] - ref_pose[0, :2])))
         head = float(abs(wrap_angle(state.pose[2] - ref_pose[0, 2])))
         run.record(state.stamp, err, head)
@@ -465,42 +464,38 @@ class MpcNode:
         d = (time.monotonic() - offset) * self.clock_rate - stamp
         return min(max(d, 0.0), 0.2)
 
-    def _send_plan(self, speeds, plan, stamp: float) -> None:
-        """Send this tick's setpoint; with the MPC's plan (N, n), solved from the state at
-        ``stamp``, as a sequence stamped with that state's stamp: the robot plays row j from
-        stamp + j dt by its own clock, so a setpoint that arrives late starts at the row due
-        then, however late the tick was."""
-        if plan is None:
-            self._send(speeds, stamp, SINGLE_TTL)
-            return
-        self.delays.append(self._delay(stamp))
-        now = time.monotonic()
-        if self._last_send is not None:
-            self.send_gaps.append(now - self._last_send)
-        self._last_send = now
-        rows = np.clip(plan[:SEQUENCE_ROWS + 1], -self.mpc.wheel_limit, self.mpc.wheel_limit)
-        self._send(rows[0], stamp, (SEQUENCE_ROWS + 1) * self.dt, sequence=rows[1:])
+    def _send_plan(self, sp: Setpoint) -> None:
+        """Send this tick's setpoint (``Mpc.setpoint``: with a sequence when the MPC has a
+        plan), noting how late it will arrive on the robot's clock."""
+        if sp.sequence is not None:
+            self.delays.append(self._delay(sp.stamp))
+            now = time.monotonic()
+            if self._last_send is not None:
+                self.send_gaps.append(now - self._last_send)
+            self._last_send = now
+        self._put(sp)
 
-    def _send(self, speeds, stamp: float, ttl: float, flags: int = 0, sequence=None) -> None:
-        sp = Setpoint(np.asarray(speeds, float), stamp, ttl, self._seq, flags, sequence,
-                      self.dt if sequence is not None else 0.0)
+    def _send(self, speeds, stamp: float, ttl: float, flags: int = 0) -> None:
+        self._put(Setpoint(np.asarray(speeds, float), stamp, ttl, self._seq, flags))
+
+    def _put(self, sp: Setpoint) -> None:
         self._seq = (self._seq + 1) & 0xFFFFFFFF
-        data = encode_setpoint(sp)
-        self.trace(sp.seq, stamp)
-        self._sp_pub.put(data)
+        self.trace(sp.seq, sp.stamp)
+        self._sp_pub.put(encode_setpoint(sp))
 
     def _status(self, run: TrackRun, state: RunState, t: float, err: float, head: float,
                 reason: str = "", final: bool = False) -> None:
-        doc = {"version": 1, "run": run.id, "state": state.value, "t": float(t),
-               "position_error": float(err), "heading_error": float(head)}
-        if reason:
-            doc["reason"] = reason
+        msg = TrackStatusMessage(run=run.id, state=state.value, t=float(t),
+                                 position_error=float(err), heading_error=float(head),
+                                 reason=reason)
         if final:
             m = run.metrics()
-            doc["rms_position_error"] = m["rms_position_error"] if run.errors else float(err)
-            doc["max_heading_error"] = m["max_heading_error"] if run.errors else float(head)
-            doc["tolerances"] = {"rms_position_error": run.tolerances.rms_position_error,
-                                 "max_heading_error": run.tolerances.max_heading_error}
+            msg = msgspec.structs.replace(
+                msg, rms_position_error=m["rms_position_error"] if run.errors else float(err),
+                max_heading_error=m["max_heading_error"] if run.errors else float(head),
+                tolerances={"rms_position_error": run.tolerances.rms_position_error,
+                            "max_heading_error": run.tolerances.max_heading_error})
+        doc = wire_doc(msg)
         self._status_pub.put(json.dumps(doc).encode())
         if final:
             # the stats' copy also says how long this run's ticks took (not on the wire)

@@ -3,7 +3,8 @@
 Subscribes to ``<prefix>/<id>/setpoint``, publishes ``<prefix>/<id>/state`` at 100 Hz of
 simulated time (``rate_factor`` times the wall clock), holds the liveliness token
 ``<prefix>/<id>/alive/plant``, and runs the watchdog (:mod:`plant.watchdog`) on its own clock,
-the one it publishes in State: a setpoint is held from its arrival for its ttl clamped to the
+the one it publishes in State. Setpoints are taken at the start of the next PID tick
+(:class:`plant.receiver.Receiver`, as in the in-process loop); a setpoint is held from its arrival for its ttl clamped to the
 robot file's ``limits.setpoint_ttl`` (or plays out its sequence), a stamp further than
 ``limits.clock_skew`` from the plant's clock is dropped, and an expired hold or "stop now"
 brings the wheels to rest at the torque-limited wheel deceleration
@@ -26,6 +27,7 @@ from omniwheel.bridge.keys import STATE_PERIOD
 from omniwheel.bridge.net import Keys, Trace, payload_bytes, publisher, reply_json
 from omniwheel.plant.robot import Robot
 from omniwheel.plant.simulator import Plant, PlantState
+from omniwheel.plant.receiver import Receiver
 from omniwheel.plant.watchdog import watchdog_for
 
 __all__ = ["FleetNode", "PlantNode"]
@@ -39,7 +41,9 @@ class PlantNode:
 
     def __init__(self, session: zenoh.Session, robot: Robot, robot_id: str = "r1",
                  preset: str = "realistic", seed: int = 0, rate_factor: float = 1.0,
-                 prefix: str = "omniwheel", pose=(0.0, 0.0, 0.0)):
+                 prefix: str = "omniwheel", pose=(0.0, 0.0, 0.0), log_arrivals: bool = False):
+        """``log_arrivals``: keep every setpoint with the robot time it was taken at
+        (``receiver.arrivals``), to replay the run in-process."""
         if not (rate_factor > 0 and np.isfinite(rate_factor)):
             raise ValueError(f"rate factor must be positive, got {rate_factor}")
         self.session = session
@@ -50,6 +54,7 @@ class PlantNode:
         self.state = self.plant.initial_state(pose)
         self._last_published: PlantState | None = None
         self.watchdog = watchdog_for(robot)
+        self.receiver = Receiver(self.watchdog, robot.pid.period, self._taken, log_arrivals)
         self.counter = DropCounter()
         self.trace = Trace(f"plant-{robot_id}")
         self.seq = 0
@@ -72,9 +77,9 @@ class PlantNode:
             self.counter.drop("setpoint", "unreadable")
             return
         self.trace(sp.seq, sp.stamp)
-        reason = self.watchdog.offer(self.state.t, sp.wheel_speed, sp.ttl, stamp=sp.stamp,
-                                     seq=sp.seq, stop=sp.stop, sequence=sp.sequence,
-                                     step=sp.step)
+        self.receiver.post(sp)
+
+    def _taken(self, sp, reason: str | None) -> None:
         if reason is None:
             self.counter.accept("setpoint")
         else:
@@ -141,7 +146,7 @@ def _run_paced(nodes: list[PlantNode], step, stop: threading.Event, duration: fl
     while not stop.is_set() and (t_end is None or nodes[0].state.t < t_end - 1e-9):
         commands = []
         for i, node in enumerate(nodes):
-            command, off = node.watchdog.command(node.state.t, tick)
+            command, off = node.receiver.command(node.state.t)
             engaged[i] |= off
             commands.append(command)
         for node, state in zip(nodes, step(commands)):

@@ -43,6 +43,7 @@ import scipy.sparse as sp
 from omniwheel.plant.compiled import bind_buffers
 from omniwheel.plant.model import model_for
 from omniwheel.plant.robot import Robot
+from omniwheel.plant.watchdog import Setpoint
 from omniwheel.mpc.tick_function import TickAssembly
 from omniwheel.mpc.wheel_response import WheelResponse, identify_wheel_response
 from omniwheel.mpc.prediction import NX, PredictionModel
@@ -51,8 +52,10 @@ from omniwheel.mpc.reference import Reference
 from omniwheel.planner.trajectory import Trajectory
 from omniwheel.plant.angles import wrap_angle
 
-__all__ = ["Mpc", "MpcSettings", "MpcTick", "TickMode"]
+__all__ = ["SEQUENCE_ROWS", "SINGLE_TTL", "Mpc", "MpcSettings", "MpcTick", "TickMode"]
 
+SINGLE_TTL = 0.1  # s, of a setpoint without a sequence (fallback modes, rest)
+SEQUENCE_ROWS = 14  # future rows per setpoint: 0.3 s at the MPC's period
 TERMINAL_EVERY = 5  # periods between the precomputed terminal costs (0.1 s at 50 Hz)
 _ACCEPTED = {osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE}
 
@@ -190,6 +193,21 @@ class Mpc:
         """The setpoints (N, n) [rad/s] of the last accepted solution over the horizon, or
         None before the run's first."""
         return None if self._accepted is None else self._accepted["r"]
+
+    def setpoint(self, tick: MpcTick, stamp: float, seq: int = 0) -> Setpoint:
+        """What goes to the robot after ``tick``, solved from the state at ``stamp`` (robot
+        clock): with an accepted solution, its first ``SEQUENCE_ROWS + 1`` setpoints as a
+        sequence stamped with that state's stamp (the robot plays row j from stamp + j dt by
+        its own clock, so a setpoint that arrives late starts at the row due then, and a
+        late next one finds the wheels still following the plan); otherwise (fallback
+        modes, rest) the tick's setpoints alone, held ``SINGLE_TTL``. The same setpoint
+        whether it goes over Zenoh (``bridge.mpc_node``) or in-process (``mpc.scenario``)."""
+        plan = self.planned_setpoints if tick.mode is TickMode.MPC else None
+        if plan is None:
+            return Setpoint(np.asarray(tick.setpoints, float), stamp, SINGLE_TTL, seq)
+        dt = self.settings.dt
+        rows = np.clip(plan[:SEQUENCE_ROWS + 1], -self.wheel_limit, self.wheel_limit)
+        return Setpoint(rows[0], stamp, (SEQUENCE_ROWS + 1) * dt, seq, 0, rows[1:], dt)
 
     def qp_matrices(self) -> tuple[sp.csc_matrix, sp.csc_matrix]:
         """P (upper triangle) and A of the last tick's QP, in the fixed pattern (copies;

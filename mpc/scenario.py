@@ -15,13 +15,16 @@ tangent), stepped from rest at t = 0, updated at the MPC's rate.
 from __future__ import annotations
 
 import enum
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from omniwheel.plant.receiver import Receiver, run_ticks
 from omniwheel.plant.robot import Robot
 from omniwheel.plant.simulator import Plant
-from omniwheel.mpc.controller import Mpc, MpcSettings, TickMode
+from omniwheel.plant.watchdog import Setpoint, watchdog_for
+from omniwheel.mpc.controller import SINGLE_TTL, Mpc, MpcSettings, TickMode
 from omniwheel.planner.planner import Planner
 from omniwheel.planner.nominal import nominal_twist
 from omniwheel.planner.request import PlanRequest, parse_request
@@ -107,30 +110,33 @@ class RunResult:
 
 def _record(plant, state, dt, reference_at, setpoint_of, duration, fault, delay: float = 0.0,
             samples: dict | None = None, sample_period: float | None = None):
-    """Step the plant one control period at a time; a setpoint takes effect ``delay`` s (a
-    multiple of the PID period) after the sample it answers, the previous one holding until
-    then, as over a network to a robot that applies setpoints at its next PID tick. With
-    ``samples``, the plant's State fields every ``sample_period`` s go into it."""
-    steps = int(round(duration / dt))
+    """Run the plant one control period at a time, the setpoints reaching its wheels as
+    over the network to the plant process: ``setpoint_of(t, state)`` (a
+    :class:`plant.watchdog.Setpoint`) at each period's start arrives ``delay`` s later (a
+    multiple of the PID period), and the robot's receiver takes it at that PID tick through
+    its watchdog (``plant.receiver``: ttl, stamp check, sequence play-out; until then the
+    previous setpoint plays on). With ``samples``, the plant's State fields every
+    ``sample_period`` s go into it."""
+    tick = plant.period
+    per_period = plant.ticks_for(dt)
     parts = max(1, int(round(dt / sample_period))) if samples is not None and sample_period \
         else 1
+    if per_period % parts:
+        raise ValueError(f"sample period {sample_period} s does not divide the control "
+                         f"period {dt} s into whole PID ticks")
+    late = int(round(delay / tick))
+    receiver = Receiver(watchdog_for(plant.robot), tick)
+    pending: deque = deque()  # (PID tick the setpoint arrives at, setpoint)
+    ticks_run = [0]
 
-    def advance(state, sp, span):
-        if samples is None:
-            return plant.step(state, sp, span)
-        for _ in range(parts):
-            before = state
-            state = plant.step(state, sp, span / parts)
-            samples["t"].append(state.t)
-            samples["velocity"].append(state.velocity.copy())
-            samples["wheel_speed"].append(state.measured_speed.copy())
-            samples["wheel_current"].append(plant.mean_current(before, state))
-        return state
+    def deliver(_state):
+        while pending and pending[0][0] <= ticks_run[0]:
+            receiver.post(pending.popleft()[1])
+        ticks_run[0] += 1
 
     n = plant.n
-    previous = np.zeros(n)
     out_t, out_pose, out_vel, out_ref, out_sp = [], [], [], [], []
-    for k in range(steps):
+    for k in range(int(round(duration / dt))):
         t = k * dt
         if fault is not None:
             scale = np.ones(n)
@@ -138,18 +144,21 @@ def _record(plant, state, dt, reference_at, setpoint_of, duration, fault, delay:
                 scale[fault.wheel] = fault.scale
             plant.set_torque_scale(scale)
         sp = setpoint_of(t, state)
-        if delay > 0:
-            state = plant.step(state, previous, delay)
-            state = plant.step(state, sp, dt - delay)
-        else:
-            state = advance(state, sp, dt)
-        previous = np.asarray(sp, float)
+        pending.append((k * per_period + late, sp))
+        for _ in range(parts):
+            before = state
+            state = run_ticks(plant, state, receiver, per_period // parts, deliver)
+            if samples is not None:
+                samples["t"].append(state.t)
+                samples["velocity"].append(state.velocity.copy())
+                samples["wheel_speed"].append(state.measured_speed.copy())
+                samples["wheel_current"].append(plant.mean_current(before, state))
         t1 = (k + 1) * dt
         out_t.append(t1)
         out_pose.append(state.pose.copy())
         out_vel.append(state.velocity.copy())
         out_ref.append(reference_at(t1))
-        out_sp.append(np.asarray(sp, float).copy())
+        out_sp.append(np.asarray(sp.wheel_speed, float).copy())
     if fault is not None:
         plant.set_torque_scale(np.ones(n))
     pose = np.array(out_pose)
@@ -166,8 +175,11 @@ def run_closed_loop(robot: Robot, request, *, seed: int = 0, preset: str = "real
                     sample_period: float | None = None) -> RunResult:
     """Plan ``request`` and track it with the MPC on a plant of ``seed``.
 
-    ``extra_time`` runs on past the trajectory's end (the MPC holds its final motion).
-    ``delay``: each setpoint takes effect that long after the sample it answers.
+    The setpoints reach the plant as they reach the plant process (``_record``): the same
+    setpoint (``Mpc.setpoint``: a sequence while the MPC has a plan), the same watchdog and
+    play-out. ``extra_time`` runs on past the trajectory's end (the MPC holds its final
+    motion). ``delay``: each setpoint arrives that long after the sample it answers (a
+    multiple of the PID period), the previous one's sequence playing on until then.
     ``plant_robot``: the robot the plant simulates, when it is not the one planned and
     controlled for (a real robot is never quite its file). ``sample_period``: also keep the
     plant's State fields at this period (``RunResult.samples``: t, velocity, wheel_speed
@@ -190,7 +202,7 @@ def run_closed_loop(robot: Robot, request, *, seed: int = 0, preset: str = "real
     def setpoint_of(t, st):
         tick = mpc.tick(t, st.pose, st.velocity)
         ticks.append(tick)
-        return tick.setpoints
+        return mpc.setpoint(tick, st.t, len(ticks))
 
     reference = mpc.reference
     assert reference is not None  # set_trajectory above
@@ -227,7 +239,7 @@ def run_open_loop(robot: Robot, request, *, seed: int = 0, preset: str = "realis
     state = plant.initial_state(request.start_pose, request.start_velocity)
 
     def setpoint_of(t, st):
-        return K @ nominal_twist(request.task, phi0, t)[0]
+        return Setpoint(K @ nominal_twist(request.task, phi0, t)[0], st.t, SINGLE_TTL + dt)
 
     def reference_at(t):
         return reference.states([t])[0][0]

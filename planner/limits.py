@@ -40,21 +40,21 @@ def limits_for(robot: Robot, request: PlanRequest | None = None,
     ``+-supply_fraction`` minus the robot's gearbox friction (``plant.motor.drive_envelope``),
     so that a plan's torques are ones the motors can really give against the friction the
     plant has. The wheel speed limit is ``speed_fraction`` of the robot's."""
-    req = request.limits if request is not None else None
+    asked = request.limits.given() if request is not None else {}
 
-    def tighter(own, asked):
-        if asked is None:
+    def tighter(own, name):
+        if name not in asked:
             return own
-        return asked if own is None else min(own, asked)
+        return asked[name] if own is None else min(own, asked[name])
 
     rz = robot.realism
     bound, slope = drive_envelope(MotorParameters.from_motor(robot.motor), rz.friction_coulomb,
                                   rz.friction_viscous, rz.friction_smoothing, supply_fraction)
     return EffectiveLimits(
-        wheel_speed=tighter(speed_fraction * robot.limits.wheel_speed, req and req.wheel_speed),
-        wheel_torque=tighter(robot.wheel_torque_limit, req and req.wheel_torque),
+        wheel_speed=tighter(speed_fraction * robot.limits.wheel_speed, "wheel_speed"),
+        wheel_torque=tighter(robot.wheel_torque_limit, "wheel_torque"),
         torque_envelope=bound,
         envelope_slope=slope,
-        body_speed=tighter(robot.limits.body_speed, req and req.body_speed),
-        body_acceleration=tighter(robot.limits.body_acceleration, req and req.body_acceleration),
+        body_speed=tighter(robot.limits.body_speed, "body_speed"),
+        body_acceleration=tighter(robot.limits.body_acceleration, "body_acceleration"),
     )

@@ -38,8 +38,15 @@ Vec2 = tuple[Finite, Finite]
 Vec3 = tuple[Finite, Finite, Finite]
 
 
-class _Message(Struct, forbid_unknown_fields=True, omit_defaults=True):
+class _Message(Struct, forbid_unknown_fields=True, omit_defaults=True, frozen=True):
     pass
+
+
+class _Task(_Message):
+    @property
+    def type(self) -> str:
+        """The task's type: its tag on the wire."""
+        return type(self).__struct_config__.tag  # type: ignore[return-value]
 
 
 class StartMessage(_Message):
@@ -47,7 +54,7 @@ class StartMessage(_Message):
     velocity: Vec3 = (0.0, 0.0, 0.0)  # v1, v2 [m/s], omega [rad/s], body frame
 
 
-class LineMessage(_Message, tag="line", tag_field="type"):
+class LineMessage(_Task, tag="line", tag_field="type"):
     """The paper's line: heading (world, degrees), speed, duration, orientation held."""
 
     heading_deg: Finite
@@ -55,7 +62,7 @@ class LineMessage(_Message, tag="line", tag_field="type"):
     duration: Positive  # s
 
 
-class CircleMessage(_Message, tag="circle", tag_field="type"):
+class CircleMessage(_Task, tag="circle", tag_field="type"):
     """A circle through the start, tangent to the start heading; ``rotate``: one turn per lap."""
 
     radius: Positive  # m
@@ -65,7 +72,7 @@ class CircleMessage(_Message, tag="circle", tag_field="type"):
     clockwise: bool = False  # extension
 
 
-class PoseMessage(_Message, tag="pose", tag_field="type"):
+class PoseMessage(_Task, tag="pose", tag_field="type"):
     goal: Vec3  # x [m], y [m], phi [rad]
     duration: Optional[Positive] = None  # extension: fixes T for the energy objective
 
@@ -73,7 +80,7 @@ class PoseMessage(_Message, tag="pose", tag_field="type"):
 Waypoint = Annotated[list[Finite], Meta(min_length=2, max_length=3)]
 
 
-class WaypointsMessage(_Message, tag="waypoints", tag_field="type"):
+class WaypointsMessage(_Task, tag="waypoints", tag_field="type"):
     points: Annotated[list[Waypoint], Meta(min_length=1, max_length=MAX_WAYPOINTS)]
     duration: Optional[Positive] = None  # extension
 
@@ -84,6 +91,8 @@ TASKS = {"line": LineMessage, "circle": CircleMessage, "pose": PoseMessage,
 
 
 class ObstacleMessage(_Message):
+    """A circular obstacle."""
+
     center: Vec2  # m, world frame
     radius: Positive  # m
     type: Literal["circle"] = "circle"
@@ -96,6 +105,16 @@ class LimitsMessage(_Message):
     wheel_torque: Union[Positive, UnsetType] = UNSET  # N m
     body_speed: Union[Positive, UnsetType] = UNSET  # m/s
     body_acceleration: Union[Positive, UnsetType] = UNSET  # m/s^2
+
+    def given(self) -> dict[str, float]:
+        """The limits the request sets, by name."""
+        return {name: float(getattr(self, name)) for name in self.__struct_fields__
+                if getattr(self, name) is not UNSET}
+
+    def get(self, name: str) -> float | None:
+        """Limit ``name`` if the request sets it, else None (the robot's own holds)."""
+        value = getattr(self, name)
+        return None if value is UNSET else float(value)
 
 
 class PlanRequestMessage(_Message):

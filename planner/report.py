@@ -24,7 +24,7 @@ def plan_summary_text(traj: Trajectory, request: PlanRequest, robot: Robot,
                      f"{s.iterations} iterations, solve {s.solve_time * 1e3:.1f} ms, "
                      f"build {s.build_time * 1e3:.0f} ms, total {s.wall_time * 1e3:.0f} ms")
     env = np.abs(traj.wheel_torque + limits.envelope_slope * traj.wheel_speed)
-    asked = request.limits.wheel_speed if request.limits is not None else None
+    asked = request.limits.get("wheel_speed") if request is not None else None
     own = robot.limits.wheel_speed
     if asked is not None and asked <= limits.wheel_speed + 1e-12:
         why = "the request's"

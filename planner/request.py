@@ -13,14 +13,16 @@ turns a decoded message into the typed request and adds the checks across fields
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Literal, Union
+from dataclasses import dataclass
+from typing import Literal
 
+import msgspec
 from msgspec import UNSET
 
-from omniwheel.planner.messages import (MAX_OBSTACLES, MAX_WAYPOINTS,
-                                        CircleMessage, LineMessage, MessageError, PlanRequestMessage,
-                                        PoseMessage, TaskMessage, decode)
+from omniwheel.planner.messages import (MAX_OBSTACLES, MAX_WAYPOINTS, CircleMessage,
+                                        LimitsMessage, LineMessage, MessageError,
+                                        ObstacleMessage, PlanRequestMessage, PoseMessage,
+                                        TaskMessage, WaypointsMessage, decode)
 from omniwheel.plant.errors import OmniwheelError
 
 __all__ = [
@@ -66,104 +68,89 @@ def _invalid(field: str | None, message: str) -> PlanError:
     return PlanError("invalid_request", message, field)
 
 
-@dataclass(frozen=True)
-class Obstacle:
-    center: tuple[float, float]  # m, world frame
-    radius: float  # m
-
-
-@dataclass(frozen=True)
-class Limits:
-    """Tightenings of the robot's own limits; None keeps the robot's."""
-
-    wheel_speed: float | None = None  # rad/s
-    wheel_torque: float | None = None  # N m
-    body_speed: float | None = None  # m/s
-    body_acceleration: float | None = None  # m/s^2
-
-
-@dataclass(frozen=True)
-class LineTask:
-    """The paper's line: heading (world, degrees), speed, duration, orientation held."""
-
-    heading_deg: float
-    speed: float  # m/s
-    duration: float  # s
-    type: Literal["line"] = "line"
-
-
-@dataclass(frozen=True)
-class CircleTask:
-    """A circle through the start position, tangent to the start heading.
-
-    ``rotate``: the platform turns once per lap (omega = V / R, velocity fixed in the body);
-    otherwise the orientation is held. Counterclockwise unless ``clockwise`` (extension).
-    """
-
-    radius: float  # m
-    speed: float  # m/s
-    rotate: bool
-    laps: float = 1.0
-    clockwise: bool = False
-    type: Literal["circle"] = "circle"
-
-
-@dataclass(frozen=True)
-class PoseTask:
-    """Point to point, from rest to rest. ``duration`` (extension) fixes T for ``energy``."""
-
-    goal: tuple[float, float, float]  # x [m], y [m], phi [rad]
-    duration: float | None = None
-    type: Literal["pose"] = "pose"
-
-
-@dataclass(frozen=True)
-class WaypointsTask:
-    """Through the points in order, at rest at the last. A point is (x, y) or (x, y, phi)."""
-
-    points: tuple[tuple[float, ...], ...]
-    duration: float | None = None
-    type: Literal["waypoints"] = "waypoints"
-
-
-Task = Union[LineTask, CircleTask, PoseTask, WaypointsTask]
+# The types the planner works on are the message models themselves (planner/messages.py,
+# the one description of every field, its type, bound and default)
+Obstacle = ObstacleMessage
+Limits = LimitsMessage
+LineTask = LineMessage
+CircleTask = CircleMessage
+PoseTask = PoseMessage
+WaypointsTask = WaypointsMessage
+Task = TaskMessage
 
 
 @dataclass(frozen=True)
 class PlanRequest:
-    task: Task
-    start_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    start_velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)  # body frame
-    objective: Objective = "time"
-    obstacles: tuple[Obstacle, ...] = ()
-    limits: Limits = field(default_factory=Limits)
-    dt: float = 0.01  # s, output sampling period
-    intervals: int = 100  # extension: NLP intervals (per waypoint leg: see docs/planner.md)
-    transcription: Transcription = "multiple_shooting"  # extension
-    margin: float = 0.05  # extension: m of clearance beyond footprint + obstacle radius
-    version: int = 1
+    """A PlanRequest as the planner works on it: the decoded message
+    (:class:`omniwheel.planner.messages.PlanRequestMessage`, the one description of its
+    fields and defaults), its objective resolved from the task (``track`` for lines and
+    circles, ``time`` otherwise, when the request leaves it out). Built by
+    :func:`parse_request`."""
+
+    message: PlanRequestMessage
+
+    @property
+    def objective(self) -> Objective:
+        """``time``, ``energy`` or ``track``."""
+        return self.message.objective  # type: ignore[return-value]  # resolved when parsed
+
+    def with_objective(self, objective: Objective) -> "PlanRequest":
+        """The same request for another objective."""
+        return PlanRequest(msgspec.structs.replace(self.message, objective=objective))
+
+    @property
+    def task(self) -> Task:
+        """The task (a line, circle, pose or waypoints message)."""
+        return self.message.task
+
+    @property
+    def start_pose(self) -> tuple[float, float, float]:
+        """x [m], y [m], phi [rad] of the start, world frame."""
+        return _vec3(self.message.start.pose)
+
+    @property
+    def start_velocity(self) -> tuple[float, float, float]:
+        """v1, v2 [m/s], omega [rad/s] at the start, body frame."""
+        return _vec3(self.message.start.velocity)
+
+    @property
+    def obstacles(self) -> tuple[Obstacle, ...]:
+        """The circular obstacles."""
+        return tuple(self.message.obstacles)
+
+    @property
+    def limits(self) -> Limits:
+        """The request's tightenings of the robot's limits (``Limits.get``)."""
+        return self.message.limits
+
+    @property
+    def dt(self) -> float:
+        """s, the output sampling period."""
+        return float(self.message.dt)
+
+    @property
+    def intervals(self) -> int:
+        """NLP intervals (per waypoint leg: docs/planner.md)."""
+        return self.message.intervals
+
+    @property
+    def transcription(self) -> str:
+        """``multiple_shooting`` or ``collocation``."""
+        return self.message.transcription
+
+    @property
+    def margin(self) -> float:
+        """m of clearance beyond the footprint and the obstacle radius."""
+        return float(self.message.margin)
+
+    @property
+    def version(self) -> int:
+        """The contract's version of the message."""
+        return self.message.version
 
     def to_json(self) -> dict:
-        """Back to the protocol's JSON (with every default written out)."""
-        task = {k: v for k, v in self.task.__dict__.items() if v is not None}
-        if isinstance(self.task, PoseTask):
-            task["goal"] = list(self.task.goal)
-        if isinstance(self.task, WaypointsTask):
-            task["points"] = [list(p) for p in self.task.points]
-        limits = {k: v for k, v in self.limits.__dict__.items() if v is not None}
-        return {
-            "version": self.version,
-            "start": {"pose": list(self.start_pose), "velocity": list(self.start_velocity)},
-            "task": task,
-            "objective": self.objective,
-            "obstacles": [{"type": "circle", "center": list(o.center), "radius": o.radius}
-                          for o in self.obstacles],
-            "limits": limits,
-            "dt": self.dt,
-            "intervals": self.intervals,
-            "transcription": self.transcription,
-            "margin": self.margin,
-        }
+        """Back to the protocol's JSON (the objective written out, other defaults omitted)."""
+        return msgspec.to_builtins(self.message)
 
 
 # ----------------------------------------------------------------------------- parsing
@@ -182,22 +169,13 @@ def parse_request(data) -> PlanRequest:
         msg = decode(data, PlanRequestMessage)
     except MessageError as exc:
         raise _invalid(exc.field, exc.message) from None
-    task = _task(msg.task)
+    task = msg.task
     default_objective: Objective = "track" if task.type in ("line", "circle") else "time"
     objective: Objective = default_objective if msg.objective is UNSET else msg.objective
     if objective == "track" and task.type not in ("line", "circle"):
         raise _invalid("objective", f"'track' follows a line or circle; a {task.type} task has "
                                     "no nominal path (use 'time' or 'energy')")
-    obstacles = tuple(Obstacle((float(o.center[0]), float(o.center[1])), float(o.radius))
-                      for o in msg.obstacles)
-    lim = msg.limits
-    limits = Limits(*(None if v is UNSET else float(v) for v in
-                      (lim.wheel_speed, lim.wheel_torque, lim.body_speed, lim.body_acceleration)))
-    request = PlanRequest(task=task, start_pose=_vec3(msg.start.pose),
-                          start_velocity=_vec3(msg.start.velocity), objective=objective,
-                          obstacles=obstacles, limits=limits, dt=float(msg.dt),
-                          intervals=msg.intervals, transcription=msg.transcription,
-                          margin=float(msg.margin))
+    request = PlanRequest(msgspec.structs.replace(msg, objective=objective))
     nominal = nominal_duration(task)
     if nominal is not None and nominal / request.dt > MAX_SAMPLES:
         raise _invalid("dt", f"{nominal:g} s at dt = {request.dt:g} s is more than {MAX_SAMPLES} "
@@ -205,23 +183,8 @@ def parse_request(data) -> PlanRequest:
     return request
 
 
-def _floats(values) -> tuple[float, ...]:
-    return tuple(float(v) for v in values)
-
-
 def _vec3(v) -> tuple[float, float, float]:
     return float(v[0]), float(v[1]), float(v[2])
-
-
-def _task(t: TaskMessage) -> Task:
-    if isinstance(t, LineMessage):
-        return LineTask(float(t.heading_deg), float(t.speed), float(t.duration))
-    if isinstance(t, CircleMessage):
-        return CircleTask(float(t.radius), float(t.speed), t.rotate, float(t.laps), t.clockwise)
-    duration = None if t.duration is None else float(t.duration)
-    if isinstance(t, PoseMessage):
-        return PoseTask(_vec3(t.goal), duration)
-    return WaypointsTask(tuple(_floats(p) for p in t.points), duration)
 
 
 def nominal_duration(task: Task) -> float | None:
@@ -241,8 +204,8 @@ def validate_against_robot(request: PlanRequest, robot) -> None:
         "body_speed": robot.limits.body_speed,
         "body_acceleration": robot.limits.body_acceleration,
     }
-    for key, value in request.limits.__dict__.items():
-        if value is not None and own[key] is not None and value > own[key]:
+    for key, value in request.limits.given().items():
+        if own[key] is not None and value > own[key]:
             raise _invalid(f"limits.{key}", f"{value:g} would loosen the robot's own limit "
                                             f"{own[key]:g}; limits may only tighten")
     reach = robot.body.footprint_radius

@@ -117,7 +117,7 @@ class Solver:
         for name, value in parameter_values(shape, setup, limits, backoff).items():
             nlp.set_p(a, name, value)
         for name, (lo, hi) in constraint_bounds(shape, limits, backoff,
-                                                setup.params.get("winding")).items():
+                                                setup.winding).items():
             nlp.set_g(a, name, lo, hi)
         # the start is fixed: its own rows constrain nothing the solver chooses, and a start
         # on a limit (a replan from the middle of a plan) would be infeasible against the

@@ -50,6 +50,7 @@ from omniwheel.plant.motor import MotorParameters, torque_per_amp
 
 __all__ = [
     "BACKED_OFF", "BODY_ACCELERATION", "BODY_SPEED", "COLLOCATION_DEGREE", "DYNAMICS",
+    "CircleGeometry", "LineGeometry",
     "INITIAL_BACKOFF", "OBSTACLE", "ON_PATH", "REGULARISATION", "SHOOTING_SUBSTEPS",
     "TORQUE_ENVELOPE", "TRACK_WEIGHTS", "TURN", "WHEEL_SPEED", "WHEEL_TORQUE", "WINDING",
     "Shape", "StageFunctions", "constraint_bounds", "copper_loss_per_torque2", "knot_times",
@@ -135,27 +136,84 @@ def knot_times(shape: Shape, durations) -> np.ndarray:
     return np.cumsum(steps)
 
 
+class _Geometry:
+    """Path geometry: named fields, laid out as one NLP parameter vector in ``LAYOUT``'s
+    order (the only place that order is written)."""
+
+    LAYOUT: tuple[tuple[str, int], ...] = ()
+
+    @classmethod
+    def size(cls) -> int:
+        """Entries of the parameter vector."""
+        return sum(k for _, k in cls.LAYOUT)
+
+    @classmethod
+    def fields_of(cls, g) -> dict:
+        """The named fields of a parameter vector ``g`` (NumPy or CasADi): vectors as
+        slices, scalars as entries."""
+        out, at = {}, 0
+        for name, k in cls.LAYOUT:
+            out[name] = g[at:at + k] if k > 1 else g[at]
+            at += k
+        return out
+
+    def vector(self) -> np.ndarray:
+        """The parameter vector of this geometry."""
+        return np.concatenate([np.ravel(np.asarray(getattr(self, name), float))
+                               for name, _ in self.LAYOUT])
+
+
+@dataclass(frozen=True)
+class LineGeometry(_Geometry):
+    """A line: its origin [m] and unit direction (world), the heading held [rad], the speed
+    along it [m/s]."""
+
+    origin: tuple[float, float]
+    direction: tuple[float, float]
+    heading: float
+    speed: float
+
+    LAYOUT = (("origin", 2), ("direction", 2), ("heading", 1), ("speed", 1))
+
+
+@dataclass(frozen=True)
+class CircleGeometry(_Geometry):
+    """A circle: its centre [m], radius [m], speed [m/s], sense (+1 counter-clockwise), the
+    initial heading [rad], and the initial angle of the body to the radius [rad] (held when
+    the body rotates)."""
+
+    centre: tuple[float, float]
+    radius: float
+    speed: float
+    sense: float
+    heading: float
+    body_angle: float
+
+    LAYOUT = (("centre", 2), ("radius", 1), ("speed", 1), ("sense", 1), ("heading", 1),
+              ("body_angle", 1))
+
+
 def path_error_function(shape: Shape) -> ca.Function:
     """``path_errors(x, g)``: the cross-track, heading and speed errors (3,) of state ``x``
     on a line or circle of geometry ``g``.
 
-    line, ``g`` (6): origin (2), unit direction (2), heading, speed;
-    circle, ``g`` (7): centre (2), radius, speed, sense (+1 counter-clockwise), initial
-    heading, and the initial angle of the body to the radius (held when it rotates). The
-    names of these fields: ``planner.tasks.LINE_GEOMETRY`` and ``CIRCLE_GEOMETRY``."""
+    ``g``: the vector of a :class:`LineGeometry` or :class:`CircleGeometry`."""
     x = ca.SX.sym("x", 6)
     px, heading = x[0:2], x[2]
     vel_world = to_world(heading, x[3:5])
     if shape.kind == "line":
-        g = ca.SX.sym("g", 6)
-        origin, direction, phi0, speed = g[0:2], g[2:4], g[4], g[5]
+        g = ca.SX.sym("g", LineGeometry.size())
+        f = LineGeometry.fields_of(g)
+        origin, direction, phi0, speed = f["origin"], f["direction"], f["heading"], f["speed"]
         normal = ca.vertcat(-direction[1], direction[0])
         cross = ca.dot(px - origin, normal)
         heading_err = heading - phi0
         along = ca.dot(vel_world, direction)
     else:
-        g = ca.SX.sym("g", 7)
-        centre, radius, speed, sense, phi0, delta0 = g[0:2], g[2], g[3], g[4], g[5], g[6]
+        g = ca.SX.sym("g", CircleGeometry.size())
+        f = CircleGeometry.fields_of(g)
+        centre, radius, speed, sense = f["centre"], f["radius"], f["speed"], f["sense"]
+        phi0, delta0 = f["heading"], f["body_angle"]
         rel = px - centre
         dist = ca.sqrt(ca.sumsqr(rel) + 1e-12)
         radial = rel / dist
@@ -247,7 +305,8 @@ class StageFunctions:
 
     def turn(self, a, b, geometry):
         """The turn about the circle's centre from position ``a`` to ``b`` (2 x m)."""
-        c0, sense = geometry[0:2], geometry[4]
+        f = CircleGeometry.fields_of(geometry)
+        c0, sense = f["centre"], f["sense"]
         m = a.shape[1]
         return turn_about(a - ca.repmat(c0, 1, m), b - ca.repmat(c0, 1, m), sense)
 
@@ -289,7 +348,7 @@ def parameter_sizes(shape: Shape) -> dict[str, tuple[int, int]]:
              "obstacle_center": (2, shape.obstacle_slots),
              "obstacle_clearance": (shape.obstacle_slots, 1)}
     if shape.on_a_path:
-        sizes[shape.kind] = (path_error_function(shape).size1_in(1), 1)
+        sizes[shape.kind] = ((LineGeometry if shape.kind == "line" else CircleGeometry).size(), 1)
     return sizes
 
 
@@ -302,7 +361,7 @@ def parameter_values(shape: Shape, setup, limits, backoff: dict) -> dict[str, np
         values["obstacle_clearance"] = np.array(
             [r + backoff[OBSTACLE] if r > 0 else 0.0 for c, r in setup.obstacles])
     if shape.on_a_path:
-        values[shape.kind] = np.asarray(setup.params[shape.kind], float)
+        values[shape.kind] = setup.path.vector()
     return values
 
 

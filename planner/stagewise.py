@@ -305,7 +305,7 @@ class StageProblem:
         h = np.asarray(durations, float)[phase_at_node] / counts[phase_at_node]
         if self.circle:
             lbZ[7, 0] = ubZ[7, 0] = 0.0
-            lbZ[7, N] = ubZ[7, N] = setup.params["winding"]
+            lbZ[7, N] = ubZ[7, N] = setup.winding
         lbV, ubV = self._control_bounds(limits, backoff)
         lbg, ubg = self._row_bounds(setup, limits, backoff)
         p = np.zeros(self.np)
@@ -315,7 +315,7 @@ class StageProblem:
         Zg[:6] = setup.guess_X
         Zg[6] = h
         if self.circle:
-            Zg[7] = self._winding_guess(setup.guess_X, setup.params["circle"])
+            Zg[7] = self._winding_guess(setup.guess_X, setup.path)
         Vg = np.zeros((self.nv, N))
         if guess_U is not None:
             Vg[:self.n] = guess_U
@@ -337,7 +337,7 @@ class StageProblem:
 
     def _row_bounds(self, setup, limits, backoff: dict) -> tuple[np.ndarray, np.ndarray]:
         """``lbg``, ``ubg``: the gap's zeros, then each stage's named groups."""
-        bounds = constraint_bounds(self.shape, limits, backoff, setup.params.get("winding"))
+        bounds = constraint_bounds(self.shape, limits, backoff, setup.winding)
 
         def rows(groups):
             lo = [np.broadcast_to(bounds[name][0], (size,)) for name, size in groups]
@@ -351,10 +351,10 @@ class StageProblem:
         return lbg, ubg
 
     @staticmethod
-    def _winding_guess(X: np.ndarray, circle: np.ndarray) -> np.ndarray:
-        rel = X[0:2] - circle[0:2, None]
+    def _winding_guess(X: np.ndarray, circle) -> np.ndarray:
+        rel = X[0:2] - np.asarray(circle.centre)[:, None]
         angle = np.unwrap(np.arctan2(rel[1], rel[0]))
-        return circle[4] * (angle - angle[0])
+        return circle.sense * (angle - angle[0])
 
     # ------------------------------------------------------------------ layout
 

@@ -11,7 +11,7 @@ import numpy as np
 from omniwheel.planner import guess as guesslib
 from omniwheel.planner.limits import EffectiveLimits
 from omniwheel.planner.nominal import nominal_twist
-from omniwheel.planner.stages import Shape
+from omniwheel.planner.stages import CircleGeometry, LineGeometry, Shape
 from omniwheel.planner.request import (
     CircleTask,
     LineTask,
@@ -42,11 +42,12 @@ class Setup:
     durations_guess: np.ndarray
     fixed_durations: np.ndarray | None
     guess_X: np.ndarray  # (6, N+1)
-    params: dict
+    path: LineGeometry | CircleGeometry | None  # lines and circles
     notes: list
     status: Literal["optimal", "limited"]
     obstacles: list  # (center, clearance) in slots
     duration_bounds: tuple[float, float] = (MIN_DURATION, MAX_DURATION)
+    winding: float | None = None  # rad, circles: the laps' angle
 
 
 class TaskSetup:
@@ -147,7 +148,7 @@ class TaskSetup:
             fixed = durations / durations.sum() * total
             durations = fixed
         X = self._polyline_guess(shape, start, legs, durations, headings, speed, accel)
-        return Setup(shape, start, bounds_end, durations, fixed, X, {}, [], "optimal",
+        return Setup(shape, start, bounds_end, durations, fixed, X, None, [], "optimal",
                       obstacles)
 
     def _polyline_guess(self, shape, start, legs, durations, headings, speed, accel):
@@ -221,7 +222,9 @@ class TaskSetup:
         if isinstance(task, LineTask):
             th = math.radians(task.heading_deg)
             direction = np.array([math.cos(th), math.sin(th)])
-            params = {"line": np.r_[p0, direction, phi0, speed]}
+            path: LineGeometry | CircleGeometry = LineGeometry(
+                (float(p0[0]), float(p0[1])), (float(direction[0]), float(direction[1])),
+                float(phi0), float(speed))
             length = speed * task.duration
             nominal_T = task.duration
             end_xy = p0 + length * direction
@@ -234,7 +237,8 @@ class TaskSetup:
             centre = p0 + sense * task.radius * np.array([-t0[1], t0[0]])
             rel0 = p0 - centre
             theta0 = math.atan2(rel0[1], rel0[0])
-            params = {"circle": np.r_[centre, task.radius, speed, sense, phi0, phi0 - theta0]}
+            path = CircleGeometry((float(centre[0]), float(centre[1])), float(task.radius),
+                                  float(speed), sense, float(phi0), float(phi0 - theta0))
             length = task.laps * 2 * math.pi * task.radius
             nominal_T = length / speed
             theta_end = theta0 + sense * 2 * math.pi * task.laps
@@ -255,8 +259,7 @@ class TaskSetup:
             lb[:3] = ub[:3] = [*end_xy, end_phi]  # length; a circle its laps ("winding")
         if path_constrained:
             lb[3:] = ub[3:] = 0.0
-        if isinstance(task, CircleTask):
-            params["winding"] = 2 * math.pi * task.laps
+        winding = 2 * math.pi * task.laps if isinstance(task, CircleTask) else None
         if request.objective == "track":
             # the duration is free: from rest the robot falls behind the nominal motion while
             # it accelerates, and the plan takes what it needs to still complete the length
@@ -271,11 +274,13 @@ class TaskSetup:
             durations = np.array([nominal_T if fixed is None else fixed[0]])
         if request.objective == "time":
             durations = durations * 1.3
-        X = self._path_guess(task, shape, start, params, speed, durations[0], path_constrained)
-        return Setup(shape, start, [(lb, ub)], durations, fixed, X, params, notes, status,
-                     obstacles)
+        X = self._path_guess(task, shape, start, path, durations[0], path_constrained)
+        return Setup(shape, start, [(lb, ub)], durations, fixed, X, path, notes, status,
+                     obstacles, winding=winding)
 
-    def _path_guess(self, task, shape, start, params, speed, T, rest_to_rest):
+    def _path_guess(self, task, shape, start, path, T, rest_to_rest):
+        """States along the path (6, N+1): at the path's speed, or rest to rest."""
+        speed = path.speed
         N = shape.total_intervals
         t = np.linspace(0, T, N + 1)
         if rest_to_rest:
@@ -288,13 +293,12 @@ class TaskSetup:
         X = np.zeros((6, N + 1))
         phi0 = start[2]
         if isinstance(task, LineTask):
-            p0, d = params["line"][0:2], params["line"][2:4]
+            p0, d = np.asarray(path.origin), np.asarray(path.direction)
             X[0:2] = (p0[:, None] + d[:, None] * s)
             X[2] = phi0
             vw = d[:, None] * s_dot
         else:
-            centre, R, _, sense = params["circle"][0:2], params["circle"][2], 0, \
-                params["circle"][4]
+            centre, R, sense = np.asarray(path.centre), path.radius, path.sense
             rel0 = start[:2] - centre
             theta = math.atan2(rel0[1], rel0[0]) + sense * s / R
             X[0] = centre[0] + R * np.cos(theta)
@@ -355,9 +359,8 @@ def path_timing(request: PlanRequest, traj: Trajectory, setup: Setup) -> dict:
     """How long a line or circle plan takes to start from rest to its (planned) speed and to
     stop from it, against the task's nominal duration: the PlanReply extension ``timing``.
     ``stop`` is null where the plan ends moving (the ``track`` objective)."""
-    line = "line" in setup.params
-    geometry = setup.params["line" if line else "circle"]
-    speed = float(geometry[5] if line else geometry[3])
+    assert setup.path is not None  # a line or circle
+    speed = setup.path.speed
     v = np.hypot(traj.velocity[:, 0], traj.velocity[:, 1])
     at_speed = np.flatnonzero(v >= 0.98 * speed)
     start = float(traj.t[at_speed[0]] - traj.t[0]) if at_speed.size else traj.duration
@@ -374,6 +377,4 @@ def _nearest_angle(target: float, reference: float) -> float:
 
 
 def _as_time_request(request: PlanRequest) -> PlanRequest:
-    from dataclasses import replace
-
-    return replace(request, objective="time")
+    return request.with_objective("time")

@@ -34,7 +34,33 @@ import numpy as np
 from omniwheel.plant.model import model_for
 from omniwheel.plant.robot import Robot
 
-__all__ = ["Watchdog", "WatchdogLimits", "watchdog_for"]
+__all__ = ["SETPOINT_STOP", "Setpoint", "Watchdog", "WatchdogLimits", "watchdog_for"]
+
+#: the flag of a setpoint that means "stop now" (ramp to rest)
+SETPOINT_STOP = 1 << 0
+
+
+@dataclass(frozen=True, eq=False)
+class Setpoint:
+    """A setpoint, as the MPC sends it and the robot takes it (on the wire: Setpoint v1, or
+    v2 with a ``sequence``, ``bridge.codec``).
+
+    wheel_speed : (n,) rad/s, from arrival; stamp : s, the sender's estimate of the robot's
+    clock when the setpoint applies; ttl : s (the robot clamps it); sequence : (k, n) rad/s,
+    row j from arrival + (j + 1) step, or None; step : s between rows."""
+
+    wheel_speed: np.ndarray
+    stamp: float
+    ttl: float
+    seq: int = 0
+    flags: int = 0
+    sequence: np.ndarray | None = None
+    step: float = 0.0
+
+    @property
+    def stop(self) -> bool:
+        """Whether it says "stop now"."""
+        return bool(self.flags & SETPOINT_STOP)
 
 
 @dataclass(frozen=True)
@@ -128,6 +154,11 @@ class Watchdog:
             self.counts["accepted"] += 1
             return None
 
+    def take(self, now: float, sp: Setpoint) -> str | None:
+        """:meth:`offer` of a stamped :class:`Setpoint` that arrived at ``now``."""
+        return self.offer(now, sp.wheel_speed, sp.ttl, stamp=sp.stamp, seq=sp.seq,
+                          stop=sp.stop, sequence=sp.sequence, step=sp.step)
+
     def _check(self, now, rows, ttl, stamp, step) -> str | None:
         if rows.shape[1] != self.n:
             return "wheels"
@@ -179,6 +210,7 @@ class Watchdog:
 
     @property
     def engaged(self) -> bool:
+        """Whether the wheels are ramping to rest (no setpoint in force)."""
         with self._lock:
             return self._engaged
 

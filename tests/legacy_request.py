@@ -9,9 +9,125 @@ from __future__ import annotations
 import json
 import math
 
-from omniwheel.planner.request import (CircleTask, Limits, LineTask, Obstacle, PlanError,
-                                       PlanRequest, PoseTask, Task, WaypointsTask,
-                                       nominal_duration, MAX_SAMPLES)
+from dataclasses import dataclass, field
+from typing import Literal, Union
+
+from omniwheel.planner.request import PlanError, MAX_SAMPLES
+
+Objective = Literal["time", "energy", "track"]
+Transcription = Literal["multiple_shooting", "collocation"]
+
+
+# the request types as they were before issue 21 (the models are the planner's types now)
+@dataclass(frozen=True)
+class Obstacle:
+    center: tuple[float, float]  # m, world frame
+    radius: float  # m
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Tightenings of the robot's own limits; None keeps the robot's."""
+
+    wheel_speed: float | None = None  # rad/s
+    wheel_torque: float | None = None  # N m
+    body_speed: float | None = None  # m/s
+    body_acceleration: float | None = None  # m/s^2
+
+
+@dataclass(frozen=True)
+class LineTask:
+    """The paper's line: heading (world, degrees), speed, duration, orientation held."""
+
+    heading_deg: float
+    speed: float  # m/s
+    duration: float  # s
+    type: Literal["line"] = "line"
+
+
+@dataclass(frozen=True)
+class CircleTask:
+    """A circle through the start position, tangent to the start heading.
+
+    ``rotate``: the platform turns once per lap (omega = V / R, velocity fixed in the body);
+    otherwise the orientation is held. Counterclockwise unless ``clockwise`` (extension).
+    """
+
+    radius: float  # m
+    speed: float  # m/s
+    rotate: bool
+    laps: float = 1.0
+    clockwise: bool = False
+    type: Literal["circle"] = "circle"
+
+
+@dataclass(frozen=True)
+class PoseTask:
+    """Point to point, from rest to rest. ``duration`` (extension) fixes T for ``energy``."""
+
+    goal: tuple[float, float, float]  # x [m], y [m], phi [rad]
+    duration: float | None = None
+    type: Literal["pose"] = "pose"
+
+
+@dataclass(frozen=True)
+class WaypointsTask:
+    """Through the points in order, at rest at the last. A point is (x, y) or (x, y, phi)."""
+
+    points: tuple[tuple[float, ...], ...]
+    duration: float | None = None
+    type: Literal["waypoints"] = "waypoints"
+
+
+Task = Union[LineTask, CircleTask, PoseTask, WaypointsTask]
+
+
+@dataclass(frozen=True)
+class PlanRequest:
+    task: Task
+    start_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    start_velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)  # body frame
+    objective: Objective = "time"
+    obstacles: tuple[Obstacle, ...] = ()
+    limits: Limits = field(default_factory=Limits)
+    dt: float = 0.01  # s, output sampling period
+    intervals: int = 100  # extension: NLP intervals (per waypoint leg: see docs/planner.md)
+    transcription: Transcription = "multiple_shooting"  # extension
+    margin: float = 0.05  # extension: m of clearance beyond footprint + obstacle radius
+    version: int = 1
+
+    def to_json(self) -> dict:
+        """Back to the protocol's JSON (with every default written out)."""
+        task = {k: v for k, v in self.task.__dict__.items() if v is not None}
+        if isinstance(self.task, PoseTask):
+            task["goal"] = list(self.task.goal)
+        if isinstance(self.task, WaypointsTask):
+            task["points"] = [list(p) for p in self.task.points]
+        limits = {k: v for k, v in self.limits.__dict__.items() if v is not None}
+        return {
+            "version": self.version,
+            "start": {"pose": list(self.start_pose), "velocity": list(self.start_velocity)},
+            "task": task,
+            "objective": self.objective,
+            "obstacles": [{"type": "circle", "center": list(o.center), "radius": o.radius}
+                          for o in self.obstacles],
+            "limits": limits,
+            "dt": self.dt,
+            "intervals": self.intervals,
+            "transcription": self.transcription,
+            "margin": self.margin,
+        }
+
+
+
+
+def nominal_duration(task) -> float | None:
+    if isinstance(task, LineTask):
+        return task.duration
+    if isinstance(task, CircleTask):
+        return task.laps * 2 * math.pi * task.radius / task.speed
+    return task.duration
+
 from omniwheel.planner.messages import MAX_INTERVALS, MAX_LAPS, MAX_OBSTACLES, MAX_WAYPOINTS
 
 

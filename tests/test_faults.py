@@ -13,7 +13,7 @@ import zenoh
 
 from omniwheel.bridge.client import latest_state, request_plan, track
 from omniwheel.bridge.codec import decode_state
-from omniwheel.bridge.mpc_node import SEQUENCE_ROWS
+from omniwheel.mpc.controller import SEQUENCE_ROWS
 from omniwheel.bridge.net import Keys, payload_bytes, zenoh_config
 from omniwheel.bridge.processes import wait_alive
 from omniwheel.bridge.relay import LossyRelay

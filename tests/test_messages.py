@@ -81,6 +81,8 @@ def _same(doc):
         return  # the old refusal of the protocol's own example (obstacles on a circle)
     if old[0] == "crash":  # a bug of the old validator: the models answer invalid_request
         assert new[0] == "error" and new[1]["error"]["code"] == "invalid_request", new
+    elif old[0] == "ok":  # the old request type: compared through its full JSON
+        assert new == ("ok", parse_request(old[1].to_json()))
     else:
         assert new == old
 

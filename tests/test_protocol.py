@@ -186,3 +186,32 @@ def test_error_object_shape():
     assert err == {"error": {"code": "infeasible", "message": "goal inside obstacle 0",
                              "field": "task.goal"}}
     assert "field" not in PlanError("busy", "later").to_json()["error"]
+
+
+def test_replies_and_statuses_keep_their_wire_form():
+    """TrackReply and TrackStatus go out through their models (``wire_doc``), byte for byte
+    as the services wrote them before: the model's order, empty optional fields left out,
+    a required null kept."""
+    import json
+
+    from omniwheel.bridge.messages import TrackReplyMessage, TrackStatusMessage, wire_doc
+
+    def wire(msg):
+        return json.dumps(wire_doc(msg))
+
+    assert wire(TrackStatusMessage(run="a1", state="tracking", t=1.23, position_error=0.004,
+                                   heading_error=0.001)) == (
+        '{"version": 1, "run": "a1", "state": "tracking", "t": 1.23, '
+        '"position_error": 0.004, "heading_error": 0.001}')
+    assert wire(TrackStatusMessage(
+        run="a1", state="degraded", t=4.0, position_error=0.01, heading_error=0.02,
+        reason="max heading error", rms_position_error=0.003, max_heading_error=0.02,
+        tolerances={"rms_position_error": 0.01, "max_heading_error": 0.0087})) == (
+        '{"version": 1, "run": "a1", "state": "degraded", "t": 4.0, "position_error": 0.01, '
+        '"heading_error": 0.02, "reason": "max heading error", "rms_position_error": 0.003, '
+        '"max_heading_error": 0.02, "tolerances": {"rms_position_error": 0.01, '
+        '"max_heading_error": 0.0087}}')
+    assert wire(TrackReplyMessage(1, "r", True, duration=4.08, t0=12.5)) == (
+        '{"version": 1, "run": "r", "accepted": true, "duration": 4.08, "t0": 12.5}')
+    assert wire(TrackReplyMessage(1, None, True, cancelled=False)) == (
+        '{"version": 1, "run": null, "accepted": true, "cancelled": false}')
