@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
+from omniwheel.bridge.config import SessionConfig
 from omniwheel.bridge.keys import DEFAULT_ENDPOINT, ENDPOINT_VARIABLE, Keys, default_endpoint
 
 if TYPE_CHECKING:
@@ -102,99 +103,100 @@ CLIENT_LEASE_MS = 2000
 PEER_LISTEN = "tcp/127.0.0.1:0"  # a peer's own listener, unless told otherwise: loopback
 
 
-def check_exposure(conf: zenoh.Config, insecure: bool) -> None:
-    """Refuse a listener that other machines can reach when the session is not secured
-    (``--insecure`` allows it, with a warning line). A client listens on nothing."""
-    import sys
-
-    from omniwheel.bridge.security import SecurityError, is_loopback
+def exposed_endpoints(conf: zenoh.Config, mode: str | None = None) -> list[str]:
+    """The endpoints ``conf`` listens on that other machines can reach (none for a
+    client)."""
+    from omniwheel.bridge.security import is_loopback
 
     try:
-        mode = json.loads(conf.get_json("mode")) or "peer"
+        mode = mode or json.loads(conf.get_json("mode")) or "peer"
         endpoints = conf.get_json("listen/endpoints")
         endpoints = json.loads(endpoints) if isinstance(endpoints, str) else endpoints
     except Exception:
-        return
+        return []
     if mode == "client":
-        return
+        return []
     if isinstance(endpoints, dict):  # Zenoh's per-mode defaults
         endpoints = endpoints.get(mode) or []
-    exposed = [e for e in endpoints or [] if not is_loopback(str(e))]
+    return [str(e) for e in endpoints or [] if not is_loopback(str(e))]
+
+
+def check_exposure(conf: zenoh.Config, insecure: bool) -> None:
+    """Refuse a listener that other machines can reach when the session is not secured
+    (``insecure`` allows it, with a warning line). A client listens on nothing."""
+    import sys
+
+    from omniwheel.bridge.security import SecurityError
+
+    exposed = exposed_endpoints(conf)
     if not exposed:
         return
     if not insecure:
         raise SecurityError(f"listening on {exposed[0]} would let anyone who reaches it drive "
-                            "the robots: add --secure DIR (`omniwheel secure init`, "
-                            "docs/security.md), or --insecure to allow it unprotected")
-    print(f"omniwheel: warning: listening on {', '.join(map(str, exposed))} without "
-          "authentication (--insecure): anyone who reaches it can drive the robots",
+                            "the robots: secure the deployment (docs/security.md), or allow "
+                            "it unprotected explicitly")
+    print(f"omniwheel: warning: listening on {', '.join(exposed)} without "
+          "authentication: anyone who reaches it can drive the robots",
           file=sys.stderr, flush=True)
 
 
-def identity_of(args):
-    """The identity a command acts as in a secured deployment (``args.role``; the robot id
-    from ``--id``)."""
-    from omniwheel.bridge.security import Identity
-
-    role = getattr(args, "role", None) or "observer"
-    robot = getattr(args, "id", None)
-    if isinstance(robot, list):
-        robot = robot[0] if robot else "r1"
-    return Identity(role, None if robot == "*" else robot)
-
-
-def secure_config(args, identity=None) -> tuple[zenoh.Config, Deployment, Identity]:
-    """(config, deployment, identity) of a secured session (``args.secure``)."""
+def secure_config(cfg: SessionConfig) -> tuple[zenoh.Config, Deployment, Identity]:
+    """(config, deployment, identity) of a secured session (``cfg.secure``)."""
     from omniwheel.bridge.security import SecurityError, load_deployment
 
-    if getattr(args, "zenoh_config", None):
-        raise SecurityError("--secure and --zenoh-config exclude each other: the deployment "
-                            "directory holds the whole configuration")
-    if getattr(args, "listen", None):
-        raise SecurityError("--listen is the router's: a secured process connects to the "
-                            "router as a client (give --connect)")
-    dep = load_deployment(args.secure)
-    identity = identity or identity_of(args)
-    if args.prefix != dep.prefix:
-        raise SecurityError(f"--prefix {args.prefix}: the deployment {dep.root} is for "
+    if cfg.listen:
+        raise SecurityError("a secured session connects to the deployment's router as a "
+                            "client: it listens on nothing (only the router does)")
+    dep = load_deployment(cfg.secure)
+    identity = cfg.identity
+    if cfg.prefix != dep.prefix:
+        raise SecurityError(f"prefix {cfg.prefix!r}: the deployment {dep.root} is for "
                             f"prefix {dep.prefix!r}")
     if identity.robot is not None and identity.robot not in dep.ids:
-        raise SecurityError(f"--id {identity.robot}: the deployment {dep.root} has robots "
+        raise SecurityError(f"robot {identity.robot}: the deployment {dep.root} has robots "
                             f"{', '.join(dep.ids)}; add it with `omniwheel secure init "
                             f"{dep.root} --id {identity.robot}`")
     conf = zenoh.Config()
-    for path, value in dep.session_config(identity, args.connect).items():
+    for path, value in dep.session_config(identity, list(cfg.connect)).items():
         conf.insert_json5(path, json.dumps(value))
     return conf, dep, identity
 
 
-def open_session(args, mode: str = "peer", identity=None, wait: float = 0.0,
+def session_conf(cfg: SessionConfig, mode: str = "peer", check: bool = True) -> zenoh.Config:
+    """The ``zenoh.Config`` of an unsecured session of ``mode`` (``check``: listening beyond
+    loopback only when ``cfg.insecure``, :func:`check_exposure`)."""
+    conf = zenoh_config(cfg.connect, cfg.listen, cfg.zenoh_file, mode)
+    if check:
+        check_exposure(conf, cfg.insecure)
+    return conf
+
+
+def open_session(cfg: SessionConfig, mode: str = "peer", wait: float = 0.0,
                  stop: threading.Event | None = None, on_wait=None) -> zenoh.Session:
-    """The session of a command: secured (a client of the router, with this process'
-    credentials) with ``--secure``, else ``mode`` as the module doc says. A client waits up
+    """The session of a process: secured (a client of the router, with its identity's
+    credentials) when ``cfg.secure``, else ``mode`` as the module doc says. A client waits up
     to ``wait`` s for its router (or until ``stop`` is set)."""
-    if getattr(args, "secure", None):  # a service waits for its router, as a peer would
+    if cfg.secure:  # a service waits for its router, as a peer would
         if mode == "client":
-            return open_secure(args, identity, wait, stop, lease_ms=CLIENT_LEASE_MS)
-        return open_secure(args, identity, SERVICE_WAIT, stop)
-    conf = zenoh_config(args.connect, args.listen, args.zenoh_config, mode)
-    check_exposure(conf, getattr(args, "insecure", False))
+            return open_secure(cfg, wait, stop, lease_ms=CLIENT_LEASE_MS)
+        return open_secure(cfg, SERVICE_WAIT, stop)
+    conf = session_conf(cfg, mode)
     return open_client(conf, wait, stop, on_wait) if mode == "client" else zenoh.open(conf)
 
 
-def open_secure(args, identity=None, wait: float = 0.0, stop: threading.Event | None = None,
+def open_secure(cfg: SessionConfig, wait: float = 0.0, stop: threading.Event | None = None,
                 lease_ms: int | None = None) -> zenoh.Session:
-    """A secured session (a client of the deployment's router with ``identity``'s
+    """A secured session (a client of the deployment's router with ``cfg.identity``'s
     credentials), retried for ``wait`` s while no router listens; a router that refuses it
     is a :class:`ConnectionError` naming why (:func:`security.explain_refusal`);
     KeyboardInterrupt once ``stop`` is set. ``lease_ms``: the lease it announces (default
     Zenoh's)."""
     from omniwheel.bridge.security import explain_refusal
 
-    conf, dep, identity = secure_config(args, identity)
+    conf, dep, identity = secure_config(cfg)
     if lease_ms is not None:
         conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
-    endpoints = list(args.connect) or [dep.endpoint]
+    endpoints = list(cfg.connect) or [dep.endpoint]
     deadline = time.monotonic() + wait
     refused_since = None
     while True:

@@ -6,6 +6,7 @@ within a second (the MPC commands rest first).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -16,16 +17,17 @@ import threading
 import time
 
 import zenoh
+from omniwheel.bridge.config import MpcConfig, PlannerConfig, PlantConfig, SessionConfig
 from omniwheel.bridge.keys import default_endpoint
 from omniwheel.bridge.net import (
     CLIENT_LEASE_MS,
     Keys,
-    check_exposure,
     install_shutdown,
     open_client,
     open_secure,
     open_session,
     port_in_use,
+    session_conf,
     zenoh_config,
 )
 
@@ -43,19 +45,17 @@ def _serve(stop: threading.Event, close) -> None:
         close()
 
 
-def run_router(args) -> int:
-    """The router; with ``--secure DIR`` the deployment's (authentication and the access
+def run_router(cfg: SessionConfig) -> int:
+    """The router; with ``cfg.secure`` the deployment's (authentication and the access
     control policy of docs/security.md), anywhere it is told to listen; without, on loopback
-    unless ``--insecure``."""
-    if getattr(args, "secure", None):
+    unless ``cfg.insecure``."""
+    dep, denials = None, None
+    if cfg.secure:
         from omniwheel.bridge.denials import DenialLog
-        from omniwheel.bridge.security import ROUTER_STATS, load_deployment
+        from omniwheel.bridge.security import load_deployment
 
-        if args.zenoh_config:
-            raise ValueError("--secure and --zenoh-config exclude each other: the deployment "
-                             "directory holds the whole configuration")
-        dep = load_deployment(args.secure)
-        doc = dep.router_config(args.listen)
+        dep = load_deployment(cfg.secure)
+        doc = dep.router_config(list(cfg.listen))
         denials = DenialLog()
         if os.environ.get("OMNIWHEEL_COUNT_DENIALS", "1") != "0":  # 0: measure without
             denials.install()
@@ -63,9 +63,9 @@ def run_router(args) -> int:
         conf = zenoh.Config.from_json5(json.dumps(doc))
         what = f"secured ({dep.transport}, {len(dep.ids)} robots: {', '.join(dep.ids)})"
     else:
-        listen = args.listen or [default_endpoint()]
-        conf = zenoh_config(args.connect, listen, args.zenoh_config, mode="router")
-        check_exposure(conf, args.insecure)
+        cfg = dataclasses.replace(cfg, listen=cfg.listen or (default_endpoint(),))
+        listen = list(cfg.listen)
+        conf = session_conf(cfg, mode="router")
         what = "unsecured"
     for endpoint in listen:
         busy = port_in_use(endpoint)
@@ -77,21 +77,18 @@ def run_router(args) -> int:
     except zenoh.ZError as exc:
         raise ConnectionError(f"the router cannot listen on {', '.join(listen)}: "
                               f"{port_in_use(listen[0]) or str(exc).split(' at ')[0]}") from None
-    stats = None
-    if getattr(args, "secure", None):
-        from omniwheel.bridge.net import reply_json
+    with session:
+        stats = None
+        if dep is not None and denials is not None:
+            from omniwheel.bridge.net import reply_json
+            from omniwheel.bridge.security import ROUTER_STATS
 
-        key = f"{dep.prefix}/{ROUTER_STATS}"
-        stats = session.declare_queryable(
-            key, lambda q: reply_json(q, key, {"role": "router", **denials.snapshot()}))
-    print(f"omniwheel router listening on {', '.join(listen)}, {what}", flush=True)
-
-    def close():
-        if stats is not None:
-            stats.undeclare()
-        session.close()
-
-    _serve(stop, close)
+            key = f"{dep.prefix}/{ROUTER_STATS}"
+            snapshot = denials.snapshot
+            stats = session.declare_queryable(
+                key, lambda q: reply_json(q, key, {"role": "router", **snapshot()}))
+        print(f"omniwheel router listening on {', '.join(listen)}, {what}", flush=True)
+        _serve(stop, stats.undeclare if stats is not None else (lambda: None))
     return stop.exit_code
 
 
@@ -142,69 +139,65 @@ def hardware_priority(nice: int | None = CONTROL_NICE) -> str:
         return f"nice {nice}" if raise_priority(nice) else "normal"
 
 
-def run_plant(args, robot) -> int:
-    """One simulated robot, or with ``--fleet`` several in this process (seeds counting up
-    from ``--seed``), stepped together."""
+def run_plant(cfg: PlantConfig, robot) -> int:
+    """One simulated robot, or with ``cfg.fleet`` several in this process (seeds counting up
+    from ``cfg.seed``), stepped together."""
     from omniwheel.bridge.plant_node import FleetNode, PlantNode
 
-    fleet = list(getattr(args, "fleet", None) or [])
-    if fleet and getattr(args, "secure", None):
-        raise ValueError("--fleet and --secure exclude each other: a secured robot process "
-                         "holds one robot's credentials (run one plant per robot)")
-    if args.id in fleet:
-        raise ValueError(f"--fleet {args.id}: that is this plant's own --id")
-    hardware_priority(args.nice)
+    if cfg.fleet and cfg.session.secure:
+        raise ValueError("a fleet and a secured deployment exclude each other: a secured "
+                         "robot process holds one robot's credentials (run one plant per "
+                         "robot)")
+    if cfg.id in cfg.fleet:
+        raise ValueError(f"fleet robot {cfg.id}: that is this plant's own id")
+    hardware_priority(cfg.nice)
     stop = install_shutdown()
-    session = open_session(args)
-    ids = [args.id, *fleet]
-    node: PlantNode | FleetNode
-    if fleet:
-        node = FleetNode(session, robot, ids, args.preset,
-                         [args.seed + k for k in range(len(ids))], args.rate_factor,
-                         args.prefix)
-    else:
-        node = PlantNode(session, robot, args.id, args.preset, args.seed, args.rate_factor,
-                         args.prefix)
-    print(f"omniwheel plant {', '.join(ids)} ({args.preset}, x{args.rate_factor:g})",
-          flush=True)
-    try:
-        node.run(stop)
-    finally:
-        node.close()
-        session.close()
+    ids = [cfg.id, *cfg.fleet]
+    with open_session(cfg.session) as session:
+        node: PlantNode | FleetNode
+        if cfg.fleet:
+            node = FleetNode(session, robot, ids, cfg.preset,
+                             [cfg.seed + k for k in range(len(ids))], cfg.rate_factor,
+                             cfg.session.prefix)
+        else:
+            node = PlantNode(session, robot, cfg.id, cfg.preset, cfg.seed, cfg.rate_factor,
+                             cfg.session.prefix)
+        print(f"omniwheel plant {', '.join(ids)} ({cfg.preset}, x{cfg.rate_factor:g})",
+              flush=True)
+        try:
+            node.run(stop)
+        finally:
+            node.close()
     return stop.exit_code
 
 
-def _run_node(args, make, banner: str) -> int:
+def _run_node(cfg: SessionConfig, make, banner: str) -> int:
     """Open the session, build the node, serve until a signal, close both."""
     stop = install_shutdown()
-    session = open_session(args)
-    node = make(session)
-    print(banner, flush=True)
-
-    def close():
-        node.close()
-        session.close()
-
-    _serve(stop, close)
+    with open_session(cfg) as session:
+        node = make(session)
+        print(banner, flush=True)
+        _serve(stop, node.close)
     return stop.exit_code
 
 
-def run_planner(args, robot) -> int:
+def run_planner(cfg: PlannerConfig, robot) -> int:
+    """The planner service of ``cfg.id`` (``*``: every robot)."""
     from omniwheel.bridge.planner_node import PlannerNode
 
-    return _run_node(args, lambda s: PlannerNode(s, robot, args.id, workers=args.workers,
-                                                 prefix=args.prefix),
-                     f"omniwheel planner for {args.id} ({args.workers} workers)")
+    return _run_node(cfg.session, lambda s: PlannerNode(s, robot, cfg.id, workers=cfg.workers,
+                                                        prefix=cfg.session.prefix),
+                     f"omniwheel planner for {cfg.id} ({cfg.workers} workers)")
 
 
-def run_mpc(args, robot) -> int:
+def run_mpc(cfg: MpcConfig, robot) -> int:
+    """The MPC service of robot ``cfg.id``."""
     from omniwheel.bridge.mpc_node import MpcNode
 
-    raise_priority(args.nice)
-    return _run_node(args, lambda s: MpcNode(s, robot, args.id, args.prefix,
-                                             clock_rate=args.rate_factor),
-                     f"omniwheel mpc {args.id}")
+    raise_priority(cfg.nice)
+    return _run_node(cfg.session, lambda s: MpcNode(s, robot, cfg.id, cfg.session.prefix,
+                                                    clock_rate=cfg.rate_factor),
+                     f"omniwheel mpc {cfg.id}")
 
 
 def wait_alive(session: zenoh.Session, keys: list[str], timeout: float) -> set[str]:
@@ -368,14 +361,12 @@ class Supervisor:
         if not self.secure:
             return open_client(zenoh_config([self.endpoint], mode="client"), wait=wait,
                                stop=stop)
-        import argparse
+        from omniwheel.bridge.security import ROLES
 
-        from omniwheel.bridge.security import ROLES, Identity
-
-        ident = Identity(role, (robot or self.ids[0]) if ROLES[role]["bound"] else None)
-        args = argparse.Namespace(secure=self.secure, connect=[self.endpoint], listen=[],
-                                  zenoh_config=None, prefix=self.prefix)
-        return open_secure(args, ident, wait=wait, stop=stop, lease_ms=CLIENT_LEASE_MS)
+        cfg = SessionConfig(connect=(self.endpoint,), secure=self.secure, prefix=self.prefix,
+                            role=role,
+                            robot=(robot or self.ids[0]) if ROLES[role]["bound"] else None)
+        return open_secure(cfg, wait=wait, stop=stop, lease_ms=CLIENT_LEASE_MS)
 
     def dead(self) -> dict[str, int]:
         """The children that have exited, with their status."""

@@ -127,12 +127,12 @@ def _build(cc: str, flags: tuple, code: str, library: Path) -> None:
         os.replace(target, library)  # atomic: concurrent builders never see a partial file
 
 
-def bind_buffers(f, args, results):
-    """Bind NumPy arrays (float64, contiguous) to ``f``'s arguments and results through
+def bind_buffers(f, inputs, results):
+    """Bind NumPy arrays (float64, contiguous) to ``f``'s inputs and results through
     CasADi's buffer interface: the returned callable evaluates ``f`` in place, no copies.
     Returns ``(buffer, evaluate)``; keep ``buffer`` and the arrays alive while evaluating."""
     buffer, evaluate = f.buffer()
-    for i, a in enumerate(args):
+    for i, a in enumerate(inputs):
         buffer.set_arg(i, memoryview(a))
     for i, a in enumerate(results):
         buffer.set_res(i, memoryview(a))

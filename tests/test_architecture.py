@@ -58,3 +58,23 @@ def test_the_checks_would_catch_an_import(tmp_path):
     p.write_text("def f():\n    import zenoh.ext\n    from omniwheel.bridge.net import Keys\n"
                  "    from plant.robot import Robot\n")
     assert {"zenoh", "omniwheel.bridge", "plant"} <= _imports(p)
+
+
+def test_nothing_below_the_cli_sees_the_command_line():
+    """Configuration once, at the edge (issue 21): only ``bridge/cli`` imports argparse or
+    takes an ``args`` namespace; everything else takes typed configs (``bridge.config``)."""
+    offenders = []
+    for folder in FOLDERS:
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            if "cli" in path.relative_to(ROOT).parts:
+                continue
+            tree = ast.parse(path.read_text(), filename=str(path))
+            if "argparse" in _imports(path):
+                offenders.append(f"{path.relative_to(ROOT)} imports argparse")
+            for node in ast.walk(tree):
+                if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    names = [a.arg for a in node.args.args + node.args.kwonlyargs]
+                    if "args" in names:
+                        offenders.append(f"{path.relative_to(ROOT)}:{node.lineno} "
+                                         f"{node.name}(args)")
+    assert not offenders, offenders

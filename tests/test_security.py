@@ -8,7 +8,6 @@ merely because nothing was delivered at all.
 
 from __future__ import annotations
 
-import argparse
 import datetime
 import json
 import math
@@ -28,6 +27,7 @@ from conftest import TWO_LINES, assert_honest, track_at_once
 from omniwheel.bridge.client import track
 from omniwheel.bridge.codec import Setpoint, encode_setpoint
 from omniwheel.bridge.demo import SHOWCASE, free_endpoint
+from omniwheel.bridge.config import SessionConfig
 from omniwheel.bridge.net import Keys, open_secure, zenoh_config
 from omniwheel.bridge.certificates import check_certificate
 from omniwheel.bridge.denials import DenialLog
@@ -186,9 +186,8 @@ def _cli(*argv, timeout=60.0):
 
 
 def _session(root, endpoint, role, robot=None):
-    args = argparse.Namespace(secure=str(root), connect=[endpoint], listen=[],
-                              zenoh_config=None, prefix="omniwheel")
-    return open_secure(args, Identity(role, robot), wait=5.0)
+    cfg = SessionConfig(connect=(endpoint,), secure=str(root), role=role, robot=robot)
+    return open_secure(cfg, wait=5.0)
 
 
 @pytest.fixture(scope="module")
@@ -454,7 +453,7 @@ def test_insecure_allows_a_network_listener_with_a_warning(capsys):
     from omniwheel.bridge.net import check_exposure
 
     conf = zenoh_config(listen=["tcp/0.0.0.0:7447"], mode="router")
-    with pytest.raises(SecurityError, match="--secure DIR"):
+    with pytest.raises(SecurityError, match="would let anyone who reaches it drive"):
         check_exposure(conf, insecure=False)
     check_exposure(conf, insecure=True)
     err = capsys.readouterr().err

@@ -265,6 +265,57 @@ def add_zenoh(parser: argparse.ArgumentParser) -> None:
                         "who reaches it can drive the robots)")
 
 
+def session_config(args, mode: str = "peer"):
+    """The :class:`bridge.config.SessionConfig` of a command's Zenoh options (``add_zenoh``),
+    checked here in the command line's words: the options that exclude each other, a
+    listener beyond loopback without ``--secure`` or ``--insecure``, and, with ``--secure``,
+    ``--prefix`` and ``--id`` against the deployment. ``mode``: the session the command
+    opens (``router``, ``peer`` or ``client``)."""
+    from omniwheel.bridge.config import SessionConfig
+    from omniwheel.bridge.net import session_conf
+
+    secure = getattr(args, "secure", None)
+    if secure and args.zenoh_config:
+        raise UsageError("--secure and --zenoh-config exclude each other: the deployment "
+                         "directory holds the whole configuration")
+    if secure and args.listen and mode != "router":
+        raise UsageError("--listen is the router's: a secured process connects to the "
+                         "router as a client (give --connect)")
+    robot = getattr(args, "id", None)
+    if isinstance(robot, list):
+        robot = robot[0] if robot else "r1"
+    cfg = SessionConfig(tuple(args.connect), tuple(args.listen), args.zenoh_config, secure,
+                        bool(getattr(args, "insecure", False)), args.prefix,
+                        getattr(args, "role", None) or "observer",
+                        None if robot == "*" else robot)
+    if secure and mode != "router":
+        from omniwheel.bridge.security import load_deployment
+
+        dep = load_deployment(secure)
+        if cfg.prefix != dep.prefix:
+            raise UsageError(f"--prefix {cfg.prefix}: the deployment {dep.root} is for "
+                             f"prefix {dep.prefix!r}")
+        if cfg.robot is not None and cfg.robot not in dep.ids:
+            raise UsageError(f"--id {cfg.robot}: the deployment {dep.root} has robots "
+                             f"{', '.join(dep.ids)}; add it with `omniwheel secure init "
+                             f"{dep.root} --id {cfg.robot}`")
+    elif not secure:
+        refuse_exposure(session_conf(cfg, mode, check=False), mode, cfg.insecure)
+    return cfg
+
+
+def refuse_exposure(conf, mode: str, insecure: bool) -> None:
+    """A listener other machines reach, without ``--secure`` or ``--insecure``: a usage
+    error naming both."""
+    from omniwheel.bridge.net import exposed_endpoints
+
+    exposed = exposed_endpoints(conf, mode)
+    if exposed and not insecure:
+        raise UsageError(f"listening on {exposed[0]} would let anyone who reaches it drive "
+                         "the robots: add --secure DIR (`omniwheel secure init`, "
+                         "docs/security.md), or --insecure to allow it unprotected")
+
+
 def add_nice(p: argparse.ArgumentParser) -> None:
     """A control loop: its niceness, and one BLAS thread (set in ``main``)."""
     p.set_defaults(control_loop=True)

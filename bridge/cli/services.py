@@ -19,8 +19,10 @@ from omniwheel.bridge.cli.common import (
     load_robot,
     positive_int,
     rate_factor,
+    refuse_exposure,
     robot_id,
     seed,
+    session_config,
 )
 
 __all__ = ["register", "session_errors"]
@@ -60,7 +62,8 @@ def client_session(args, wait: float = 0.0, stop=None):
               f"{', '.join(endpoints)} (--wait)", file=sys.stderr, flush=True)
 
     try:
-        session = open_session(args, mode="client", wait=wait, stop=stop, on_wait=waiting)
+        session = open_session(session_config(args, "client"), mode="client", wait=wait,
+                               stop=stop, on_wait=waiting)
     except ConnectionError as exc:
         raise Unavailable(str(exc)) from None
     from omniwheel.bridge.keys import default_endpoint
@@ -86,7 +89,7 @@ def _open_serial(device: str, rate: int):
 def cmd_router(args) -> int:
     from omniwheel.bridge.processes import run_router
 
-    return run_router(args)
+    return run_router(session_config(args, "router"))
 
 
 @session_errors
@@ -97,9 +100,16 @@ def cmd_plant(args) -> int:
                          "robot's controller")
     if args.serial:
         return _firmware(args, robot)
+    from omniwheel.bridge.config import PlantConfig
     from omniwheel.bridge.processes import run_plant
 
-    return run_plant(args, robot)
+    if args.fleet and args.secure:
+        raise UsageError("--fleet and --secure exclude each other: a secured robot process "
+                         "holds one robot's credentials (run one plant per robot)")
+    if args.id in (args.fleet or []):
+        raise UsageError(f"--fleet {args.id}: that is this plant's own --id")
+    return run_plant(PlantConfig(session_config(args), args.id, args.preset, args.seed,
+                                 args.rate_factor, tuple(args.fleet or ()), args.nice), robot)
 
 
 def _firmware(args, robot) -> int:
@@ -121,16 +131,20 @@ def _firmware(args, robot) -> int:
 
 @session_errors
 def cmd_planner(args) -> int:
+    from omniwheel.bridge.config import PlannerConfig
     from omniwheel.bridge.processes import run_planner
 
-    return run_planner(args, load_robot(args.robot))
+    return run_planner(PlannerConfig(session_config(args), args.id, args.workers),
+                       load_robot(args.robot))
 
 
 @session_errors
 def cmd_mpc(args) -> int:
+    from omniwheel.bridge.config import MpcConfig
     from omniwheel.bridge.processes import run_mpc
 
-    return run_mpc(args, load_robot(args.robot))
+    return run_mpc(MpcConfig(session_config(args), args.id, args.rate_factor, args.nice),
+                   load_robot(args.robot))
 
 
 @session_errors
@@ -144,19 +158,17 @@ def cmd_robot_bridge(args) -> int:
     port = _open_serial(args.port, args.baud)
     stop = install_shutdown()
     try:
-        session = open_session(args)
-    except BaseException:
-        port.close()
-        raise
-    bridge = RobotBridge(session, port, robot, args.id, args.prefix,
-                         external_pose=args.pose == "external")
-    print(f"omniwheel robot-bridge {args.id} on {args.port}", flush=True)
-    try:
-        bridge.run(stop)
+        cfg = session_config(args)
+        with open_session(cfg) as session:
+            bridge = RobotBridge(session, port, robot, args.id, cfg.prefix,
+                                 external_pose=args.pose == "external")
+            print(f"omniwheel robot-bridge {args.id} on {args.port}", flush=True)
+            try:
+                bridge.run(stop)
+            finally:
+                bridge.close()
     finally:
-        bridge.close()
         port.close()
-        session.close()
     return stop.exit_code
 
 
@@ -188,10 +200,10 @@ def cmd_up(args) -> int:
         endpoint = (args.listen or [dep.endpoint])[0]
         dep.router_config([endpoint])  # a wrong scheme or certificate: said here, once
     else:
-        from omniwheel.bridge.net import check_exposure, zenoh_config
+        from omniwheel.bridge.net import zenoh_config
 
         endpoint = (args.listen or [default_endpoint()])[0]
-        check_exposure(zenoh_config(listen=[endpoint], mode="router"), args.insecure)
+        refuse_exposure(zenoh_config(listen=[endpoint], mode="router"), "router", args.insecure)
     busy = port_in_use(endpoint)
     if busy:
         raise Unavailable(busy)
