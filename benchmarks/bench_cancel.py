@@ -25,8 +25,8 @@ from _stats import summary, write
 
 from omniwheel.bridge.client import latest_state, request_plan
 from omniwheel.bridge.demo import free_endpoint
-from omniwheel.bridge.net import Keys, open_client, zenoh_config
-from omniwheel.bridge.processes import Supervisor
+from omniwheel.bridge.transport.net import Keys, open_client, zenoh_config
+from omniwheel.bridge.services.processes import Supervisor
 from omniwheel.plant.robot import load_robot
 
 CIRCLE = {"task": {"type": "circle", "radius": 0.65, "speed": 1.0, "rotate": True}}

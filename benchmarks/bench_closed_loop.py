@@ -32,10 +32,10 @@ import time
 from _stats import machine, summary, write
 
 from omniwheel.bridge.client import track
-from omniwheel.bridge.codec import CodecError, decode_state
+from omniwheel.bridge.wire.codec import CodecError, decode_state
 from omniwheel.bridge.demo import SHOWCASE, free_endpoint
-from omniwheel.bridge.net import Keys, first_reply, open_client, payload_bytes, zenoh_config
-from omniwheel.bridge.processes import Supervisor
+from omniwheel.bridge.transport.net import Keys, first_reply, open_client, payload_bytes, zenoh_config
+from omniwheel.bridge.services.processes import Supervisor
 from omniwheel.plant.robot import load_robot
 
 POSE = {"task": {"type": "pose", "goal": [2.0, 0.5, 1.0]},

@@ -35,10 +35,10 @@ import time
 import numpy as np
 from _stats import summary, write
 
-from omniwheel.bridge.codec import decode_state
+from omniwheel.bridge.wire.codec import decode_state
 from omniwheel.bridge.demo import free_endpoint
-from omniwheel.bridge.keys import Keys
-from omniwheel.bridge.net import open_client, payload_bytes, zenoh_config
+from omniwheel.bridge.wire.keys import Keys
+from omniwheel.bridge.transport.net import open_client, payload_bytes, zenoh_config
 from omniwheel.plant.model import model_for
 from omniwheel.plant.robot import load_robot
 
@@ -165,7 +165,7 @@ def ctrl_c_in_start_up() -> dict:
 
 
 def sigterm_each(tmp) -> dict:
-    from omniwheel.bridge.processes import Supervisor
+    from omniwheel.bridge.services.processes import Supervisor
 
     sup = Supervisor(free_endpoint(), log_dir=tmp)
     sup.start(timeout=120)

@@ -26,8 +26,8 @@ from _stats import machine, summary, write
 
 from omniwheel.bridge.client import track
 from omniwheel.bridge.demo import SHOWCASE, free_endpoint
-from omniwheel.bridge.net import Keys, first_reply, open_client, zenoh_config
-from omniwheel.bridge.processes import Supervisor
+from omniwheel.bridge.transport.net import Keys, first_reply, open_client, zenoh_config
+from omniwheel.bridge.services.processes import Supervisor
 from omniwheel.bridge.recording import read_recording
 from omniwheel.plant.robot import load_robot
 

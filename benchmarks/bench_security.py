@@ -35,9 +35,9 @@ from _stats import summary, write  # noqa: E402
 
 from omniwheel.bridge.client import request_plan, track  # noqa: E402
 from omniwheel.bridge.demo import SHOWCASE, free_endpoint  # noqa: E402
-from omniwheel.bridge.net import Keys  # noqa: E402
-from omniwheel.bridge.processes import Supervisor  # noqa: E402
-from omniwheel.bridge.security import init_deployment  # noqa: E402
+from omniwheel.bridge.transport.net import Keys  # noqa: E402
+from omniwheel.bridge.services.processes import Supervisor  # noqa: E402
+from omniwheel.bridge.deployment.access import init_deployment  # noqa: E402
 from omniwheel.plant.robot import load_robot  # noqa: E402
 
 PLAN = {"task": {"type": "pose", "goal": [1.0, 0.4, 0.5]},

@@ -51,8 +51,8 @@ s.close()
 def bare_pubsub(endpoint: str, seconds: float):
     import zenoh
 
-    from omniwheel.bridge.net import zenoh_config
-    from omniwheel.bridge.processes import wait_alive
+    from omniwheel.bridge.transport.net import zenoh_config
+    from omniwheel.bridge.services.processes import wait_alive
 
     proc = subprocess.Popen([sys.executable, "-c", _BARE_SUB, endpoint, str(seconds + 8)],
                             stdout=subprocess.PIPE, text=True)
@@ -91,8 +91,8 @@ def main() -> None:
 
     from omniwheel.bridge.client import request_plan, track
     from omniwheel.bridge.demo import free_endpoint
-    from omniwheel.bridge.net import Keys, zenoh_config
-    from omniwheel.bridge.processes import Supervisor
+    from omniwheel.bridge.transport.net import Keys, zenoh_config
+    from omniwheel.bridge.services.processes import Supervisor
     from omniwheel.plant.robot import load_robot
 
     robot = load_robot()

@@ -29,9 +29,9 @@ from typing import Any, Callable
 import numpy as np
 import zenoh
 
-from omniwheel.bridge.codec import CodecError, decode_state, peek_wheels
-from omniwheel.bridge.messages import status_problem
-from omniwheel.bridge.net import Keys, first_reply, payload_bytes
+from omniwheel.bridge.wire.codec import CodecError, decode_state, peek_wheels
+from omniwheel.bridge.wire.messages import status_problem
+from omniwheel.bridge.transport.net import Keys, first_reply, payload_bytes
 from omniwheel.mpc.tracking import RunState, StateGate
 from omniwheel.planner import PlanError, Trajectory
 from omniwheel.plant.errors import OmniwheelError

@@ -36,6 +36,7 @@ SHOWCASE: list[tuple[str, dict]] = [
 
 
 def free_endpoint() -> str:
+    """A loopback TCP endpoint on a port free now."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
@@ -56,7 +57,7 @@ def secure_endpoint(secure: str) -> str:
     if the directory holds none yet): tls/ for a TLS deployment, tcp/ otherwise."""
     from pathlib import Path
 
-    from omniwheel.bridge.security import init_deployment, load_deployment
+    from omniwheel.bridge.deployment.access import init_deployment, load_deployment
 
     if not (Path(secure) / "deployment.json").exists():
         init_deployment(secure, ids=["r1"])
@@ -80,8 +81,8 @@ def run_demo(robot, out: str = "demo.png", endpoint: str | None = None,
     None. When ``stop`` is set (Ctrl-C), the current run is cancelled, everything is
     stopped, and KeyboardInterrupt is raised."""
     from omniwheel.bridge.client import track
-    from omniwheel.bridge.net import Keys
-    from omniwheel.bridge.processes import Supervisor
+    from omniwheel.bridge.transport.net import Keys
+    from omniwheel.bridge.services.processes import Supervisor
 
     endpoint = endpoint or (secure_endpoint(secure) if secure else free_endpoint())
     t_begin = time.monotonic()

@@ -36,8 +36,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from omniwheel.bridge.codec import CodecError, decode_setpoint, decode_state
-from omniwheel.bridge.keys import Keys
+from omniwheel.bridge.wire.codec import CodecError, decode_setpoint, decode_state
+from omniwheel.bridge.wire.keys import Keys
 
 from omniwheel import __version__
 from omniwheel.plant.errors import OmniwheelError
@@ -239,12 +239,15 @@ class Recorder:
                        ("status", keys.status))]
 
     def plan(self, reply: dict) -> None:
+        """Record the plan tracked (a PlanReply)."""
         self.writer.put("plan", reply)
 
     def track_reply(self, reply: dict) -> None:
+        """Record the TrackReply."""
         self.writer.put("track", reply)
 
     def close(self) -> None:
+        """Stop recording and finish the file (its summary and index)."""
         for sub in self._subs:
             try:
                 sub.undeclare()
@@ -280,6 +283,7 @@ class Recording:
     complete: bool = False
 
     def count(self, channel: str) -> int:
+        """The number of messages on ``channel``."""
         return len(self.messages.get(channel, []))
 
     def _rows(self, channel: str) -> tuple[np.ndarray, list[dict]]:
@@ -312,6 +316,7 @@ class Recording:
                 "flags": np.array([d["flags"] for d in docs], int)}
 
     def summary(self) -> dict:
+        """The file, robot, whether it is complete, message counts and time span, as JSON."""
         out = {"file": str(self.path), "robot_id": self.robot_id, "complete": self.complete,
                "messages": {c: len(m) for c, m in self.messages.items()}}
         for channel in ("state", "setpoint"):

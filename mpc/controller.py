@@ -201,7 +201,7 @@ class Mpc:
         its own clock, so a setpoint that arrives late starts at the row due then, and a
         late next one finds the wheels still following the plan); otherwise (fallback
         modes, rest) the tick's setpoints alone, held ``SINGLE_TTL``. The same setpoint
-        whether it goes over Zenoh (``bridge.mpc_node``) or in-process (``mpc.scenario``)."""
+        whether it goes over Zenoh (``bridge.services.mpc_node``) or in-process (``mpc.scenario``)."""
         plan = self.planned_setpoints if tick.mode is TickMode.MPC else None
         if plan is None:
             return Setpoint(np.asarray(tick.setpoints, float), stamp, SINGLE_TTL, seq)
@@ -378,25 +378,10 @@ class Mpc:
             return self._rest(t, "no trajectory", t_start)
         if not math.isfinite(pose.sum() + velocity.sum()):  # NaN or inf anywhere
             return self._failure(t, "measured state is not finite", "invalid_input", t_start, 0)
-        s, N, n, dt = self.settings, self.N, self.n, self.settings.dt
+        N, n, dt = self.N, self.n, self.settings.dt
         self._observe(velocity)
-        asm = self._assembly
-        assert self.reference is not None
-        pose_ref, xi_ref = self.reference.grid(t - dt, dt, N + 2)
-        asm.pose[:], asm.xi[:] = pose_ref, xi_ref
-        # measured state in the reference's heading branch
-        phi_ref = pose_ref[1, 2]
-        x0 = asm.x0
-        x0[0:2], x0[2] = pose[:2], phi_ref + wrap_angle(pose[2] - phi_ref)
-        x0[3:6] = velocity
-        x0[6:9] = self._xi_prev if self._xi_prev is not None else velocity
-        self._xi_prev = velocity
-        lim, rate = self.wheel_limit, self.rate_limit
-        last = np.minimum(np.maximum(self._last_sent, -lim), lim)  # the start is inside
-        asm.disturbance[:], asm.last[:] = self.disturbance, last
-        asm.limits[0], asm.limits[1] = lim, rate
         t_lin = time.perf_counter()
-        asm.evaluate()  # reference, linearisation, bounds, cost, matrix values (mpc.tick_function)
+        asm, last = self._assemble(t, pose, velocity)
         t_upd = time.perf_counter()
         x_ref, r_ref = asm.x_ref, asm.r_ref
         k = int(round((t - self.reference.t0) / dt))
@@ -426,18 +411,10 @@ class Mpc:
         ok = bool(result.info.status_val in _ACCEPTED and z is not None
                   and np.all(np.isfinite(z)))
         if ok:
-            dr = z[6 * N:].reshape(N, n)
-            r_abs = r_ref + dr
-            # OSQP meets constraints to its tolerance; beyond a few times that, reject
-            slack = 10 * (s.eps_abs + s.eps_rel * lim)
-            ok = bool(np.abs(r_abs).max() <= lim + slack) and (
-                math.isinf(rate) or bool(np.abs(np.diff(np.vstack([last, r_abs]), axis=0)).max()
-                                         <= rate + slack))
+            r_abs = r_ref + z[6 * N:].reshape(N, n)
+            ok = self._inside_limits(r_abs, last)
             if not ok:
                 status = f"{status} (outside the limits)"
-            else:  # what goes out is inside the limits exactly
-                r_abs[0] = np.minimum(np.maximum(np.minimum(np.maximum(
-                    r_abs[0], last - rate), last + rate), -lim), lim)
         if not ok:
             return self._failure(t, f"OSQP: {status}", status, t_start,
                                  result.info.iter, timings)
@@ -451,6 +428,43 @@ class Mpc:
         self._predicted = (asm.F0 + dx0 @ asm.A0 + (self._last_sent - r_ref[0]) @ asm.B0)[3:6]
         timings["total"] = time.perf_counter() - t_start
         return MpcTick(t, r_abs[0].copy(), TickMode.MPC, status, "", result.info.iter, timings)
+
+    def _assemble(self, t: float, pose: np.ndarray, velocity: np.ndarray):
+        """The tick's QP data in the assembly's buffers (mpc.tick_function: reference,
+        linearisation, bounds, cost, matrix values) from the measured state; returns the
+        assembly and the last setpoint sent, clamped inside the limits (the rate
+        constraint's start)."""
+        asm = self._assembly
+        assert self.reference is not None
+        dt = self.settings.dt
+        pose_ref, xi_ref = self.reference.grid(t - dt, dt, self.N + 2)
+        asm.pose[:], asm.xi[:] = pose_ref, xi_ref
+        # measured state in the reference's heading branch
+        phi_ref = pose_ref[1, 2]
+        x0 = asm.x0
+        x0[0:2], x0[2] = pose[:2], phi_ref + wrap_angle(pose[2] - phi_ref)
+        x0[3:6] = velocity
+        x0[6:9] = self._xi_prev if self._xi_prev is not None else velocity
+        self._xi_prev = velocity
+        lim, rate = self.wheel_limit, self.rate_limit
+        last = np.minimum(np.maximum(self._last_sent, -lim), lim)  # the start is inside
+        asm.disturbance[:], asm.last[:] = self.disturbance, last
+        asm.limits[0], asm.limits[1] = lim, rate
+        asm.evaluate()
+        return asm, last
+
+    def _inside_limits(self, r_abs: np.ndarray, last: np.ndarray) -> bool:
+        """Whether OSQP's setpoints (N, n) keep the speed and rate limits to a few times its
+        tolerance (it meets constraints only to that); if so, the first row is clamped
+        inside them exactly: what goes out is."""
+        s, lim, rate = self.settings, self.wheel_limit, self.rate_limit
+        slack = 10 * (s.eps_abs + s.eps_rel * lim)
+        if not (np.abs(r_abs).max() <= lim + slack and (math.isinf(rate) or np.abs(np.diff(
+                np.vstack([last, r_abs]), axis=0)).max() <= rate + slack)):
+            return False
+        r_abs[0] = np.minimum(np.maximum(np.minimum(np.maximum(
+            r_abs[0], last - rate), last + rate), -lim), lim)
+        return True
 
     def _observe(self, velocity: np.ndarray) -> None:
         """Offset-free action: integrate the one-period prediction error of the body velocity

@@ -42,11 +42,14 @@ SCENARIOS: dict[str, dict] = {
 
 @dataclass
 class ExperimentResult:
+    """One of the paper's scenarios, run open loop and closed loop over several seeds."""
+
     name: str
     open_loop: list[RunResult]
     closed_loop: list[RunResult]
 
     def summary(self) -> dict:
+        """The worst of each metric over the seeds, open and closed loop."""
         def worst(runs):
             ms = [r.metrics() for r in runs]
             return {k: max(m[k] for m in ms) for k in ms[0]}
@@ -97,6 +100,7 @@ def run_paper_experiments(robot: Robot, seeds=(0, 1, 2), names=None, progress: b
 
 
 def markdown_table(summaries: list[dict]) -> str:
+    """The summaries as the Markdown table of docs/experiments.md."""
     head = ("| scenario | open loop: max heading error [deg] | RMS position error [cm] | "
             "final [cm] | closed loop: max heading error [deg] | RMS position error [cm] | "
             "final [cm] | MPC tick median / p99 [ms] | ticks | failures |")
@@ -145,6 +149,8 @@ def _theory(name: str, t: np.ndarray) -> np.ndarray:
 
 
 def plot_figures(results: list[ExperimentResult], robot: Robot, out: Path) -> list[Path]:
+    """The paths and heading errors of each scenario as PNG files in ``out``; returns their
+    paths."""
     from matplotlib.figure import Figure
     from matplotlib.patches import Circle
 

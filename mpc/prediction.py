@@ -30,6 +30,9 @@ NX = 9
 
 
 class PredictionModel:
+    """The MPC's prediction model: the body on eq. 3 behind the identified wheel response,
+    linearised each tick."""
+
     def __init__(self, robot: Robot, response: WheelResponse, horizon: int):
         self.robot = robot
         self.response = response
@@ -63,4 +66,6 @@ class PredictionModel:
         return ca.vertcat(pose_next, xi_next, xi)
 
     def step_numeric(self, x, r, d=(0.0, 0.0, 0.0)) -> np.ndarray:
+        """One period's state from ``x`` under setpoints ``r`` and disturbance ``d``, as an
+        array."""
         return np.asarray(self.step_fn(x, r, d)).ravel()

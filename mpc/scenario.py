@@ -73,14 +73,17 @@ class RunResult:
 
     @property
     def position_error(self) -> np.ndarray:
+        """m, the distance to the reference at each tick."""
         return np.hypot(self.pose[:, 0] - self.reference[:, 0],
                         self.pose[:, 1] - self.reference[:, 1])
 
     @property
     def heading_error(self) -> np.ndarray:
+        """rad, the heading minus the reference's at each tick, wrapped."""
         return wrap_angle(self.pose[:, 2] - self.reference[:, 2])
 
     def metrics(self) -> dict:
+        """The run's max heading error [deg], RMS and final position error [m]."""
         e = self.position_error
         return {"max_heading_error_deg": float(np.degrees(np.max(np.abs(self.heading_error)))),
                 "rms_position_error_m": float(np.sqrt(np.mean(e**2))),
@@ -101,6 +104,8 @@ class RunResult:
         return text
 
     def mpc_stats(self) -> dict:
+        """The MPC's tick times (median, 99th percentile), tick count and the ticks without
+        an accepted solution."""
         total = np.array([tk.timings.get("total", np.nan) for tk in self.ticks])
         return {"solve_time_median_s": float(np.nanmedian(total)) if total.size else None,
                 "solve_time_p99_s": float(np.nanpercentile(total, 99)) if total.size else None,

@@ -10,7 +10,7 @@ states to believe.
   and poses that moved further than the robot can in the stamps' interval. Nothing it drops
   is ever used for control or reported in a metric; the drops are counted by reason.
 
-Both are plain classes with the clock passed in (``omniwheel.bridge.mpc_node`` and ``omniwheel.bridge.client``
+Both are plain classes with the clock passed in (``omniwheel.bridge.services.mpc_node`` and ``omniwheel.bridge.client``
 decode, call them and encode); tests drive them without processes.
 """
 
@@ -28,6 +28,8 @@ __all__ = ["RunState", "StateGate", "Tolerances", "TrackRun"]
 
 
 class RunState(str, Enum):
+    """The state of a run, as TrackStatus says it."""
+
     TRACKING = "tracking"
     DONE = "done"
     DEGRADED = "degraded"
@@ -35,6 +37,7 @@ class RunState(str, Enum):
 
     @property
     def final(self) -> bool:
+        """Whether the run is over (done, degraded or aborted)."""
         return self is not RunState.TRACKING
 
 
@@ -77,6 +80,8 @@ class TrackRun:
             self.heading.append(float(abs(heading_error)))
 
     def status_due(self, stamp: float) -> bool:
+        """Whether a status is due at ``stamp`` (10 Hz of robot time); if so, the next one is
+        scheduled."""
         if stamp >= self.next_status - 1e-9:
             self.next_status += self.status_period * max(1, math.floor(
                 (stamp - self.next_status) / self.status_period + 1.0 + 1e-9))
@@ -84,6 +89,7 @@ class TrackRun:
         return False
 
     def complete(self, stamp: float) -> bool:
+        """Whether the run's duration has passed at ``stamp``."""
         return stamp - self.t0 >= self.duration - 1e-9
 
     def metrics(self) -> dict:

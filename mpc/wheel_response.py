@@ -56,6 +56,7 @@ class WheelResponse:
         return np.linalg.inv(self.B)
 
     def step(self, xi, xi_prev, u):
+        """The next body velocity from the last two and the setpoints ``u``."""
         return self.A1 @ xi + self.A2 @ xi_prev + self.B @ u
 
     def predict(self, xi, xi_prev, inputs) -> np.ndarray:

@@ -83,6 +83,8 @@ def trapezoid(length: float, speed: float, accel: float, times: np.ndarray) -> n
 
 
 def trapezoid_duration(length: float, speed: float, accel: float) -> float:
+    """s, the time to cover ``length`` from rest to rest with a trapezoidal speed profile
+    (top ``speed``, ``accel``)."""
     t_acc = speed / accel
     if length < speed * t_acc:
         return 2 * math.sqrt(length / accel)
@@ -99,4 +101,5 @@ def along(points: np.ndarray, s: np.ndarray) -> np.ndarray:
 
 
 def length(points: np.ndarray) -> float:
+    """m, the length of the polyline ``points`` (k, 2)."""
     return float(np.sum(np.linalg.norm(np.diff(points, axis=0), axis=1)))

@@ -50,6 +50,8 @@ class _Task(_Message):
 
 
 class StartMessage(_Message):
+    """The start: pose (world frame) and body velocity."""
+
     pose: Vec3 = (0.0, 0.0, 0.0)  # x [m], y [m], phi [rad], world frame
     velocity: Vec3 = (0.0, 0.0, 0.0)  # v1, v2 [m/s], omega [rad/s], body frame
 
@@ -73,6 +75,9 @@ class CircleMessage(_Task, tag="circle", tag_field="type"):
 
 
 class PoseMessage(_Task, tag="pose", tag_field="type"):
+    """Point to point, from rest to rest; ``duration`` (extension) fixes T for the energy
+    objective."""
+
     goal: Vec3  # x [m], y [m], phi [rad]
     duration: Optional[Positive] = None  # extension: fixes T for the energy objective
 
@@ -81,6 +86,8 @@ Waypoint = Annotated[list[Finite], Meta(min_length=2, max_length=3)]
 
 
 class WaypointsMessage(_Task, tag="waypoints", tag_field="type"):
+    """Through the points in order, at rest at the last; a point is (x, y) or (x, y, phi)."""
+
     points: Annotated[list[Waypoint], Meta(min_length=1, max_length=MAX_WAYPOINTS)]
     duration: Optional[Positive] = None  # extension
 
@@ -134,6 +141,9 @@ class PlanRequestMessage(_Message):
 
 
 class ControlMessage(Struct):
+    """The plan's own control: torques piecewise constant on its grid ``t`` (PlanReply
+    extension)."""
+
     t: list[float]  # s, the plan's own grid
     wheel_torque: list[list[float]]  # N m, torque k on [t[k], t[k+1])
 

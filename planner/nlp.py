@@ -34,6 +34,9 @@ class _Group:
 
 @dataclass
 class NlpBuilder:
+    """Named groups of variables, parameters and constraints, built into one NLP
+    (:meth:`build`)."""
+
     variables: list = field(default_factory=list)
     constraints: list = field(default_factory=list)
     parameters: list = field(default_factory=list)
@@ -57,6 +60,7 @@ class NlpBuilder:
         return sym
 
     def parameter(self, name: str, rows: int, cols: int = 1):
+        """A block of parameters, stored column-major, set per solve by name."""
         sym = self.sym_type.sym(name, rows, cols)
         self.p[name] = _Group(self._np, (rows, cols))
         self._np += rows * cols
@@ -78,6 +82,8 @@ class NlpBuilder:
 
     def build(self, objective, solver: str, options: dict,
               compile_missing: bool = True) -> "Nlp":
+        """The NLP of ``objective`` over the groups declared, with its ``solver`` and option
+        sets."""
         nlp = {
             "x": ca.vertcat(*self.variables),
             "f": objective,
@@ -142,6 +148,8 @@ class Nlp:
     # ------------------------------------------------------------------ data
 
     def new_arrays(self) -> dict[str, np.ndarray]:
+        """Fresh solve arrays (x0, bounds, parameters): free variables, equality constraints
+        at 0."""
         return {
             "x0": np.zeros(self.nw), "lbx": np.full(self.nw, -np.inf),
             "ubx": np.full(self.nw, np.inf), "lbg": np.zeros(self.ng), "ubg": np.zeros(self.ng),
@@ -149,23 +157,28 @@ class Nlp:
         }
 
     def set_w(self, arrays: dict, key: str, name: str, value) -> None:
+        """Set variable group ``name`` in ``arrays[key]`` (x0, lbx or ubx)."""
         grp = self.builder.w[name]
         arrays[key][grp.slice] = _flat(value, grp.shape)
 
     def set_g(self, arrays: dict, name: str, lb, ub) -> None:
+        """Set the bounds of constraint group ``name``."""
         grp = self.builder.g[name]
         arrays["lbg"][grp.slice] = np.broadcast_to(np.asarray(lb, float), (grp.size,))
         arrays["ubg"][grp.slice] = np.broadcast_to(np.asarray(ub, float), (grp.size,))
 
     def set_p(self, arrays: dict, name: str, value) -> None:
+        """Set parameter group ``name``."""
         grp = self.builder.p[name]
         arrays["p"][grp.slice] = _flat(value, grp.shape)
 
     def get(self, w: np.ndarray, name: str) -> np.ndarray:
+        """Variable group ``name`` of the solution ``w``, in its shape."""
         grp = self.builder.w[name]
         return np.asarray(w[grp.slice]).reshape(grp.shape, order="F")
 
     def g_slice(self, name: str) -> slice:
+        """The rows of constraint group ``name``."""
         return self.builder.g[name].slice
 
 

@@ -58,6 +58,7 @@ class PlanError(OmniwheelError):
         super().__init__(f"{code}: {message}" + (f" ({field})" if field else ""))
 
     def to_json(self) -> dict:
+        """The protocol's error object: ``{"error": {"code", "message"[, "field"]}}``."""
         err = {"code": self.code, "message": self.message}
         if self.field is not None:
             err["field"] = self.field

@@ -224,6 +224,8 @@ class Solver:
         return np.column_stack(cols)
 
     def sample(self, problem: Problem, setup: Setup, solution: dict, dt: float) -> Trajectory:
+        """The solution re-integrated (eq. 5, its torques) and sampled every ``dt`` s into a
+        Trajectory."""
         knots = problem.knot_times(solution["T"])
         U = solution["U"].T  # (N, n)
         T = knots[-1]

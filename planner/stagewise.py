@@ -364,6 +364,8 @@ class StageProblem:
         return np.r_[np.vstack([Z[:, :N], V]).ravel(order="F"), Z[:, N]]
 
     def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Stage states ``Z`` (nz, N+1) and controls ``V`` (nv, N) of the variable vector
+        ``w``."""
         N, nz, nv = self.N, self.nz, self.nv
         blocks = np.asarray(w[:N * (nz + nv)]).reshape(N, nz + nv).T
         Z = np.column_stack([blocks[:nz], w[N * (nz + nv):]])
@@ -378,4 +380,5 @@ class StageProblem:
         return {"X": Z[:6], "U": V[:self.n], "T": T}
 
     def knot_times(self, durations: np.ndarray) -> np.ndarray:
+        """Times of the N+1 nodes for phase durations ``durations`` [s]."""
         return knot_times(self.shape, durations)

@@ -61,6 +61,8 @@ class TaskSetup:
         self.minimum_time = minimum_time
 
     def setup(self, request: PlanRequest, limits: EffectiveLimits) -> Setup:
+        """Everything a solve of ``request`` needs beyond its shape: bounds, durations, the
+        guess, the path geometry, the notes."""
         task = request.task
         start = np.array([*request.start_pose, *request.start_velocity], float)
         if isinstance(task, (PoseTask, WaypointsTask)):
@@ -216,35 +218,9 @@ class TaskSetup:
                          f"limit; planned at {lo:.4g} m/s")
             status = "limited"
             speed = lo
-        p0 = start[:2]
-        phi0 = start[2]
         path_constrained = request.objective != "track"
-        if isinstance(task, LineTask):
-            th = math.radians(task.heading_deg)
-            direction = np.array([math.cos(th), math.sin(th)])
-            path: LineGeometry | CircleGeometry = LineGeometry(
-                (float(p0[0]), float(p0[1])), (float(direction[0]), float(direction[1])),
-                float(phi0), float(speed))
-            length = speed * task.duration
-            nominal_T = task.duration
-            end_xy = p0 + length * direction
-            end_phi = phi0
-            rotate = False
-        else:
-            assert isinstance(task, CircleTask)
-            sense = -1.0 if task.clockwise else 1.0
-            t0 = np.array([math.cos(phi0), math.sin(phi0)])
-            centre = p0 + sense * task.radius * np.array([-t0[1], t0[0]])
-            rel0 = p0 - centre
-            theta0 = math.atan2(rel0[1], rel0[0])
-            path = CircleGeometry((float(centre[0]), float(centre[1])), float(task.radius),
-                                  float(speed), sense, float(phi0), float(phi0 - theta0))
-            length = task.laps * 2 * math.pi * task.radius
-            nominal_T = length / speed
-            theta_end = theta0 + sense * 2 * math.pi * task.laps
-            end_xy = centre + task.radius * np.array([math.cos(theta_end), math.sin(theta_end)])
-            end_phi = phi0 + (sense * 2 * math.pi * task.laps if task.rotate else 0.0)
-            rotate = task.rotate
+        path, length, nominal_T, end_xy, end_phi = _path_geometry(task, start, speed)
+        rotate = isinstance(task, CircleTask) and task.rotate
         N = request.intervals
         # obstacles on a fixed path: the plan keeps clear of them where it may leave the path
         # (the track objective); on the path (time, energy) one in the way is infeasible
@@ -369,6 +345,33 @@ def path_timing(request: PlanRequest, traj: Trajectory, setup: Setup) -> dict:
         stop = float(traj.t[-1] - traj.t[at_speed[-1]]) if at_speed.size else traj.duration
     return {"start": start, "stop": stop, "speed": speed,
             "nominal_duration": float(nominal_duration(request.task) or 0.0)}
+
+
+def _path_geometry(task, start: np.ndarray, speed: float):
+    """A line's or circle's geometry from the start, its length [m] and nominal duration
+    [s], and the pose it ends at (position, heading)."""
+    p0 = start[:2]
+    phi0 = start[2]
+    if isinstance(task, LineTask):
+        th = math.radians(task.heading_deg)
+        direction = np.array([math.cos(th), math.sin(th)])
+        path: LineGeometry | CircleGeometry = LineGeometry(
+            (float(p0[0]), float(p0[1])), (float(direction[0]), float(direction[1])),
+            float(phi0), float(speed))
+        length = speed * task.duration
+        return path, length, task.duration, p0 + length * direction, phi0
+    sense = -1.0 if task.clockwise else 1.0
+    t0 = np.array([math.cos(phi0), math.sin(phi0)])
+    centre = p0 + sense * task.radius * np.array([-t0[1], t0[0]])
+    rel0 = p0 - centre
+    theta0 = math.atan2(rel0[1], rel0[0])
+    path = CircleGeometry((float(centre[0]), float(centre[1])), float(task.radius),
+                          float(speed), sense, float(phi0), float(phi0 - theta0))
+    length = task.laps * 2 * math.pi * task.radius
+    theta_end = theta0 + sense * 2 * math.pi * task.laps
+    end_xy = centre + task.radius * np.array([math.cos(theta_end), math.sin(theta_end)])
+    end_phi = phi0 + (sense * 2 * math.pi * task.laps if task.rotate else 0.0)
+    return path, length, length / speed, end_xy, end_phi
 
 
 def _nearest_angle(target: float, reference: float) -> float:

@@ -26,6 +26,8 @@ Status = Literal["optimal", "limited"]
 
 @dataclass(frozen=True)
 class SolverStats:
+    """How a plan was solved: the solver, its iterations and times, the transcription."""
+
     name: str  # the NLP solver: "ipopt"
     iterations: int
     solve_time: float  # s, inside the solver
@@ -37,6 +39,7 @@ class SolverStats:
     return_status: str = ""
 
     def to_json(self) -> dict:
+        """The statistics as a JSON object (PlanReply's ``solver``)."""
         return dict(self.__dict__)
 
 
@@ -80,10 +83,12 @@ class Trajectory:
 
     @property
     def duration(self) -> float:
+        """s, from the first sample to the last."""
         return float(self.t[-1] - self.t[0])
 
     @property
     def n_wheels(self) -> int:
+        """The number of wheels."""
         return self.wheel_speed.shape[1]
 
     def sample(self, times) -> dict[str, np.ndarray]:
@@ -122,6 +127,7 @@ class Trajectory:
         return reply
 
     def dumps(self) -> str:
+        """The PlanReply as JSON text."""
         return json.dumps(self.to_json(), allow_nan=False)
 
     @classmethod

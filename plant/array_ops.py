@@ -29,6 +29,7 @@ class Ops:
         self.abs = abs
 
     def clip(self, x, lo, hi):
+        """``x`` limited to ``[lo, hi]`` elementwise."""
         return self.minimum(self.maximum(x, lo), hi)
 
     def __repr__(self) -> str:

@@ -40,6 +40,8 @@ _FLAGS = ("-shared", "-fPIC")
 
 
 def cache_dir() -> Path:
+    """The disk cache of compiled libraries: ``$OMNIWHEEL_CACHE``, else the user's cache
+    directory."""
     env = os.environ.get("OMNIWHEEL_CACHE")
     if env:
         return Path(env)

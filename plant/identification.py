@@ -105,6 +105,9 @@ class Measurements:
 
 @dataclass(frozen=True)
 class Estimate:
+    """One fitted parameter: its value, the robot file's, the 95 % confidence half-width and
+    the unit."""
+
     name: str
     value: float
     nominal: float  # the robot file's
@@ -113,6 +116,8 @@ class Estimate:
 
     @property
     def relative_change(self) -> float:
+        """The fitted value relative to the robot file's, minus one (NaN where the file has
+        0)."""
         return self.value / self.nominal - 1.0 if self.nominal else math.nan
 
 
@@ -136,6 +141,8 @@ class Fit:
     predicted_wheel_speed: np.ndarray | None = None
 
     def table(self) -> list[dict]:
+        """One row per parameter (name, value, ci95, nominal, relative change, unit), for
+        JSON and the CLI's table."""
         return [{"name": e.name, "value": e.value, "ci95": e.ci95, "nominal": e.nominal,
                  "relative_change": e.relative_change, "unit": e.unit}
                 for e in self.estimates.values()]
@@ -275,6 +282,60 @@ def identify(robot: Robot, data: Measurements, *, max_iter: int = 50,
     information on it). Raises IdentificationError naming what the data cannot
     determine."""
     n = robot.n_wheels
+    t, X, W, I = _checked(robot, data, fix_radius)
+    H = np.diff(t)
+    keep = H <= _gap(t)
+    layout = _layout(n, per_wheel)
+    names = parameter_names(n, per_wheel)
+    free = np.ones(len(names), bool)
+    notes = []
+    if fix_radius:
+        free[layout["radius_scale"]] = False
+        notes.append("radii fixed at the robot file's (fix_radius)")
+    res = _Residuals(robot, layout)
+    res._keep = keep
+    Hk = H[keep]
+    scales = _vector(robot, layout, typical=True)  # the solver works on theta / scales
+    theta = scales.copy()  # from the robot file's values (typical ones where it has 0)
+
+    weights = np.ones(2)
+    iterations = 0
+    for stage in range(2):  # a fit, then the fit weighted by the first one's residual RMS
+        theta, it = _levenberg_marquardt(res, theta, (X, W, I, Hk), free, scales, weights,
+                                         max_iter)
+        iterations += it
+        r_k, _, r_d, _, _, _ = res.evaluate(theta, (X, W, I, Hk))
+        rms = np.array([np.sqrt(np.mean(r_k**2)), np.sqrt(np.mean(r_d**2))])
+        weights = 1.0 / np.maximum(rms, 1e-12)
+
+    r_k, J_k, r_d, J_d, psi, end = res.evaluate(theta, (X, W, I, Hk))
+    std = _standard_deviations(theta, scales, free, names, weights, (r_k, J_k, r_d, J_d))
+    ci = np.zeros(len(names))
+    ci[free] = 1.96 * std
+    nominal = _vector(robot, layout)
+    unit_of = {name: _UNITS[group] for group, sl in layout.items()
+               for name in np.array(names)[sl]}
+    estimates = {name: Estimate(name, float(theta[k]), float(nominal[k]), float(ci[k]),
+                                unit_of[name])
+                 for k, name in enumerate(names)}
+    fitted = fitted_robot(robot, {group: theta[sl] for group, sl in layout.items()})
+    return Fit(estimates, fitted,
+               {"kinematic": np.sqrt(np.mean(r_k**2, axis=0)),
+                "dynamic": np.sqrt(np.mean(r_d**2, axis=0))},
+               int(t.size), float(t[-1] - t[0]), iterations, notes,
+               t=t, measured_velocity=X,
+               predicted_velocity=_simulated(res, theta, t, X, I, SIMULATION_WINDOW),
+               measured_wheel_speed=W, predicted_wheel_speed=psi)
+
+
+#: s: the fit's model is run free from the measured velocity over windows this long (plots)
+SIMULATION_WINDOW = 0.5
+
+
+def _checked(robot: Robot, data: Measurements, fix_radius: bool):
+    """The measurements as arrays (t, velocity, wheel speeds, currents), or an
+    IdentificationError naming what they lack."""
+    n = robot.n_wheels
     t = np.asarray(data.t, float)
     X = np.asarray(data.velocity, float)
     W = np.asarray(data.wheel_speed, float)
@@ -303,34 +364,15 @@ def identify(robot: Robot, data: Measurements, *, max_iter: int = 50,
             raise IdentificationError(
                 "the recorded velocities are odometry (eq. 3 of the measured wheel speeds "
                 "with the robot file's radii): they carry nothing on the wheel radii. Fit "
-                "without them (--fix-radius), or record with an external pose source "
-                "(robot-bridge serial --pose external)")
-    H = np.diff(t)
-    keep = H <= _gap(t)
-    layout = _layout(n, per_wheel)
-    names = parameter_names(n, per_wheel)
-    free = np.ones(len(names), bool)
-    notes = []
-    if fix_radius:
-        free[layout["radius_scale"]] = False
-        notes.append("radii fixed at the robot file's (fix_radius)")
-    res = _Residuals(robot, layout)
-    res._keep = keep
-    Hk = H[keep]
-    scales = _vector(robot, layout, typical=True)  # the solver works on theta / scales
-    theta = scales.copy()  # from the robot file's values (typical ones where it has 0)
+                "with the radii fixed (fix_radius), or record with an external pose "
+                "source (a motion-capture pose, docs/serial.md)")
+    return t, X, W, I
 
-    weights = np.ones(2)
-    iterations = 0
-    for stage in range(2):  # a fit, then the fit weighted by the first one's residual RMS
-        theta, it = _levenberg_marquardt(res, theta, (X, W, I, Hk), free, scales, weights,
-                                         max_iter)
-        iterations += it
-        r_k, _, r_d, _, _, _ = res.evaluate(theta, (X, W, I, Hk))
-        rms = np.array([np.sqrt(np.mean(r_k**2)), np.sqrt(np.mean(r_d**2))])
-        weights = 1.0 / np.maximum(rms, 1e-12)
 
-    r_k, J_k, r_d, J_d, psi, end = res.evaluate(theta, (X, W, I, Hk))
+def _standard_deviations(theta, scales, free, names, weights, residuals) -> np.ndarray:
+    """Each free parameter's standard deviation from the weighted fit's Jacobian, or an
+    IdentificationError naming the parameters the recording does not determine."""
+    r_k, J_k, r_d, J_d = residuals
     J = np.vstack([weights[0] * J_k, weights[1] * J_d])[:, free] * scales[free]
     r = np.r_[weights[0] * r_k.ravel(), weights[1] * r_d.ravel()]
     dof = max(1, r.size - int(free.sum()))
@@ -349,35 +391,14 @@ def identify(robot: Robot, data: Measurements, *, max_iter: int = 50,
             "excitation run (omniwheel identify excite)")
     cov = s2 * (vt.T / sv**2) @ vt
     std = np.sqrt(np.diag(cov)) * scales[free]
-    values = theta[free]
-    relative = std / np.abs(values)
+    relative = std / np.abs(theta[free])
     bad = [name for name, rel in zip(np.array(names)[free], relative) if rel > MAX_RELATIVE_STD]
     if bad:
         raise IdentificationError(
             "the recording does not determine " + ", ".join(bad) + " (standard deviation "
             f"over {MAX_RELATIVE_STD:.0%} of the value): it does not excite them; record an "
             "excitation run (omniwheel identify excite)")
-    ci = np.zeros(len(names))
-    ci[free] = 1.96 * std
-    nominal = _vector(robot, layout)
-    unit_of = {name: _UNITS[group] for group, sl in layout.items()
-               for name in np.array(names)[sl]}
-    estimates = {name: Estimate(name, float(theta[k]), float(nominal[k]), float(ci[k]),
-                                unit_of[name])
-                 for k, name in enumerate(names)}
-    fitted = fitted_robot(robot, {group: theta[sl] for group, sl in layout.items()})
-    return Fit(estimates, fitted,
-               {"kinematic": np.sqrt(np.mean(r_k**2, axis=0)),
-                "dynamic": np.sqrt(np.mean(r_d**2, axis=0))},
-               int(t.size), float(t[-1] - t[0]), iterations, notes,
-               t=t, measured_velocity=X,
-               predicted_velocity=_simulated(res, theta, t, X, I, SIMULATION_WINDOW),
-               measured_wheel_speed=W, predicted_wheel_speed=psi)
-
-
-#: s: the fit's model is run free from the measured velocity over windows this long (plots)
-SIMULATION_WINDOW = 0.5
-
+    return std
 
 def _simulated(res, theta, t, X, I, window):
     """The fitted model run free over consecutive windows of ``window`` s, each from the

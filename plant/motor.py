@@ -56,6 +56,8 @@ class MotorParameters:
 
     @classmethod
     def from_motor(cls, motor: Motor, n: int | None = None) -> "MotorParameters":
+        """The parameters of ``motor``, scalars, or arrays of ``n`` equal values (one per
+        wheel)."""
         shape = () if n is None else (n,)
         return cls(
             resistance=np.full(shape, motor.resistance),

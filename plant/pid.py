@@ -26,6 +26,8 @@ RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
 
 
 class PidOutput(NamedTuple):
+    """One PID step: the duty, the integral and the error it carries to the next step."""
+
     duty: Any  # [-1, 1]; NumPy arrays or CasADi expressions, as the inputs
     integral: Any  # S_k [r/min sample]
     error: Any  # e_k [r/min]

@@ -9,7 +9,7 @@ Taken at tick starts, not in the callback, a setpoint's effect does not depend o
 a tick's computation it happened to arrive, so a run is replayed exactly from the ticks its
 setpoints were taken at (:attr:`Receiver.arrivals`).
 
-The plant process (``bridge.plant_node``) drives its simulator with a receiver per robot,
+The plant process (``bridge.services.plant_node``) drives its simulator with a receiver per robot,
 paced by the wall clock; the in-process loop (``mpc.scenario``) with :func:`run_ticks`,
 paced by nothing: the same watchdog, the same play-out, the same simulator ticks.
 """

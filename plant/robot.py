@@ -310,6 +310,7 @@ class Robot:
 
     @property
     def n_wheels(self) -> int:
+        """The number of wheels."""
         return len(self.wheels)
 
     @cached_property

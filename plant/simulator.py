@@ -239,6 +239,8 @@ class Plant:
 
     @property
     def realistic(self) -> bool:
+        """Whether the preset has the real robot's imperfections (friction, noise, encoder,
+        spread)."""
         return self.preset.realistic
 
     def set_torque_scale(self, scale) -> None:
@@ -422,6 +424,7 @@ class Simulator:
 
     @property
     def t(self) -> float:
+        """s, the simulated clock."""
         return self.state.t
 
     def advance(self, setpoints, dt: float) -> PlantState:
@@ -430,6 +433,7 @@ class Simulator:
         return self.state
 
     def reset(self, pose=(0.0, 0.0, 0.0)) -> PlantState:
+        """Back to rest at ``pose``, PIDs reset, the clock at 0."""
         self.state = self.plant.initial_state(pose)
         return self.state
 

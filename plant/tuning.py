@@ -93,6 +93,9 @@ def ultimate_gain(rig: WheelRig, tol: float = 1e-10) -> tuple[float, float]:
 
 @dataclass(frozen=True)
 class ZieglerNichols:
+    """The closed-loop Ziegler-Nichols experiment's result: the ultimate gain and period, and
+    the gains they give."""
+
     ultimate_gain: float  # K [counts per r/min]
     period_samples: float  # T [samples]
     period_s: float  # T [s]
@@ -159,6 +162,7 @@ class GridResult:
 
     @property
     def runs(self) -> int:
+        """The number of gain sets tried."""
         return self.kp.size
 
     def best_index(self) -> int:
@@ -167,6 +171,7 @@ class GridResult:
         return int(order[0])
 
     def index_of(self, kp: float, ki: float, kd: float) -> int:
+        """The index of the gain set ``(kp, ki, kd)``; ValueError if it was not tried."""
         hit = np.flatnonzero(
             np.isclose(self.kp, kp) & np.isclose(self.ki, ki) & np.isclose(self.kd, kd)
         )
@@ -175,6 +180,7 @@ class GridResult:
         return int(hit[0])
 
     def entry(self, i: int) -> dict:
+        """Gain set ``i`` and its step-response measures, as a dict."""
         t_set = float(self.t_set[i])
         sigma = float(self.sigma[i])
         return {

@@ -1,7 +1,7 @@
 """The receiver's setpoint watchdog: what a robot does with the wheel speeds it is sent.
 
-Pure logic with the clock passed in, shared by the plant process (``bridge.plant_node``) and
-the serial firmware emulator (``bridge.serial_link``), and the contract a real robot's
+Pure logic with the clock passed in, shared by the plant process (``bridge.services.plant_node``) and
+the serial firmware emulator (``bridge.robot_io.serial_link``), and the contract a real robot's
 firmware implements (docs/serial.md). The rules:
 
 - **The receiver's clock rules.** A setpoint is held from its *arrival* (the receiver's own
@@ -43,7 +43,7 @@ SETPOINT_STOP = 1 << 0
 @dataclass(frozen=True, eq=False)
 class Setpoint:
     """A setpoint, as the MPC sends it and the robot takes it (on the wire: Setpoint v1, or
-    v2 with a ``sequence``, ``bridge.codec``).
+    v2 with a ``sequence``, ``bridge.wire.codec``).
 
     wheel_speed : (n,) rad/s, from arrival; stamp : s, the sender's estimate of the robot's
     clock when the setpoint applies; ttl : s (the robot clamps it); sequence : (k, n) rad/s,

@@ -73,6 +73,7 @@ class WheelRig:
         )
 
     def without_imperfections(self) -> "WheelRig":
+        """The same rig without friction, encoder quantisation and noise."""
         return replace(self, coulomb=0.0, viscous=0.0, counts_per_rev=None, speed_noise=0.0)
 
     # ------------------------------------------------------------------ model
@@ -84,6 +85,7 @@ class WheelRig:
         return current_rate(self.motor, duty, current, speed), accel, speed
 
     def coulomb_torque(self, speed, ops: Ops = NUMPY):
+        """The (smoothed) Coulomb friction torque at wheel speed ``speed`` [N m]."""
         return friction_torque(speed, self.coulomb, 0.0, self.smoothing, ops)
 
     def discretisation(self) -> tuple[np.ndarray, np.ndarray]:

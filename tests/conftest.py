@@ -124,7 +124,7 @@ def deployment_with_client(tmp_path_factory, **kw):
     import zenoh
 
     from omniwheel.bridge.demo import free_endpoint
-    from omniwheel.bridge.net import zenoh_config
+    from omniwheel.bridge.transport.net import zenoh_config
 
     endpoint = free_endpoint()
     sup = start_deployment(endpoint, tmp_path_factory, **kw)
@@ -137,7 +137,7 @@ def deployment_with_client(tmp_path_factory, **kw):
 
 
 def start_deployment(endpoint, tmp_path_factory, **kw):
-    from omniwheel.bridge.processes import Supervisor
+    from omniwheel.bridge.services.processes import Supervisor
 
     logs = tmp_path_factory.mktemp("logs")
     sup = Supervisor(endpoint, log_dir=str(logs), **kw)
@@ -168,7 +168,7 @@ def one_deployment(tmp_path_factory):
 def client_session(free_endpoint):
     import zenoh
 
-    from omniwheel.bridge.net import zenoh_config
+    from omniwheel.bridge.transport.net import zenoh_config
 
     session = zenoh.open(zenoh_config([free_endpoint], mode="client"))
     yield session
@@ -187,7 +187,7 @@ def track_at_once(session_of, requests: dict, wheels: int, timeout: float = 120.
     import threading
 
     from omniwheel.bridge.client import track
-    from omniwheel.bridge.net import Keys
+    from omniwheel.bridge.transport.net import Keys
 
     reports, errors = {}, []
 

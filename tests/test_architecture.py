@@ -23,7 +23,7 @@ def _imports(path: Path) -> set[str]:
 
 
 def _root(module: str) -> str:
-    """``zenoh.ext`` -> ``zenoh``; ``omniwheel.bridge.net`` -> ``omniwheel.bridge``."""
+    """``zenoh.ext`` -> ``zenoh``; ``omniwheel.bridge.transport.net`` -> ``omniwheel.bridge``."""
     parts = module.split(".")
     return ".".join(parts[:2]) if parts[0] == "omniwheel" else parts[0]
 
@@ -55,14 +55,14 @@ def test_nothing_imports_a_folder_as_a_top_level_package():
 
 def test_the_checks_would_catch_an_import(tmp_path):
     p = tmp_path / "x.py"
-    p.write_text("def f():\n    import zenoh.ext\n    from omniwheel.bridge.net import Keys\n"
+    p.write_text("def f():\n    import zenoh.ext\n    from omniwheel.bridge.transport.net import Keys\n"
                  "    from plant.robot import Robot\n")
     assert {"zenoh", "omniwheel.bridge", "plant"} <= _imports(p)
 
 
 def test_nothing_below_the_cli_sees_the_command_line():
     """Configuration once, at the edge (issue 21): only ``bridge/cli`` imports argparse or
-    takes an ``args`` namespace; everything else takes typed configs (``bridge.config``)."""
+    takes an ``args`` namespace; everything else takes typed configs (``bridge.transport.config``)."""
     offenders = []
     for folder in FOLDERS:
         for path in sorted((ROOT / folder).rglob("*.py")):
@@ -78,3 +78,38 @@ def test_nothing_below_the_cli_sees_the_command_line():
                         offenders.append(f"{path.relative_to(ROOT)}:{node.lineno} "
                                          f"{node.name}(args)")
     assert not offenders, offenders
+
+
+MAX_FUNCTION_LINES = 80
+
+
+def _definitions():
+    """(path, qualified name, node, public) of every function and class of the package."""
+    for folder in FOLDERS:
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            tree = ast.parse(path.read_text(), filename=str(path))
+
+            def visit(node, prefix, public):
+                for ch in ast.iter_child_nodes(node):
+                    if isinstance(ch, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                        name = prefix + ch.name
+                        shown = public and not ch.name.startswith("_")
+                        yield path.relative_to(ROOT), name, ch, shown
+                        if isinstance(ch, ast.ClassDef):
+                            yield from visit(ch, name + ".", shown)
+
+            yield from visit(tree, "", True)
+
+
+def test_no_function_is_longer_than_80_lines():
+    long = [f"{path}:{node.lineno} {name} ({node.end_lineno - node.lineno + 1} lines)"
+            for path, name, node, _ in _definitions()
+            if not isinstance(node, ast.ClassDef)
+            and node.end_lineno - node.lineno + 1 > MAX_FUNCTION_LINES]
+    assert not long, long
+
+
+def test_every_public_name_has_a_docstring():
+    missing = [f"{path}:{node.lineno} {name}" for path, name, node, public in _definitions()
+               if public and ast.get_docstring(node) is None]
+    assert not missing, missing

@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 
 from omniwheel.bridge.client import latest_state, request_plan, track
-from omniwheel.bridge.codec import Setpoint, State, encode_setpoint, encode_state
-from omniwheel.bridge.net import Keys, first_reply
+from omniwheel.bridge.wire.codec import Setpoint, State, encode_setpoint, encode_state
+from omniwheel.bridge.transport.net import Keys, first_reply
 from omniwheel.plant.model import Model
 from conftest import assert_honest
 from test_faults import StateLog, wheels_at_rest

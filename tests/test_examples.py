@@ -240,7 +240,7 @@ def _alternatives(rest: str) -> list[str]:
 def test_json_example_is_a_valid_message(example):
     import msgspec
 
-    from omniwheel.bridge.messages import (TrackReplyMessage, decode_track_request,
+    from omniwheel.bridge.wire.messages import (TrackReplyMessage, decode_track_request,
                                            status_problem)
     from omniwheel.planner import Trajectory, parse_request
 

@@ -12,11 +12,11 @@ import pytest
 import zenoh
 
 from omniwheel.bridge.client import latest_state, request_plan, track
-from omniwheel.bridge.codec import decode_state
+from omniwheel.bridge.wire.codec import decode_state
 from omniwheel.mpc.controller import SEQUENCE_ROWS
-from omniwheel.bridge.net import Keys, payload_bytes, zenoh_config
-from omniwheel.bridge.processes import wait_alive
-from omniwheel.bridge.relay import LossyRelay
+from omniwheel.bridge.transport.net import Keys, payload_bytes, zenoh_config
+from omniwheel.bridge.services.processes import wait_alive
+from omniwheel.bridge.transport.relay import LossyRelay
 from omniwheel.plant.model import Model
 
 pytestmark = pytest.mark.slow
@@ -80,7 +80,7 @@ def test_kill_9_the_mpc_and_the_wheels_rest_within_ttl_plus_ramp(deployment, rob
     most their 0.3 s from its stamp) and then ramps the wheels to rest. Judged on the robot's
     clock alone (stamps of the States and of the setpoints seen on the wire), so that a test
     process that is late on a busy machine cannot change the verdict."""
-    from omniwheel.bridge.codec import decode_setpoint
+    from omniwheel.bridge.wire.codec import decode_setpoint
 
     sup, session, _ = deployment
     keys = Keys("r1")
@@ -166,7 +166,7 @@ def test_a_run_completes_with_20_percent_of_the_setpoints_lost(tmp_path_factory,
 def test_sigterm_stops_every_process_wheels_to_rest_first(deployment, robot):
     """SIGTERM stops each process with status 0, the MPC first sending "stop now". How long
     each takes is measured (benchmarks/bench_operator.py), not asserted."""
-    from omniwheel.bridge.codec import decode_setpoint
+    from omniwheel.bridge.wire.codec import decode_setpoint
 
     sup, session, _ = deployment
     keys = Keys("r1")
@@ -202,7 +202,7 @@ def test_a_failed_start_leaves_no_process_behind(tmp_path):
     """A child that dies at start-up (here: a robot file that does not exist) makes start()
     raise, and the router and every other child it had started are stopped."""
     from omniwheel.bridge.demo import free_endpoint
-    from omniwheel.bridge.processes import Supervisor
+    from omniwheel.bridge.services.processes import Supervisor
 
     sup = Supervisor(free_endpoint(), robot_file=str(tmp_path / "missing.toml"),
                      log_dir=str(tmp_path))
@@ -269,7 +269,7 @@ def test_a_client_that_loses_its_network_loses_its_run(one_deployment, robot):
     """The client's session announces a short lease (net.CLIENT_LEASE_MS): when its network
     goes silent, the router drops it, its liveliness token goes, and the MPC aborts the run
     it owned: reason `client gone`, the wheels brought to rest."""
-    from omniwheel.bridge.net import CLIENT_LEASE_MS
+    from omniwheel.bridge.transport.net import CLIENT_LEASE_MS
 
     _, endpoint = one_deployment
     session = zenoh.open(zenoh_config([endpoint], mode="client"))

@@ -22,7 +22,7 @@ import pytest
 import zenoh
 
 from omniwheel.bridge.client import latest_state, track
-from omniwheel.bridge.net import Keys, first_reply, zenoh_config
+from omniwheel.bridge.transport.net import Keys, first_reply, zenoh_config
 
 pytestmark = pytest.mark.slow
 CIRCLE = {"task": {"type": "circle", "radius": 0.65, "speed": 1.0, "rotate": True}}

@@ -84,11 +84,11 @@ def test_a_networked_run_replays_exactly_in_process(robot, planner, free_endpoin
     import zenoh
 
     from omniwheel.bridge.client import track
-    from omniwheel.bridge.codec import decode_state
-    from omniwheel.bridge.keys import Keys
-    from omniwheel.bridge.mpc_node import MpcNode
-    from omniwheel.bridge.net import payload_bytes, zenoh_config
-    from omniwheel.bridge.plant_node import PlantNode
+    from omniwheel.bridge.wire.codec import decode_state
+    from omniwheel.bridge.wire.keys import Keys
+    from omniwheel.bridge.services.mpc_node import MpcNode
+    from omniwheel.bridge.transport.net import payload_bytes, zenoh_config
+    from omniwheel.bridge.services.plant_node import PlantNode
 
     seed = 3
     hub = zenoh.open(zenoh_config(listen=[free_endpoint], mode="router"))

@@ -1,4 +1,4 @@
-"""The message models (planner/messages.py, bridge/messages.py): the error objects outside
+"""The message models (planner/messages.py, bridge/wire/messages.py): the error objects outside
 clients see are those of the hand-written validators they replaced, the published JSON
 Schemas are the models', and the protocol page's examples are valid messages."""
 
@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import legacy_request
-from omniwheel.bridge.messages import schemas, status_problem
+from omniwheel.bridge.wire.messages import schemas, status_problem
 from omniwheel.planner import PlanError, Trajectory, parse_request
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -119,7 +119,7 @@ def test_the_published_schemas_are_the_models():
     for name, doc in schemas().items():
         published = json.loads((folder / name).read_text())
         assert published == json.loads(json.dumps(doc)), (f"docs/schemas/{name} is out of date: run "
-                                  "python -m omniwheel.bridge.messages docs/schemas")
+                                  "python -m omniwheel.bridge.wire.messages docs/schemas")
     assert sorted(p.name for p in folder.glob("*.json")) == sorted(schemas())
 
 

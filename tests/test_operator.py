@@ -47,7 +47,7 @@ def up(tmp_path_factory):
     import zenoh
 
     from omniwheel.bridge.demo import free_endpoint
-    from omniwheel.bridge.net import zenoh_config
+    from omniwheel.bridge.transport.net import zenoh_config
 
     logs = tmp_path_factory.mktemp("up")
     endpoint = free_endpoint()
@@ -78,7 +78,7 @@ class Statuses:
     """Every TrackStatus of robot r1, for waiting on a run's start and end."""
 
     def __init__(self, session):
-        from omniwheel.bridge.keys import Keys
+        from omniwheel.bridge.wire.keys import Keys
 
         self.docs: list[dict] = []
         self.cond = threading.Condition()
@@ -105,7 +105,7 @@ class Statuses:
 
 def _at_rest_now(session, wheels=4):
     from omniwheel.bridge.client import latest_state
-    from omniwheel.bridge.keys import Keys
+    from omniwheel.bridge.wire.keys import Keys
 
     return latest_state(session, Keys("r1"), wheels, timeout=5.0, at_rest=True)
 
@@ -251,7 +251,7 @@ def test_what_answers_at_an_endpoint_is_named(up):
     import socket
 
     from omniwheel.bridge.demo import free_endpoint
-    from omniwheel.bridge.net import explain_endpoint, probe_endpoint
+    from omniwheel.bridge.transport.net import explain_endpoint, probe_endpoint
 
     class Quiet(http.server.BaseHTTPRequestHandler):
         def log_message(self, *args):
@@ -365,10 +365,10 @@ def test_a_service_that_does_not_stop_is_killed_with_its_stacks_in_its_log(tmp_p
     """Supervisor.stop: a child that ignores SIGTERM is killed after the timeout (status -9),
     and its log holds every thread's Python stack (SIGUSR1 via install_shutdown), so that
     whoever reads the log sees where it hung; the router is stopped after the others."""
-    from omniwheel.bridge.processes import Supervisor
+    from omniwheel.bridge.services.processes import Supervisor
 
     hung = ("import signal, sys, time\n"
-            "from omniwheel.bridge.net import install_shutdown\n"
+            "from omniwheel.bridge.transport.net import install_shutdown\n"
             "install_shutdown()\n"
             "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
             "def stuck_in_close():\n"

@@ -11,9 +11,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from omniwheel.bridge.codec import (SETPOINT_STOP, STATE_EXPIRED, STATE_SATURATED, CodecError, Setpoint,
+from omniwheel.bridge.wire.codec import (SETPOINT_STOP, STATE_EXPIRED, STATE_SATURATED, CodecError, Setpoint,
                           State, decode_setpoint, decode_state, encode_setpoint, encode_state)
-from omniwheel.bridge.net import Keys
+from omniwheel.bridge.transport.net import Keys
 from omniwheel.planner import PlanError, Trajectory, parse_request
 
 
@@ -194,7 +194,7 @@ def test_replies_and_statuses_keep_their_wire_form():
     a required null kept."""
     import json
 
-    from omniwheel.bridge.messages import TrackReplyMessage, TrackStatusMessage, wire_doc
+    from omniwheel.bridge.wire.messages import TrackReplyMessage, TrackStatusMessage, wire_doc
 
     def wire(msg):
         return json.dumps(wire_doc(msg))

@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 import pytest
-from omniwheel.bridge.codec import Setpoint, State, encode_setpoint, encode_state
+from omniwheel.bridge.wire.codec import Setpoint, State, encode_setpoint, encode_state
 from omniwheel.bridge.recording import (
     FLUSH_PERIOD,
     RecordingError,
@@ -105,7 +105,7 @@ def test_a_file_cut_anywhere_reads_up_to_the_cut(tmp_path):
 
 _CRASHING_WRITER = """
 import sys, time, numpy as np
-from omniwheel.bridge.codec import State, encode_state
+from omniwheel.bridge.wire.codec import State, encode_state
 from omniwheel.bridge.recording import RecordingWriter
 w = RecordingWriter(sys.argv[1], "r1")
 t0 = time.time_ns()

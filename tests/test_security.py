@@ -25,13 +25,13 @@ import zenoh
 from conftest import TWO_LINES, assert_honest, track_at_once
 
 from omniwheel.bridge.client import track
-from omniwheel.bridge.codec import Setpoint, encode_setpoint
+from omniwheel.bridge.wire.codec import Setpoint, encode_setpoint
 from omniwheel.bridge.demo import SHOWCASE, free_endpoint
-from omniwheel.bridge.config import SessionConfig
-from omniwheel.bridge.net import Keys, open_secure, zenoh_config
-from omniwheel.bridge.certificates import check_certificate
-from omniwheel.bridge.denials import DenialLog
-from omniwheel.bridge.security import (Identity, SecurityError, acl_config, grants,
+from omniwheel.bridge.transport.config import SessionConfig
+from omniwheel.bridge.transport.net import Keys, open_secure, zenoh_config
+from omniwheel.bridge.deployment.certificates import check_certificate
+from omniwheel.bridge.deployment.denials import DenialLog
+from omniwheel.bridge.deployment.access import (Identity, SecurityError, acl_config, grants,
                                        init_deployment, is_loopback, load_deployment, may)
 
 GOAL_RMS, GOAL_HEADING = 0.01, math.radians(0.5)
@@ -193,7 +193,7 @@ def _session(root, endpoint, role, robot=None):
 @pytest.fixture(scope="module")
 def secured(tmp_path_factory):
     """A secured deployment of two robots (user/password), `omniwheel up`'s processes."""
-    from omniwheel.bridge.processes import Supervisor
+    from omniwheel.bridge.services.processes import Supervisor
 
     root = tmp_path_factory.mktemp("secure") / "dep"
     endpoint = free_endpoint()
@@ -226,7 +226,7 @@ class Wheels:
         self._sub = session.declare_subscriber(Keys(robot_id).state, self._on)
 
     def _on(self, sample):
-        from omniwheel.bridge.codec import decode_state
+        from omniwheel.bridge.wire.codec import decode_state
 
         st = decode_state(sample.payload.to_bytes(), WHEELS)
         self.latest = st
@@ -450,7 +450,7 @@ def test_tls_refuses_anonymous_and_foreign_certificates(tmp_path):
 
 def test_insecure_allows_a_network_listener_with_a_warning(capsys):
     """Checked on the configuration alone: no test process listens beyond loopback."""
-    from omniwheel.bridge.net import check_exposure
+    from omniwheel.bridge.transport.net import check_exposure
 
     conf = zenoh_config(listen=["tcp/0.0.0.0:7447"], mode="router")
     with pytest.raises(SecurityError, match="would let anyone who reaches it drive"):

@@ -15,8 +15,8 @@ import serial
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from omniwheel.bridge.firmware import FirmwareEmulator
-from omniwheel.bridge.serial_frames import (DEVICE_TIMEOUT, TYPE_SETPOINT, TYPE_TELEMETRY,
+from omniwheel.bridge.robot_io.firmware import FirmwareEmulator
+from omniwheel.bridge.robot_io.serial_frames import (DEVICE_TIMEOUT, TYPE_SETPOINT, TYPE_TELEMETRY,
                                             FrameParser, crc16, decode_telemetry_payload,
                                             encode_frame, setpoint_payload)
 
@@ -175,10 +175,10 @@ def test_bridge_to_firmware_over_a_corrupting_pty_link(robot):
 def test_robot_bridge_end_to_end_on_zenoh(robot, tmp_path):
     import zenoh
 
-    from omniwheel.bridge.codec import Setpoint, decode_state, encode_setpoint
+    from omniwheel.bridge.wire.codec import Setpoint, decode_state, encode_setpoint
     from omniwheel.bridge.demo import free_endpoint
-    from omniwheel.bridge.net import Keys, payload_bytes, zenoh_config
-    from omniwheel.bridge.serial_link import RobotBridge
+    from omniwheel.bridge.transport.net import Keys, payload_bytes, zenoh_config
+    from omniwheel.bridge.robot_io.serial_link import RobotBridge
 
     endpoint = free_endpoint()
     router = zenoh.open(zenoh_config(listen=[endpoint], mode="router"))
@@ -299,7 +299,7 @@ def test_the_device_clamps_the_ttl_to_its_timeout(robot):
 
 
 def test_a_sequence_frame_plays_out_by_the_device_clock(robot):
-    from omniwheel.bridge.serial_frames import (TYPE_SEQUENCE, decode_sequence_payload,
+    from omniwheel.bridge.robot_io.serial_frames import (TYPE_SEQUENCE, decode_sequence_payload,
                                                 sequence_payload)
 
     rows = np.array([[2.0] * 4, [3.0] * 4, [4.0] * 4])

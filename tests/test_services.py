@@ -20,8 +20,8 @@ from hypothesis import strategies as st
 from conftest import TWO_LINES, assert_honest, track_at_once
 
 from omniwheel.bridge.client import request_plan, track
-from omniwheel.bridge.codec import Setpoint, encode_setpoint
-from omniwheel.bridge.net import Keys, zenoh_config
+from omniwheel.bridge.wire.codec import Setpoint, encode_setpoint
+from omniwheel.bridge.transport.net import Keys, zenoh_config
 from omniwheel.planner import PlanError, check_trajectory, parse_request
 
 GOAL_RMS, GOAL_HEADING = 0.01, math.radians(0.5)

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from omniwheel.bridge.messages import decode_track_request, tolerances_of
+from omniwheel.bridge.wire.messages import decode_track_request, tolerances_of
 from omniwheel.mpc.tracking import RunState, StateGate, Tolerances, TrackRun
 from omniwheel.planner import PlanError
 

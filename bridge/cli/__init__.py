@@ -58,6 +58,7 @@ def _version() -> str:
 
 
 def build_parser() -> CliParser:
+    """The ``omniwheel`` command's parser, every group of commands registered."""
     import argparse
 
     parser = CliParser(prog="omniwheel", description=DESCRIPTION, epilog=EPILOG,
@@ -99,6 +100,7 @@ def _fail(err: CliError, as_json: bool) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``omniwheel`` command line; returns its exit status (docs/cli.md)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     _configure_logging(args.verbose, args.quiet)

@@ -66,9 +66,11 @@ def run_line(report) -> str:
 
 @session_errors
 def cmd_track(args) -> int:
+    """``omniwheel track``: plan from the robot's state, have it tracked, follow it to the
+    end."""
     from omniwheel.bridge.client import WrongRobot, start_detached, track, wait_for_services
-    from omniwheel.bridge.keys import Keys
-    from omniwheel.bridge.net import install_shutdown
+    from omniwheel.bridge.wire.keys import Keys
+    from omniwheel.bridge.transport.net import install_shutdown
     from omniwheel.planner import PlanError
 
     robot = load_robot(args.robot)
@@ -156,8 +158,9 @@ def _title(request: dict) -> str:
 
 @session_errors
 def cmd_cancel(args) -> int:
+    """``omniwheel cancel``: stop the robot's active run (or the one named)."""
     from omniwheel.bridge.client import cancel_run, wait_for_services
-    from omniwheel.bridge.keys import Keys
+    from omniwheel.bridge.wire.keys import Keys
     from omniwheel.planner import PlanError
 
     session = client_session(args, wait=args.wait)
@@ -180,8 +183,9 @@ def cmd_cancel(args) -> int:
 
 
 def cmd_demo(args) -> int:
+    """``omniwheel demo``: the whole system on this machine, one manoeuvre tracked."""
     from omniwheel.bridge.demo import run_demo
-    from omniwheel.bridge.net import install_shutdown
+    from omniwheel.bridge.transport.net import install_shutdown
 
     robot = load_robot(args.robot)
     stop = install_shutdown()
@@ -201,6 +205,7 @@ def cmd_demo(args) -> int:
 
 
 def register(sub, parser_class) -> None:
+    """The client commands (track, cancel, demo)."""
     tr = sub.add_parser("track", help="plan and track a request over Zenoh, with a progress bar",
                         description="Plan and track a request on a robot over Zenoh: a "
                                     "TrackRequest to the robot's MPC, its status followed to "

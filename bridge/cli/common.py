@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any, NoReturn
 
-from omniwheel.bridge.keys import DEFAULT_PREFIX, Keys, default_endpoint
+from omniwheel.bridge.wire.keys import DEFAULT_PREFIX, Keys, default_endpoint
 from omniwheel.plant.errors import OmniwheelError
 
 __all__ = ["CliError", "ExitCode", "UsageError", "CliParser", "RunProgress", "add_json",
@@ -51,6 +51,7 @@ class CliError(OmniwheelError):
         self.field = field
 
     def to_json(self) -> dict:
+        """The failure as the protocol's error object (``--json``)."""
         err: dict[str, Any] = {"code": self.code, "message": str(self)}
         if self.field:
             err["field"] = self.field
@@ -75,6 +76,7 @@ class CliParser(argparse.ArgumentParser):
     """One line on a bad argument, exit status 2, and the usage only when asked."""
 
     def error(self, message: str) -> NoReturn:
+        """A usage error: one line naming it, exit status 2."""
         self.exit(ExitCode.USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
@@ -85,6 +87,7 @@ def wrote(path, what: str = "") -> None:
 
 
 def emit(obj, as_json: bool, text: str) -> None:
+    """Print ``obj`` as JSON or ``text`` for a person."""
     if as_json:
         json.dump(obj, sys.stdout, indent=2, allow_nan=False)
         sys.stdout.write("\n")
@@ -93,6 +96,7 @@ def emit(obj, as_json: bool, text: str) -> None:
 
 
 def load_robot(path):
+    """The robot file at ``path`` (the paper's prototype when None)."""
     from omniwheel.plant.robot import load_robot as load
 
     return load(path)
@@ -131,6 +135,7 @@ seed = _integer_at_least(0, "non-negative")
 
 
 def positive_float(text: str) -> float:
+    """An argument that must be a positive finite number."""
     try:
         value = float(text)
     except ValueError:
@@ -144,6 +149,7 @@ rate_factor = positive_float
 
 
 def robot_id(text: str) -> str:
+    """An argument that must be a robot id (a key chunk, docs/protocol.md)."""
     try:
         Keys(text)
     except ValueError as exc:
@@ -152,6 +158,7 @@ def robot_id(text: str) -> str:
 
 
 def baud(text: str) -> int:
+    """An argument that must be a serial baud rate."""
     try:
         value = int(text)
     except ValueError:
@@ -162,6 +169,7 @@ def baud(text: str) -> int:
 
 
 def niceness(text: str) -> int | None:
+    """An argument that must be a niceness in -20..19, or 'off' (None: leave it)."""
     if text == "off":
         return None
     try:
@@ -222,6 +230,7 @@ def recording_file(text: str) -> str:
 
 
 def existing_directory(text: str) -> str:
+    """An argument that must be an existing, writable directory."""
     if not Path(text).is_dir():
         raise argparse.ArgumentTypeError(f"{text!r}: no such directory")
     if not os.access(text, os.W_OK):
@@ -233,6 +242,7 @@ def existing_directory(text: str) -> str:
 
 
 def add_robot(p: argparse.ArgumentParser) -> None:
+    """``--robot FILE``."""
     p.add_argument("--robot", metavar="FILE", help="robot TOML file (default: the paper's "
                                                    "prototype, docs/robot-file.md)")
 
@@ -240,14 +250,18 @@ def add_robot(p: argparse.ArgumentParser) -> None:
 def add_json(p: argparse.ArgumentParser, what: str = "print JSON (keys: docs/cli.md); "
                                                     "errors too, as the protocol's error "
                                                     "object") -> None:
+    """``--json``: machine-readable output."""
     p.add_argument("--json", action="store_true", help=what)
 
 
 def add_progress(p: argparse.ArgumentParser) -> None:
+    """``--no-progress``."""
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
 def add_zenoh(parser: argparse.ArgumentParser) -> None:
+    """The Zenoh options (--connect, --listen, --zenoh-config, --prefix, --secure,
+    --insecure), made a SessionConfig by :func:`session_config`."""
     g = parser.add_argument_group("zenoh")
     g.add_argument("--connect", metavar="ENDPOINT", action="append", default=[],
                    help=f"endpoint to connect to (repeatable; default {default_endpoint()}, "
@@ -266,13 +280,13 @@ def add_zenoh(parser: argparse.ArgumentParser) -> None:
 
 
 def session_config(args, mode: str = "peer"):
-    """The :class:`bridge.config.SessionConfig` of a command's Zenoh options (``add_zenoh``),
+    """The :class:`bridge.transport.config.SessionConfig` of a command's Zenoh options (``add_zenoh``),
     checked here in the command line's words: the options that exclude each other, a
     listener beyond loopback without ``--secure`` or ``--insecure``, and, with ``--secure``,
     ``--prefix`` and ``--id`` against the deployment. ``mode``: the session the command
     opens (``router``, ``peer`` or ``client``)."""
-    from omniwheel.bridge.config import SessionConfig
-    from omniwheel.bridge.net import session_conf
+    from omniwheel.bridge.transport.config import SessionConfig
+    from omniwheel.bridge.transport.net import session_conf
 
     secure = getattr(args, "secure", None)
     if secure and args.zenoh_config:
@@ -289,7 +303,7 @@ def session_config(args, mode: str = "peer"):
                         getattr(args, "role", None) or "observer",
                         None if robot == "*" else robot)
     if secure and mode != "router":
-        from omniwheel.bridge.security import load_deployment
+        from omniwheel.bridge.deployment.access import load_deployment
 
         dep = load_deployment(secure)
         if cfg.prefix != dep.prefix:
@@ -307,7 +321,7 @@ def session_config(args, mode: str = "peer"):
 def refuse_exposure(conf, mode: str, insecure: bool) -> None:
     """A listener other machines reach, without ``--secure`` or ``--insecure``: a usage
     error naming both."""
-    from omniwheel.bridge.net import exposed_endpoints
+    from omniwheel.bridge.transport.net import exposed_endpoints
 
     exposed = exposed_endpoints(conf, mode)
     if exposed and not insecure:
@@ -342,6 +356,7 @@ class PlanFailure(CliError):
         self.document = err.to_json()
 
     def to_json(self) -> dict:
+        """The PlanError's own error object, exactly."""
         return self.document
 
 
@@ -381,6 +396,7 @@ class RunProgress:
         self.bar: Any = None
 
     def update(self, t: float, total: float) -> None:
+        """Show the run at ``t`` of ``total`` s."""
         if self.bar is None:
             self.bar = self._tqdm(total=round(total, 2), desc=self.desc, unit="s",
                                   bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s [{elapsed}]")
@@ -388,6 +404,7 @@ class RunProgress:
         self.bar.refresh()
 
     def close(self, complete: bool = False) -> None:
+        """Close the bar (``complete``: filled to the end first)."""
         if self.bar is not None:
             if complete:
                 self.bar.n = self.bar.total

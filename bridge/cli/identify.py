@@ -36,6 +36,7 @@ EXCITE_HEADING_DEG = 15.0
 
 
 def cmd_identify(args) -> int:
+    """``omniwheel identify``: fit a recording (or record an excitation run to fit)."""
     if args.target == "excite":
         if not args.record:
             raise UsageError("identify excite needs --record FILE.mcap (the run to fit)",
@@ -56,8 +57,8 @@ def cmd_identify(args) -> int:
 @session_errors
 def _excite(args) -> int:
     from omniwheel.bridge.client import latest_state, track, wait_for_services
-    from omniwheel.bridge.keys import Keys
-    from omniwheel.bridge.net import install_shutdown
+    from omniwheel.bridge.wire.keys import Keys
+    from omniwheel.bridge.transport.net import install_shutdown
     from omniwheel.bridge.recording import Recorder, RecordingError
     from omniwheel.planner import PlanError, Planner
     from omniwheel.planner.excitation import excitation
@@ -202,6 +203,7 @@ def _fit(args) -> int:
 
 
 def register(sub, parser_class) -> None:
+    """The ``identify`` command."""
     ident = sub.add_parser(
         "identify", help="fit the robot's parameters to a recording (or record an excitation)",
         description="identify excite --record FILE.mcap: plan an excitation manoeuvre from "

@@ -30,6 +30,8 @@ log = logging.getLogger("omniwheel.cli")
 
 
 def cmd_robot_show(args) -> int:
+    """``omniwheel robot show``: a robot file's geometry, motors, limits and the limits a
+    plan keeps."""
     from omniwheel.planner.options import PlannerOptions
     from omniwheel.planner.limits import limits_for
     from omniwheel.plant.report import robot_summary, robot_summary_text
@@ -45,6 +47,7 @@ def cmd_robot_show(args) -> int:
 
 
 def cmd_tune_pid(args) -> int:
+    """``omniwheel tune-pid``: the paper's PID tuning on the simulated wheels."""
     from omniwheel.plant.tuning import tuning_report, tuning_report_text
 
     robot = load_robot(args.robot)
@@ -59,6 +62,7 @@ def cmd_tune_pid(args) -> int:
 
 
 def cmd_plan(args) -> int:
+    """``omniwheel plan``: plan a request in this process, print or save it."""
     from omniwheel.planner import PlanError, Planner, PlannerOptions, parse_request
     from omniwheel.planner.report import plan_summary_text
 
@@ -89,6 +93,8 @@ def cmd_plan(args) -> int:
 
 
 def cmd_experiments_paper(args) -> int:
+    """``omniwheel experiments paper``: the paper's experiments, open and closed loop, table
+    and figures."""
     from omniwheel.mpc.experiments import (
         markdown_table,
         plot_figures,
@@ -121,6 +127,7 @@ def cmd_experiments_paper(args) -> int:
 
 
 def register(sub, parser_class) -> None:
+    """The commands that run in this process (robot, tune-pid, plan, experiments)."""
     robot = sub.add_parser("robot", help="inspect a robot description",
                            description="Inspect a robot description.")
     robot_sub = robot.add_subparsers(dest="robot_command", required=True, metavar="COMMAND",

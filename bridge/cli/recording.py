@@ -27,8 +27,9 @@ __all__ = ["register"]
 
 @session_errors
 def cmd_record(args) -> int:
-    from omniwheel.bridge.keys import Keys
-    from omniwheel.bridge.net import install_shutdown
+    """``omniwheel record``: a robot's traffic to an MCAP file until stopped."""
+    from omniwheel.bridge.wire.keys import Keys
+    from omniwheel.bridge.transport.net import install_shutdown
     from omniwheel.bridge.recording import Recorder, RecordingError, yield_to_control
 
     stop = install_shutdown()
@@ -61,6 +62,7 @@ def cmd_record(args) -> int:
 
 
 def cmd_replay(args) -> int:
+    """``omniwheel replay``: a recording's summary and plots."""
     from omniwheel.bridge.recording import (
         RecordingError,
         plot_recording,
@@ -97,6 +99,7 @@ def cmd_replay(args) -> int:
 
 
 def register(sub, parser_class) -> None:
+    """The record and replay commands."""
     rec = sub.add_parser("record", help="record a robot's traffic to an MCAP file until stopped",
                          description="Record a robot's states, setpoints and statuses from "
                                      "Zenoh into an MCAP file (opens in Foxglove) until "

@@ -12,7 +12,8 @@ __all__ = ["register"]
 
 
 def cmd_secure_init(args) -> int:
-    from omniwheel.bridge.security import init_deployment
+    """``omniwheel secure init``: write a deployment's credentials and access control."""
+    from omniwheel.bridge.deployment.access import init_deployment
 
     try:
         done = init_deployment(args.dir, ids=args.id or ["r1"], tls=args.tls,
@@ -37,7 +38,8 @@ def cmd_secure_init(args) -> int:
 
 
 def cmd_secure_show(args) -> int:
-    from omniwheel.bridge.security import ROLES, grants, identities_for, load_deployment
+    """``omniwheel secure show``: a deployment's identities and what each may do."""
+    from omniwheel.bridge.deployment.access import ROLES, grants, identities_for, load_deployment
 
     try:
         dep = load_deployment(args.dir)
@@ -64,6 +66,7 @@ def cmd_secure_show(args) -> int:
 
 
 def register(sub, parser_class) -> None:
+    """The ``secure`` commands."""
     sec = sub.add_parser("secure", help="secured deployments: credentials and access control")
     sec_sub = sec.add_subparsers(dest="secure_command", required=True, metavar="COMMAND",
                                  parser_class=parser_class)

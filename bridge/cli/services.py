@@ -53,7 +53,7 @@ def client_session(args, wait: float = 0.0, stop=None):
     be reached is :class:`Unavailable` (exit 4)."""
     import logging
 
-    from omniwheel.bridge.net import open_session
+    from omniwheel.bridge.transport.net import open_session
 
     def waiting(endpoints):
         if getattr(args, "json", False):  # stderr stays quiet for a machine reader
@@ -66,7 +66,7 @@ def client_session(args, wait: float = 0.0, stop=None):
                                stop=stop, on_wait=waiting)
     except ConnectionError as exc:
         raise Unavailable(str(exc)) from None
-    from omniwheel.bridge.keys import default_endpoint
+    from omniwheel.bridge.wire.keys import default_endpoint
 
     secure = getattr(args, "secure", None)
     logging.getLogger("omniwheel.bridge").info(
@@ -87,21 +87,23 @@ def _open_serial(device: str, rate: int):
 
 @session_errors
 def cmd_router(args) -> int:
-    from omniwheel.bridge.processes import run_router
+    """``omniwheel router``."""
+    from omniwheel.bridge.services.processes import run_router
 
     return run_router(session_config(args, "router"))
 
 
 @session_errors
 def cmd_plant(args) -> int:
+    """``omniwheel plant``: the simulated robot (or its firmware on a serial port)."""
     robot = load_robot(args.robot)
     if args.serial and args.fleet:
         raise UsageError("--fleet and --serial exclude each other: the firmware emulates one "
                          "robot's controller")
     if args.serial:
         return _firmware(args, robot)
-    from omniwheel.bridge.config import PlantConfig
-    from omniwheel.bridge.processes import run_plant
+    from omniwheel.bridge.transport.config import PlantConfig
+    from omniwheel.bridge.services.processes import run_plant
 
     if args.fleet and args.secure:
         raise UsageError("--fleet and --secure exclude each other: a secured robot process "
@@ -113,9 +115,9 @@ def cmd_plant(args) -> int:
 
 
 def _firmware(args, robot) -> int:
-    from omniwheel.bridge.firmware import FirmwareEmulator
-    from omniwheel.bridge.net import install_shutdown
-    from omniwheel.bridge.processes import hardware_priority
+    from omniwheel.bridge.robot_io.firmware import FirmwareEmulator
+    from omniwheel.bridge.transport.net import install_shutdown
+    from omniwheel.bridge.services.processes import hardware_priority
 
     hardware_priority(args.nice)
     port = _open_serial(args.serial, args.baud)
@@ -131,8 +133,9 @@ def _firmware(args, robot) -> int:
 
 @session_errors
 def cmd_planner(args) -> int:
-    from omniwheel.bridge.config import PlannerConfig
-    from omniwheel.bridge.processes import run_planner
+    """``omniwheel planner``."""
+    from omniwheel.bridge.transport.config import PlannerConfig
+    from omniwheel.bridge.services.processes import run_planner
 
     return run_planner(PlannerConfig(session_config(args), args.id, args.workers),
                        load_robot(args.robot))
@@ -140,8 +143,9 @@ def cmd_planner(args) -> int:
 
 @session_errors
 def cmd_mpc(args) -> int:
-    from omniwheel.bridge.config import MpcConfig
-    from omniwheel.bridge.processes import run_mpc
+    """``omniwheel mpc``."""
+    from omniwheel.bridge.transport.config import MpcConfig
+    from omniwheel.bridge.services.processes import run_mpc
 
     return run_mpc(MpcConfig(session_config(args), args.id, args.rate_factor, args.nice),
                    load_robot(args.robot))
@@ -149,9 +153,10 @@ def cmd_mpc(args) -> int:
 
 @session_errors
 def cmd_robot_bridge(args) -> int:
-    from omniwheel.bridge.net import install_shutdown, open_session
-    from omniwheel.bridge.processes import raise_priority
-    from omniwheel.bridge.serial_link import RobotBridge
+    """``omniwheel robot-bridge serial``: a real robot's serial link on Zenoh."""
+    from omniwheel.bridge.transport.net import install_shutdown, open_session
+    from omniwheel.bridge.services.processes import raise_priority
+    from omniwheel.bridge.robot_io.serial_link import RobotBridge
 
     raise_priority(args.nice)
     robot = load_robot(args.robot)
@@ -174,9 +179,10 @@ def cmd_robot_bridge(args) -> int:
 
 @session_errors
 def cmd_up(args) -> int:
-    from omniwheel.bridge.keys import default_endpoint
-    from omniwheel.bridge.net import install_shutdown, port_in_use
-    from omniwheel.bridge.processes import Supervisor
+    """``omniwheel up``: a whole deployment as child processes, stopped together."""
+    from omniwheel.bridge.wire.keys import default_endpoint
+    from omniwheel.bridge.transport.net import install_shutdown, port_in_use
+    from omniwheel.bridge.services.processes import Supervisor
 
     if args.fleet and args.secure:
         raise UsageError("--fleet and --secure exclude each other: a secured robot process "
@@ -189,7 +195,7 @@ def cmd_up(args) -> int:
                              f"wheels, the robot file {robot.n_wheels}", "plant_robot")
     ids = args.id or ["r1"]
     if args.secure:
-        from omniwheel.bridge.security import load_deployment
+        from omniwheel.bridge.deployment.access import load_deployment
 
         dep = load_deployment(args.secure)
         missing = [rid for rid in ids if rid not in dep.ids]
@@ -200,7 +206,7 @@ def cmd_up(args) -> int:
         endpoint = (args.listen or [dep.endpoint])[0]
         dep.router_config([endpoint])  # a wrong scheme or certificate: said here, once
     else:
-        from omniwheel.bridge.net import zenoh_config
+        from omniwheel.bridge.transport.net import zenoh_config
 
         endpoint = (args.listen or [default_endpoint()])[0]
         refuse_exposure(zenoh_config(listen=[endpoint], mode="router"), "router", args.insecure)
@@ -240,6 +246,7 @@ def cmd_up(args) -> int:
 
 
 def register(sub, parser_class) -> None:
+    """The services' commands (router, plant, planner, mpc, robot-bridge, up)."""
     def service(name, help_text, description, func, robot=True, robot_id_default="r1",
                 role=None):
         p = sub.add_parser(name, help=help_text, description=description)
@@ -287,6 +294,11 @@ def register(sub, parser_class) -> None:
     mp.add_argument("--rate-factor", type=rate_factor, default=1.0,
                     help="the robot's clock seconds per wall second: the plant's --rate-factor "
                          "(default 1; the state gate judges stamps by it)")
+    _register_robot_bridge(sub, parser_class)
+    _register_up(sub)
+
+
+def _register_robot_bridge(sub, parser_class) -> None:
     rb = sub.add_parser("robot-bridge", help="a real robot on Zenoh",
                         description="A real robot on Zenoh.")
     rb_sub = rb.add_subparsers(dest="bridge_kind", required=True, metavar="LINK",
@@ -303,6 +315,9 @@ def register(sub, parser_class) -> None:
     add_nice(ser)
     add_zenoh(ser)
     ser.set_defaults(func=cmd_robot_bridge, role="robot")
+
+
+def _register_up(sub) -> None:
     up = sub.add_parser("up", help="router, plant, planner and MPC as child processes",
                         description="Router, plant, planner and MPC as child processes on "
                                     "this machine, stopped together.")

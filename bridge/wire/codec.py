@@ -87,6 +87,8 @@ def _unpack_head(data: bytes, head: struct.Struct, per_wheel: int, wheels: int |
 
 @dataclass(frozen=True, eq=False)
 class State:
+    """A State message (docs/protocol.md), decoded."""
+
     pose: np.ndarray  # (3,) x, y [m], phi [rad], world
     velocity: np.ndarray  # (3,) v1, v2 [m/s], omega [rad/s], body
     wheel_speed: np.ndarray  # (n,) rad/s
@@ -97,10 +99,12 @@ class State:
 
     @property
     def expired(self) -> bool:
+        """Whether the robot's watchdog was ramping to rest."""
         return bool(self.flags & STATE_EXPIRED)
 
     @property
     def saturated(self) -> bool:
+        """Whether a wheel's PID was saturated."""
         return bool(self.flags & STATE_SATURATED)
 
 
@@ -158,6 +162,7 @@ def decode_setpoint(data: bytes, wheels: int | None = None) -> Setpoint:
 
 
 def encode_state(st: State) -> bytes:
+    """The binary State of ``st``; ValueError when it cannot be encoded."""
     speeds = np.asarray(st.wheel_speed, dtype="<f4").reshape(-1)
     currents = np.asarray(st.wheel_current, dtype="<f4").reshape(-1)
     if not 1 <= speeds.size <= MAX_WHEELS or currents.size != speeds.size:
@@ -186,6 +191,7 @@ def peek_wheels(data: bytes) -> int | None:
 
 
 def decode_state(data: bytes, wheels: int | None = None) -> State:
+    """A binary State; :class:`CodecError` (with a reason for counters) when malformed."""
     data = bytes(data)
     _, n, flags, seq, stamp, *rest = _unpack_head(data, _STATE_HEAD, 8, wheels)
     pose, vel = np.array(rest[:3]), np.array(rest[3:])
@@ -206,14 +212,17 @@ class DropCounter:
         self.dropped: Counter = Counter()
 
     def accept(self, key: str) -> None:
+        """Count an accepted message of ``key``."""
         with self._lock:
             self.accepted[key] += 1
 
     def drop(self, key: str, reason: str) -> None:
+        """Count a dropped message of ``key`` for ``reason``."""
         with self._lock:
             self.dropped[f"{key}:{reason}"] += 1
 
     def snapshot(self) -> dict:
+        """The counts so far, accepted and dropped by key and reason."""
         with self._lock:
             return {"accepted": dict(self.accepted), "dropped": dict(self.dropped),
                     "dropped_total": sum(self.dropped.values())}

@@ -21,7 +21,7 @@ check the CRC; the device then also requires the payload to be exactly a setpoin
 wheel count, with finite speeds. A bad CRC, a length out of range or an unknown type drops
 the start byte only and the scan resumes one byte later, so a corrupted frame never executes
 and a good frame after it is found again; every outcome is counted. The device side
-is :mod:`omniwheel.bridge.firmware`, the host side :mod:`omniwheel.bridge.serial_link`.
+is :mod:`omniwheel.bridge.robot_io.firmware`, the host side :mod:`omniwheel.bridge.robot_io.serial_link`.
 """
 
 from __future__ import annotations
@@ -56,6 +56,7 @@ def crc16(data: bytes) -> int:
 
 
 def encode_frame(seq: int, kind: int, payload: bytes) -> bytes:
+    """One frame: start byte, length, sequence, type, payload, CRC (docs/serial.md)."""
     if len(payload) + 1 > MAX_LEN:
         raise ValueError(f"payload of {len(payload)} bytes is too long")
     body = struct.pack("<BHB", len(payload) + 1, seq & 0xFFFF, kind) + payload
@@ -63,6 +64,7 @@ def encode_frame(seq: int, kind: int, payload: bytes) -> bytes:
 
 
 def setpoint_payload(speeds, ttl: float, flags: int = 0) -> bytes:
+    """A setpoint frame's payload: flags, ttl [ms], the wheel speeds."""
     speeds = np.asarray(speeds, dtype="<f4")
     ttl_ms = int(min(max(ttl, 0.0), 65.535) * 1000)
     return struct.pack("<HHB", flags, ttl_ms, speeds.size) + speeds.tobytes()
@@ -81,6 +83,7 @@ def sequence_payload(speeds, rows, step: float, ttl: float, flags: int = 0) -> b
 
 
 def telemetry_payload(speeds, currents, stamp: float, flags: int = 0) -> bytes:
+    """A telemetry frame's payload: flags, the robot's clock, wheel speeds and currents."""
     speeds = np.asarray(speeds, dtype="<f4")
     currents = np.asarray(currents, dtype="<f4")
     return struct.pack("<HdB", flags, stamp, speeds.size) + speeds.tobytes() + currents.tobytes()
@@ -88,6 +91,8 @@ def telemetry_payload(speeds, currents, stamp: float, flags: int = 0) -> bytes:
 
 @dataclass(frozen=True)
 class Frame:
+    """One decoded frame: its sequence number, type and payload."""
+
     seq: int
     kind: int
     payload: bytes
@@ -122,6 +127,8 @@ def decode_setpoint_payload(payload: bytes, wheels: int):
 
 
 def decode_telemetry_payload(payload: bytes, wheels: int):
+    """Flags, stamp, wheel speeds and currents of a telemetry payload; ValueError when
+    malformed."""
     if len(payload) < 11:
         raise ValueError("short telemetry")
     flags, stamp, n = struct.unpack_from("<HdB", payload)
@@ -156,6 +163,8 @@ class FrameParser:
         self.counts: Counter = Counter()
 
     def feed(self, data: bytes) -> list[Frame]:
+        """The complete frames in the bytes received so far (the rest kept; bad ones counted
+        and skipped)."""
         self.buffer += data
         frames = []
         buf = self.buffer

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from omniwheel.plant.errors import OmniwheelError
 
-from omniwheel.bridge.certificates import (CERT_DAYS, check_certificate, issue_certificates,
+from omniwheel.bridge.deployment.certificates import (CERT_DAYS, check_certificate, issue_certificates,
                                            write_public, write_secret)
 
 __all__ = ["ROLES", "Deployment", "Identity", "SecurityError", "acl_config", "grants",
@@ -48,10 +48,10 @@ DEFAULT_SECURE_ENDPOINT = {"usrpwd": "tcp/127.0.0.1:7447", "tls": "tls/localhost
 
 def default_secure_endpoint(transport: str) -> str:
     """A new deployment's router endpoint: on the port of ``$OMNIWHEEL_ENDPOINT`` when set
-    (``bridge.keys.default_endpoint``), else 7447; ``tls/localhost`` for TLS."""
+    (``bridge.wire.keys.default_endpoint``), else 7447; ``tls/localhost`` for TLS."""
     import os
 
-    from omniwheel.bridge.keys import ENDPOINT_VARIABLE
+    from omniwheel.bridge.wire.keys import ENDPOINT_VARIABLE
 
     moved = os.environ.get(ENDPOINT_VARIABLE)
     if not moved:
@@ -288,19 +288,22 @@ class Deployment:
 
     @property
     def tls(self) -> bool:
+        """Whether the deployment's transport is TLS (else user and password over TCP)."""
         return self.transport == "tls"
 
     def credentials(self, identity: Identity) -> dict:
+        """The credential file of ``identity``, read; a SecurityError naming how to make it
+        when missing."""
         path = self.root / "credentials" / f"{identity.name}.json"
         if not path.is_file():
             hint = (f"`omniwheel secure init {self.root} --id {identity.robot}`"
                     if identity.robot else f"`omniwheel secure init {self.root} --force`")
-            raise SecurityError(f"--secure {self.root}: no credentials for {identity.name} "
+            raise SecurityError(f"deployment {self.root}: no credentials for {identity.name} "
                                 f"({path} is missing): add them with {hint}")
         try:
             doc = json.loads(path.read_text())
         except (OSError, ValueError) as exc:
-            raise SecurityError(f"--secure {self.root}: cannot read {path}: {exc}") from None
+            raise SecurityError(f"deployment {self.root}: cannot read {path}: {exc}") from None
         if doc.get("name") != identity.name:
             raise SecurityError(f"{path}: holds the credentials of {doc.get('name')!r}, not "
                                 f"{identity.name}")
@@ -311,7 +314,7 @@ class Deployment:
         creds = self.credentials(identity)
         endpoints = list(connect) or [self.endpoint]
         for ep in endpoints:
-            self._check_scheme(ep, "--connect")
+            self._check_scheme(ep, "connect endpoint")
         conf = {"mode": "client", "connect/endpoints": endpoints,
                 "scouting/multicast/enabled": False}
         if self.tls:
@@ -333,10 +336,10 @@ class Deployment:
         try:
             conf = json.loads(path.read_text())
         except (OSError, ValueError) as exc:
-            raise SecurityError(f"--secure {self.root}: cannot read {path}: {exc}") from None
+            raise SecurityError(f"deployment {self.root}: cannot read {path}: {exc}") from None
         if listen:
             for ep in listen:
-                self._check_scheme(ep, "--listen")
+                self._check_scheme(ep, "listen endpoint")
             conf["listen"]["endpoints"] = list(listen)
         if self.tls:
             check_certificate(self.root / "tls" / "router.pem", self.root / "tls" / "ca.pem",
@@ -350,14 +353,17 @@ class Deployment:
                                 "give a tls/ endpoint, e.g. tls/localhost:7447")
         if not self.tls and proto in ("tls", "quic"):
             raise SecurityError(f"{flag} {endpoint}: this deployment ({self.root}) has no TLS "
-                                "certificates: give a tcp/ endpoint or re-init with --tls")
+                                "certificates: give a tcp/ endpoint or re-init it for TLS "
+                                "(`omniwheel secure init DIR --tls`)")
 
 
 def load_deployment(root) -> Deployment:
+    """The deployment written in ``root`` by ``omniwheel secure init``; a SecurityError when
+    it is not one."""
     root = Path(root).resolve()
     path = root / "deployment.json"
     if not path.is_file():
-        raise SecurityError(f"--secure {root}: not a secured deployment ({path} is missing): "
+        raise SecurityError(f"deployment {root}: not a secured deployment ({path} is missing): "
                             f"create it with `omniwheel secure init {root}`")
     try:
         doc = json.loads(path.read_text())
@@ -366,7 +372,7 @@ def load_deployment(root) -> Deployment:
         return Deployment(root, str(doc["prefix"]), tuple(doc["ids"]), str(doc["transport"]),
                           str(doc["endpoint"]))
     except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise SecurityError(f"--secure {root}: cannot read {path}: {exc}") from None
+        raise SecurityError(f"deployment {root}: cannot read {path}: {exc}") from None
 
 
 def init_deployment(root, ids=("r1",), tls: bool = False, prefix: str = "omniwheel",
@@ -387,26 +393,26 @@ def init_deployment(root, ids=("r1",), tls: bool = False, prefix: str = "omniwhe
         old = load_deployment(root)
         if old.transport != transport and not force:
             raise SecurityError(f"{root} is a {old.transport} deployment; re-initialise it as "
-                                f"{transport} with --force (every secret is replaced)")
+                                f"{transport} by force (`secure init --force`: every secret is replaced)")
         if old.prefix != prefix and not force:
-            raise SecurityError(f"{root} uses the key prefix {old.prefix!r}; change it with "
-                                "--force")
+            raise SecurityError(f"{root} uses the key prefix {old.prefix!r}; change it by force "
+                                "(`secure init --force`)")
         if not force:
             ids = list(dict.fromkeys([*old.ids, *ids]))
     endpoint = endpoint or (old.endpoint if old and not force else
                             default_secure_endpoint(transport))
     if not force and old is None and any((root / d).exists() for d in ("credentials", "tls",
                                                                            "secrets")):
-        raise SecurityError(f"{root} holds secrets but no deployment.json: use --force to "
-                            "replace them")
+        raise SecurityError(f"{root} holds secrets but no deployment.json: replace them by "
+                            "force (`secure init --force`)")
     proto = endpoint.partition("/")[0]
     if tls != (proto in ("tls", "quic")):
-        raise SecurityError(f"--listen {endpoint}: a {transport} deployment needs a "
+        raise SecurityError(f"listen endpoint {endpoint}: a {transport} deployment needs a "
                             f"{'tls/' if tls else 'tcp/'} endpoint")
     identities = identities_for(ids)
     unknown = set(rotate) - {i.name for i in identities} - ({"router"} if tls else set())
     if unknown:
-        raise SecurityError(f"--rotate {sorted(unknown)[0]}: no such identity (one of "
+        raise SecurityError(f"rotate {sorted(unknown)[0]}: no such identity (one of "
                             f"{', '.join(i.name for i in identities)})")
     root.mkdir(parents=True, exist_ok=True)
     written = []
@@ -467,8 +473,8 @@ def _router_config(root: Path, identities, prefix: str, tls: bool, endpoint: str
 def explain_refusal(endpoint: str, identity: Identity, deployment: Deployment) -> str:
     """Why a secured session could not open: nothing listens there, something that is not a
     Zenoh router answers, or the router refused the credentials (Zenoh says only "unable to
-    connect" in every case; :func:`bridge.net.probe_endpoint` tells them apart)."""
-    from omniwheel.bridge.net import probe_endpoint
+    connect" in every case; :func:`bridge.transport.net.probe_endpoint` tells them apart)."""
+    from omniwheel.bridge.transport.net import probe_endpoint
 
     probe = probe_endpoint(endpoint)
     if probe.kind in ("nothing", "silent"):

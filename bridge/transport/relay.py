@@ -12,12 +12,15 @@ import threading
 
 import zenoh
 
-from omniwheel.bridge.net import Keys, payload_bytes, publisher
+from omniwheel.bridge.transport.net import Keys, payload_bytes, publisher
 
 __all__ = ["LossyRelay"]
 
 
 class LossyRelay:
+    """Relays one robot's traffic between two prefixes, dropping each message with
+    probability ``drop``."""
+
     def __init__(self, session: zenoh.Session, robot_id: str, outer: str, inner: str,
                  drop: float = 0.2, seed: int = 0):
         if not 0 <= drop < 1:
@@ -76,6 +79,7 @@ class LossyRelay:
         threading.Thread(target=forward, daemon=True).start()
 
     def close(self) -> None:
+        """Undeclare everything."""
         for e in [*self._subs, self._live, self._plan, *self._tokens.values(),
                   self._state_pub, self._sp_pub]:
             try:

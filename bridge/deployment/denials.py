@@ -43,6 +43,8 @@ class DenialLog:
         self._names: dict[str, str] = {}  # zid -> user name or certificate common name
 
     def install(self) -> None:
+        """Read Zenoh's trace of access-control decisions from now on (stdout is redirected
+        through a pipe)."""
         import sys
         import threading
 
@@ -103,6 +105,7 @@ class DenialLog:
             os.write(self._out, f"omniwheel router: denied: {what}\n".encode())
 
     def snapshot(self) -> dict:
+        """The counts so far: denied, withheld, allowed, and the denials by identity and key."""
         with self._lock:
             return {"denied": self.denied, "withheld": self.withheld, "allowed": self.allowed,
                     "by": dict(self.by)}

@@ -17,9 +17,9 @@ import threading
 import time
 
 import zenoh
-from omniwheel.bridge.config import MpcConfig, PlannerConfig, PlantConfig, SessionConfig
-from omniwheel.bridge.keys import default_endpoint
-from omniwheel.bridge.net import (
+from omniwheel.bridge.transport.config import MpcConfig, PlannerConfig, PlantConfig, SessionConfig
+from omniwheel.bridge.wire.keys import default_endpoint
+from omniwheel.bridge.transport.net import (
     CLIENT_LEASE_MS,
     Keys,
     install_shutdown,
@@ -51,8 +51,8 @@ def run_router(cfg: SessionConfig) -> int:
     unless ``cfg.insecure``."""
     dep, denials = None, None
     if cfg.secure:
-        from omniwheel.bridge.denials import DenialLog
-        from omniwheel.bridge.security import load_deployment
+        from omniwheel.bridge.deployment.denials import DenialLog
+        from omniwheel.bridge.deployment.access import load_deployment
 
         dep = load_deployment(cfg.secure)
         doc = dep.router_config(list(cfg.listen))
@@ -80,8 +80,8 @@ def run_router(cfg: SessionConfig) -> int:
     with session:
         stats = None
         if dep is not None and denials is not None:
-            from omniwheel.bridge.net import reply_json
-            from omniwheel.bridge.security import ROUTER_STATS
+            from omniwheel.bridge.transport.net import reply_json
+            from omniwheel.bridge.deployment.access import ROUTER_STATS
 
             key = f"{dep.prefix}/{ROUTER_STATS}"
             snapshot = denials.snapshot
@@ -142,7 +142,7 @@ def hardware_priority(nice: int | None = CONTROL_NICE) -> str:
 def run_plant(cfg: PlantConfig, robot) -> int:
     """One simulated robot, or with ``cfg.fleet`` several in this process (seeds counting up
     from ``cfg.seed``), stepped together."""
-    from omniwheel.bridge.plant_node import FleetNode, PlantNode
+    from omniwheel.bridge.services.plant_node import FleetNode, PlantNode
 
     if cfg.fleet and cfg.session.secure:
         raise ValueError("a fleet and a secured deployment exclude each other: a secured "
@@ -183,7 +183,7 @@ def _run_node(cfg: SessionConfig, make, banner: str) -> int:
 
 def run_planner(cfg: PlannerConfig, robot) -> int:
     """The planner service of ``cfg.id`` (``*``: every robot)."""
-    from omniwheel.bridge.planner_node import PlannerNode
+    from omniwheel.bridge.services.planner_node import PlannerNode
 
     return _run_node(cfg.session, lambda s: PlannerNode(s, robot, cfg.id, workers=cfg.workers,
                                                         prefix=cfg.session.prefix),
@@ -192,7 +192,7 @@ def run_planner(cfg: PlannerConfig, robot) -> int:
 
 def run_mpc(cfg: MpcConfig, robot) -> int:
     """The MPC service of robot ``cfg.id``."""
-    from omniwheel.bridge.mpc_node import MpcNode
+    from omniwheel.bridge.services.mpc_node import MpcNode
 
     raise_priority(cfg.nice)
     return _run_node(cfg.session, lambda s: MpcNode(s, robot, cfg.id, cfg.session.prefix,
@@ -259,6 +259,8 @@ class Supervisor:
         return out
 
     def spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
+        """Start ``omniwheel <argv>`` as child ``name`` (its output to its log, when there is
+        a log directory)."""
         cmd = [sys.executable, "-m", "omniwheel", *argv]
         if self.log_dir:  # the child writes to its own copy of the descriptor
             with open(os.path.join(self.log_dir, f"{name}.log"), "w") as log_file:
@@ -361,7 +363,7 @@ class Supervisor:
         if not self.secure:
             return open_client(zenoh_config([self.endpoint], mode="client"), wait=wait,
                                stop=stop)
-        from omniwheel.bridge.security import ROLES
+        from omniwheel.bridge.deployment.access import ROLES
 
         cfg = SessionConfig(connect=(self.endpoint,), secure=self.secure, prefix=self.prefix,
                             role=role,

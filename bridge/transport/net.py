@@ -17,7 +17,7 @@ matched, so that a service's own requests (the MPC's plan requests) survive that
 A peer listens on ``tcp/127.0.0.1:0`` unless given ``--listen`` (Zenoh's own default is every
 interface), and a listener beyond loopback is refused without ``--secure`` (``--insecure``
 allows it). With ``--secure DIR`` every process, services included, is a client of the router
-and authenticates with its role's credentials (bridge/security.py, docs/security.md): direct
+and authenticates with its role's credentials (bridge/deployment/access.py, docs/security.md): direct
 peer links would pass around the router's access control.
 """
 
@@ -35,11 +35,11 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
-from omniwheel.bridge.config import SessionConfig
-from omniwheel.bridge.keys import DEFAULT_ENDPOINT, ENDPOINT_VARIABLE, Keys, default_endpoint
+from omniwheel.bridge.transport.config import SessionConfig
+from omniwheel.bridge.wire.keys import DEFAULT_ENDPOINT, ENDPOINT_VARIABLE, Keys, default_endpoint
 
 if TYPE_CHECKING:
-    from omniwheel.bridge.security import Deployment, Identity
+    from omniwheel.bridge.deployment.access import Deployment, Identity
 
 __all__ = ["DEFAULT_ENDPOINT", "Keys", "first_reply", "install_shutdown",
            "open_client", "open_secure", "open_session", "publisher", "zenoh_config"]
@@ -106,7 +106,7 @@ PEER_LISTEN = "tcp/127.0.0.1:0"  # a peer's own listener, unless told otherwise:
 def exposed_endpoints(conf: zenoh.Config, mode: str | None = None) -> list[str]:
     """The endpoints ``conf`` listens on that other machines can reach (none for a
     client)."""
-    from omniwheel.bridge.security import is_loopback
+    from omniwheel.bridge.deployment.access import is_loopback
 
     try:
         mode = mode or json.loads(conf.get_json("mode")) or "peer"
@@ -126,7 +126,7 @@ def check_exposure(conf: zenoh.Config, insecure: bool) -> None:
     (``insecure`` allows it, with a warning line). A client listens on nothing."""
     import sys
 
-    from omniwheel.bridge.security import SecurityError
+    from omniwheel.bridge.deployment.access import SecurityError
 
     exposed = exposed_endpoints(conf)
     if not exposed:
@@ -142,7 +142,7 @@ def check_exposure(conf: zenoh.Config, insecure: bool) -> None:
 
 def secure_config(cfg: SessionConfig) -> tuple[zenoh.Config, Deployment, Identity]:
     """(config, deployment, identity) of a secured session (``cfg.secure``)."""
-    from omniwheel.bridge.security import SecurityError, load_deployment
+    from omniwheel.bridge.deployment.access import SecurityError, load_deployment
 
     if cfg.listen:
         raise SecurityError("a secured session connects to the deployment's router as a "
@@ -191,7 +191,7 @@ def open_secure(cfg: SessionConfig, wait: float = 0.0, stop: threading.Event | N
     is a :class:`ConnectionError` naming why (:func:`security.explain_refusal`);
     KeyboardInterrupt once ``stop`` is set. ``lease_ms``: the lease it announces (default
     Zenoh's)."""
-    from omniwheel.bridge.security import explain_refusal
+    from omniwheel.bridge.deployment.access import explain_refusal
 
     conf, dep, identity = secure_config(cfg)
     if lease_ms is not None:
@@ -276,7 +276,7 @@ def probe_endpoint(endpoint: str, timeout: float = 1.0) -> Probe:
     are not a Zenoh router on TCP."""
     import socket
 
-    from omniwheel.bridge.security import endpoint_host
+    from omniwheel.bridge.deployment.access import endpoint_host
 
     try:
         proto, host, port = endpoint_host(str(endpoint))
@@ -375,7 +375,7 @@ def port_in_use(endpoint: str) -> str | None:
     import errno
     import socket
 
-    from omniwheel.bridge.security import endpoint_host
+    from omniwheel.bridge.deployment.access import endpoint_host
 
     try:
         proto, host, port = endpoint_host(str(endpoint))
@@ -490,10 +490,12 @@ def install_shutdown() -> Shutdown:
 
 
 def reply_json(query, key: str, doc: dict) -> None:
+    """Answer ``query`` with ``doc`` as JSON."""
     query.reply(key, zenoh.ZBytes(json.dumps(doc, allow_nan=False).encode()))
 
 
 def reply_error(query, code: str, message: str, field: str | None = None) -> None:
+    """Answer ``query`` with the protocol's error object."""
     err = {"code": code, "message": message}
     if field is not None:
         err["field"] = field
@@ -525,6 +527,7 @@ class Trace:
             self.rows.append((seq, time.time(), stamp))
 
     def write(self) -> None:
+        """Write the rows to ``<dir>/<name>.csv`` (when tracing)."""
         if self.dir is None or not self.rows:
             return
         import os
@@ -561,10 +564,12 @@ class GcPauses:
             self._t0 = None
 
     def snapshot(self) -> dict:
+        """The collector's pauses so far, per generation: count, longest and total [s]."""
         return {"count": list(self.count), "longest": list(self.longest),
                 "total": list(self.total)}
 
     def close(self) -> None:
+        """Stop timing the collector."""
         import gc
 
         if self._on_gc in gc.callbacks:

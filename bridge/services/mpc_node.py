@@ -42,11 +42,11 @@ from msgspec import UNSET
 import zenoh
 
 from omniwheel.bridge.client import request_plan
-from omniwheel.bridge.codec import (SETPOINT_STOP, CodecError, DropCounter, Setpoint, State,
+from omniwheel.bridge.wire.codec import (SETPOINT_STOP, CodecError, DropCounter, Setpoint, State,
                                     decode_state, encode_setpoint)
-from omniwheel.bridge.net import GcPauses, Keys, Trace, payload_bytes, publisher, reply_error, reply_json
+from omniwheel.bridge.transport.net import GcPauses, Keys, Trace, payload_bytes, publisher, reply_error, reply_json
 from omniwheel.mpc.controller import SINGLE_TTL, Mpc, MpcSettings
-from omniwheel.bridge.messages import (CLIENT_TOKEN, TrackReplyMessage, TrackRequestMessage,
+from omniwheel.bridge.wire.messages import (CLIENT_TOKEN, TrackReplyMessage, TrackRequestMessage,
                                        TrackStatusMessage, decode_track_request,
                                        tolerances_of, wire_doc)
 from omniwheel.mpc.tracking import RunState, StateGate, TrackRun
@@ -88,6 +88,7 @@ class OwnerWatch:
             self._on_gone()
 
     def close(self) -> None:
+        """Stop watching."""
         try:
             self._sub.undeclare()
         except Exception:  # already gone with the session
@@ -95,6 +96,9 @@ class OwnerWatch:
 
 
 class MpcNode:
+    """The MPC service of one robot: TrackRequests in, setpoints out at 50 Hz, statuses at 10
+    Hz (module doc)."""
+
     def __init__(self, session: zenoh.Session, robot: Robot, robot_id: str = "r1",
                  prefix: str = "omniwheel", settings: MpcSettings | None = None,
                  plan_timeout: float = 30.0, clock_rate: float = 1.0):

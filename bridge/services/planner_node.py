@@ -19,7 +19,7 @@ import traceback
 from typing import Any
 
 import zenoh
-from omniwheel.bridge.net import Keys, payload_bytes, reply_error, reply_json
+from omniwheel.bridge.transport.net import Keys, payload_bytes, reply_error, reply_json
 from omniwheel.planner import PlanError, Planner, PlannerOptions, parse_request
 from omniwheel.plant.robot import Robot
 
@@ -32,6 +32,9 @@ FATROP_DEADLINE = 5.0  # s a Fatrop solve may take in the service before IPOPT t
 
 
 class PlannerNode:
+    """The PlanRequest queryable of one robot (or all), its requests planned by a pool of
+    workers."""
+
     def __init__(self, session: zenoh.Session, robot: Robot, robot_id: str = "*",
                  workers: int = 2, queue_size: int = 256, prefix: str = "omniwheel"):
         self.session = session
@@ -107,6 +110,7 @@ class PlannerNode:
             reply_error(query, "solver_failed", f"internal error: {type(exc).__name__}: {exc}")
 
     def close(self) -> None:
+        """Stop taking requests and undeclare everything."""
         self._stop.set()
         for entity in (self._token, self._queryable, self._stats_q):
             try:

@@ -2,8 +2,8 @@
 command line into these; a test or a library user builds them directly), and all that the
 network code and the services take. Nothing below ``cli/`` sees the command line.
 
-A :class:`SessionConfig` says how a process reaches Zenoh; ``bridge.net.session_conf``
-turns it into the ``zenoh.Config`` (in one place), ``bridge.net.open_session`` opens it.
+A :class:`SessionConfig` says how a process reaches Zenoh; ``bridge.transport.net.session_conf``
+turns it into the ``zenoh.Config`` (in one place), ``bridge.transport.net.open_session`` opens it.
 """
 
 from __future__ import annotations
@@ -18,13 +18,13 @@ class SessionConfig:
     """How a process reaches Zenoh.
 
     connect, listen : endpoints (``tcp/127.0.0.1:7447``); without ``connect`` a peer or
-        client connects to the default endpoint (``bridge.keys.default_endpoint``)
+        client connects to the default endpoint (``bridge.wire.keys.default_endpoint``)
     zenoh_file : a Zenoh configuration file to start from (unsecured sessions only)
     secure : the directory of a secured deployment (``omniwheel secure init``): the session
         is a client of its router with the credentials of ``role`` (for ``robot``)
     insecure : allow listening beyond loopback without authentication
     prefix : the key space's first chunk
-    role, robot : the identity of a secured session (``bridge.security.ROLES``)
+    role, robot : the identity of a secured session (``bridge.deployment.access.ROLES``)
     """
 
     connect: tuple[str, ...] = ()
@@ -45,8 +45,8 @@ class SessionConfig:
 
     @property
     def identity(self):
-        """The :class:`bridge.security.Identity` a secured session acts as."""
-        from omniwheel.bridge.security import Identity
+        """The :class:`bridge.deployment.access.Identity` a secured session acts as."""
+        from omniwheel.bridge.deployment.access import Identity
 
         return Identity(self.role, self.robot)
 

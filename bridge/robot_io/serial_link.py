@@ -1,6 +1,6 @@
 """The host side of the serial link: a real robot's motor controller on Zenoh
-(``omniwheel robot-bridge serial``). Frames: :mod:`omniwheel.bridge.serial_frames`; the device
-side: :mod:`omniwheel.bridge.firmware`."""
+(``omniwheel robot-bridge serial``). Frames: :mod:`omniwheel.bridge.robot_io.serial_frames`; the device
+side: :mod:`omniwheel.bridge.robot_io.firmware`."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import threading
 
 import numpy as np
 
-from omniwheel.bridge.serial_frames import (TYPE_SEQUENCE, TYPE_SETPOINT, TYPE_TELEMETRY,
+from omniwheel.bridge.robot_io.serial_frames import (TYPE_SEQUENCE, TYPE_SETPOINT, TYPE_TELEMETRY,
                                             FrameParser, decode_telemetry_payload, encode_frame,
                                             sequence_payload, setpoint_payload)
 from omniwheel.plant.model import to_world
@@ -29,8 +29,8 @@ class RobotBridge:
 
     def __init__(self, session, port, robot, robot_id: str = "r1", prefix: str = "omniwheel",
                  external_pose: bool = False):
-        from omniwheel.bridge.codec import DropCounter
-        from omniwheel.bridge.net import Keys, publisher
+        from omniwheel.bridge.wire.codec import DropCounter
+        from omniwheel.bridge.transport.net import Keys, publisher
 
         self.session = session
         self.port = port
@@ -53,8 +53,8 @@ class RobotBridge:
         self._token = session.liveliness().declare_token(self.keys.alive("robot"))
 
     def _on_setpoint(self, sample) -> None:
-        from omniwheel.bridge.codec import CodecError, decode_setpoint
-        from omniwheel.bridge.net import payload_bytes
+        from omniwheel.bridge.wire.codec import CodecError, decode_setpoint
+        from omniwheel.bridge.transport.net import payload_bytes
 
         try:
             sp = decode_setpoint(payload_bytes(sample), self.n)
@@ -80,7 +80,7 @@ class RobotBridge:
         self.send(speeds, sp.ttl, sp.flags, rows, sp.step)
 
     def _on_pose(self, sample) -> None:
-        from omniwheel.bridge.net import payload_bytes
+        from omniwheel.bridge.transport.net import payload_bytes
 
         data = payload_bytes(sample)
         if len(data) != 24:
@@ -94,6 +94,7 @@ class RobotBridge:
         self._external = pose.copy()
 
     def send(self, speeds, ttl: float, flags: int = 0, sequence=None, step: float = 0.0) -> None:
+        """One setpoint (with a sequence, a sequence frame) to the controller."""
         if sequence is not None and len(sequence):
             frame = encode_frame(self._seq_out, TYPE_SEQUENCE,
                                  sequence_payload(speeds, sequence, step, ttl, flags))
@@ -106,7 +107,7 @@ class RobotBridge:
 
     def poll(self) -> int:
         """Read what arrived; publish a State per telemetry frame. Returns the count."""
-        from omniwheel.bridge.codec import State, encode_state
+        from omniwheel.bridge.wire.codec import State, encode_state
 
         waiting = self.port.in_waiting
         if not waiting:
@@ -133,6 +134,7 @@ class RobotBridge:
         return count
 
     def run(self, stop: threading.Event) -> None:
+        """Poll the port until ``stop`` is set."""
         while not stop.is_set():
             if not self.poll():
                 stop.wait(0.002)

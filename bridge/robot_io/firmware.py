@@ -5,7 +5,7 @@ setpoint is held from its arrival for its ttl clamped to the device timeout, a s
 played out by the device's clock, and the wheels ramp to rest at the stop policy's rate when
 nothing valid arrived in time, whatever the host does. The frame seq is not a lock: a jumped
 seq is counted and the frames after it are executed (an exact repeat of the held frame is
-dropped). Frames: :mod:`omniwheel.bridge.serial_frames`.
+dropped). Frames: :mod:`omniwheel.bridge.robot_io.serial_frames`.
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from collections import Counter
 
 import numpy as np
 
-from omniwheel.bridge.keys import STATE_PERIOD
-from omniwheel.bridge.serial_frames import (DEVICE_TIMEOUT, TYPE_SEQUENCE, TYPE_SETPOINT,
+from omniwheel.bridge.wire.keys import STATE_PERIOD
+from omniwheel.bridge.robot_io.serial_frames import (DEVICE_TIMEOUT, TYPE_SEQUENCE, TYPE_SETPOINT,
                                             TYPE_TELEMETRY, FrameParser,
                                             decode_sequence_payload, decode_setpoint_payload,
                                             encode_frame, telemetry_payload)
@@ -74,6 +74,8 @@ class FirmwareEmulator:
             self.counts["setpoints"] += 1
 
     def step(self) -> None:
+        """One period: the frames read, the watchdog's command applied, one telemetry frame
+        sent."""
         self._read()
         command, engaged = self.watchdog.command(self.state.t, self.period)
         before = self.state
@@ -87,6 +89,7 @@ class FirmwareEmulator:
         self._seq += 1
 
     def run(self, stop: threading.Event) -> None:
+        """Step at the telemetry period, paced by the wall clock, until ``stop`` is set."""
         next_wall = time.monotonic()
         while not stop.is_set():
             self.step()

@@ -21,10 +21,10 @@ import time
 import numpy as np
 import zenoh
 
-from omniwheel.bridge.codec import (STATE_EXPIRED, STATE_SATURATED, CodecError, DropCounter, State,
+from omniwheel.bridge.wire.codec import (STATE_EXPIRED, STATE_SATURATED, CodecError, DropCounter, State,
                           decode_setpoint, encode_state)
-from omniwheel.bridge.keys import STATE_PERIOD
-from omniwheel.bridge.net import Keys, Trace, payload_bytes, publisher, reply_json
+from omniwheel.bridge.wire.keys import STATE_PERIOD
+from omniwheel.bridge.transport.net import Keys, Trace, payload_bytes, publisher, reply_json
 from omniwheel.plant.robot import Robot
 from omniwheel.plant.simulator import Plant, PlantState
 from omniwheel.plant.receiver import Receiver
@@ -95,6 +95,7 @@ class PlantNode:
         reply_json(query, self.keys.stats("plant"), doc)
 
     def publish(self, engaged: bool) -> None:
+        """Publish the current State (flags: the watchdog engaged, a wheel saturated)."""
         flags = (STATE_EXPIRED if engaged else 0) | (
             STATE_SATURATED if np.any(self.state.saturated) else 0)
         # each wheel's mean current since the previous State (a firmware averaging its
@@ -121,6 +122,7 @@ class PlantNode:
                    stop or self._stop, duration, self.rate_factor)
 
     def close(self) -> None:
+        """Stop and undeclare everything."""
         self._stop.set()
         self.trace.write()
         for entity in (self._token, self._sub, self._stats, self._state_pub):
@@ -191,6 +193,8 @@ class FleetNode:
         self._stop = threading.Event()
 
     def run(self, stop: threading.Event | None = None, duration: float | None = None) -> None:
+        """Publish every robot at 100 Hz until ``stop`` is set (or ``duration`` s have
+        passed)."""
         tick = self.nodes[0].robot.pid.period
 
         def step(commands):
@@ -199,6 +203,7 @@ class FleetNode:
         _run_paced(self.nodes, step, stop or self._stop, duration, self.rate_factor)
 
     def close(self) -> None:
+        """Stop and close every robot."""
         self._stop.set()
         for node in self.nodes:
             node.close()

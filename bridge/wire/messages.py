@@ -204,7 +204,7 @@ def _schema(model, title: str) -> dict:
 
 
 def write_schemas(folder: str | Path) -> list[Path]:
-    """Write :func:`schemas` into ``folder`` (``python -m omniwheel.bridge.messages DIR``)."""
+    """Write :func:`schemas` into ``folder`` (``python -m omniwheel.bridge.wire.messages DIR``)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     written = []

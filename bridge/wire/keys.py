@@ -47,6 +47,7 @@ class Keys:
     pose = property(lambda self: self._k("pose"))  # extension: external pose source
 
     def alive(self, role: str) -> str:
+        """The liveliness token of ``role`` (plant, mpc, planner, ...)."""
         return self._k(f"alive/{role}")
 
     def client(self, token: str) -> str:
@@ -54,4 +55,5 @@ class Keys:
         return self._k(f"alive/client/{token}")
 
     def stats(self, role: str) -> str:  # extension: counters of a process, JSON
+        """The queryable of ``role``'s counters (extension)."""
         return self._k(f"stats/{role}")

@@ -1,0 +1,1 @@
+"""Secured deployments: roles and access control (access), certificates and credential files, the router's count of denials."""

@@ -1,0 +1,1 @@
+"""A real robot's link: the serial frames, the host-side bridge and the firmware emulator."""
