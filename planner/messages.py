@@ -38,7 +38,7 @@ Vec2 = tuple[Finite, Finite]
 Vec3 = tuple[Finite, Finite, Finite]
 
 
-class _Message(Struct, forbid_unknown_fields=True, omit_defaults=True, frozen=True):
+class _Message(Struct, forbid_unknown_fields=True, omit_defaults=True):
     pass
 
 

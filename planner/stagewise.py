@@ -139,7 +139,7 @@ class StageProblem:
         named["obstacle_center"] = ca.reshape(named["obstacle_center"], 2, S)
         return named
 
-    def _node_rows(self, x, p, final: bool = False) -> list[tuple[str, object]]:
+    def _node_rows(self, x, p, final: bool = False) -> list[tuple[str, ca.SX]]:
         """The constraints on one node's state, named, in order (:meth:`_row_groups`).
 
         On the path, the last node of a line has no path rows: its pose is fixed by its

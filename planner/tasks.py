@@ -96,7 +96,7 @@ class TaskSetup:
         task = request.task
         assert isinstance(task, (PoseTask, WaypointsTask))
         points: list[tuple[float, ...]] = [task.goal] if isinstance(task, PoseTask) else \
-            list(task.points)
+            [tuple(p) for p in task.points]
         goals_xy = [start[:2]] + [np.array(p[:2], float) for p in points]
         obstacles, slots = self._obstacle_slots(request, goals_xy)
         phases = len(points)

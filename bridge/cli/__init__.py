@@ -100,7 +100,17 @@ def _fail(err: CliError, as_json: bool) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the ``omniwheel`` command line; returns its exit status (docs/cli.md)."""
+    """Run the ``omniwheel`` command line; returns its exit status (docs/cli.md). A Ctrl-C
+    at any moment, even while the libraries still load, ends it with status 130 and one
+    line."""
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print("omniwheel: interrupted", file=sys.stderr)
+        return ExitCode.INTERRUPTED
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     _configure_logging(args.verbose, args.quiet)
