@@ -14,22 +14,10 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 from omniwheel.planner.nlp import Nlp, NlpBuilder
-from omniwheel.planner.stages import (
-    BODY_ACCELERATION,
-    BODY_SPEED,
-    COLLOCATION_DEGREE,
-    DYNAMICS,
-    OBSTACLE,
-    ON_PATH,
-    TORQUE_ENVELOPE,
-    TURN,
-    WHEEL_SPEED,
-    WINDING,
-    Shape,
-    StageFunctions,
-    knot_times,
-    parameter_sizes,
-)
+from omniwheel.planner.stages import (BODY_ACCELERATION, BODY_SPEED, COLLOCATION_DEGREE,
+                                      DYNAMICS, OBSTACLE, ON_PATH, TORQUE_ENVELOPE, TURN,
+                                      WHEEL_SPEED, WINDING, Shape, StageFunctions,
+                                      knot_times, parameter_sizes)
 from omniwheel.plant.model import Model
 
 __all__ = ["Problem"]

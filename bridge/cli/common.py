@@ -305,14 +305,10 @@ def session_config(args, mode: str = "peer"):
     if secure and mode != "router":
         from omniwheel.bridge.deployment.access import load_deployment
 
-        dep = load_deployment(secure)
-        if cfg.prefix != dep.prefix:
-            raise UsageError(f"--prefix {cfg.prefix}: the deployment {dep.root} is for "
-                             f"prefix {dep.prefix!r}")
-        if cfg.robot is not None and cfg.robot not in dep.ids:
-            raise UsageError(f"--id {cfg.robot}: the deployment {dep.root} has robots "
-                             f"{', '.join(dep.ids)}; add it with `omniwheel secure init "
-                             f"{dep.root} --id {cfg.robot}`")
+        wrong = load_deployment(secure).mismatch(cfg.prefix, cfg.robot)
+        if wrong is not None:
+            which, value, why = wrong
+            raise UsageError(f"--{'id' if which == 'robot' else which} {value}: {why}")
     elif not secure:
         refuse_exposure(session_conf(cfg, mode, check=False), mode, cfg.insecure)
     return cfg

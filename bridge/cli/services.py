@@ -198,11 +198,11 @@ def cmd_up(args) -> int:
         from omniwheel.bridge.deployment.access import load_deployment
 
         dep = load_deployment(args.secure)
-        missing = [rid for rid in ids if rid not in dep.ids]
-        if missing:
-            raise UsageError(f"--id {missing[0]}: the deployment {dep.root} has robots "
-                             f"{', '.join(dep.ids)}; add it with `omniwheel secure init "
-                             f"{dep.root} --id {missing[0]}`")
+        for rid in ids:
+            wrong = dep.mismatch(args.prefix, rid)
+            if wrong is not None:
+                which, value, why = wrong
+                raise UsageError(f"--{'id' if which == 'robot' else which} {value}: {why}")
         endpoint = (args.listen or [dep.endpoint])[0]
         dep.router_config([endpoint])  # a wrong scheme or certificate: said here, once
     else:

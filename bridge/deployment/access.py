@@ -286,6 +286,17 @@ class Deployment:
     transport: str  # "usrpwd" | "tls"
     endpoint: str
 
+    def mismatch(self, prefix: str, robot: str | None) -> tuple[str, str, str] | None:
+        """Why a session of ``prefix`` for ``robot`` does not belong to this deployment:
+        (which, its value, the reason), or None when it does."""
+        if prefix != self.prefix:
+            return "prefix", prefix, f"the deployment {self.root} is for prefix {self.prefix!r}"
+        if robot is not None and robot not in self.ids:
+            return "robot", robot, (f"the deployment {self.root} has robots "
+                                    f"{', '.join(self.ids)}; add it with `omniwheel secure "
+                                    f"init {self.root} --id {robot}`")
+        return None
+
     @property
     def tls(self) -> bool:
         """Whether the deployment's transport is TLS (else user and password over TCP)."""

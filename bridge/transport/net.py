@@ -149,13 +149,10 @@ def secure_config(cfg: SessionConfig) -> tuple[zenoh.Config, Deployment, Identit
                             "client: it listens on nothing (only the router does)")
     dep = load_deployment(cfg.secure)
     identity = cfg.identity
-    if cfg.prefix != dep.prefix:
-        raise SecurityError(f"prefix {cfg.prefix!r}: the deployment {dep.root} is for "
-                            f"prefix {dep.prefix!r}")
-    if identity.robot is not None and identity.robot not in dep.ids:
-        raise SecurityError(f"robot {identity.robot}: the deployment {dep.root} has robots "
-                            f"{', '.join(dep.ids)}; add it with `omniwheel secure init "
-                            f"{dep.root} --id {identity.robot}`")
+    wrong = dep.mismatch(cfg.prefix, identity.robot)
+    if wrong is not None:
+        which, value, why = wrong
+        raise SecurityError(f"{which} {value}: {why}")
     conf = zenoh.Config()
     for path, value in dep.session_config(identity, list(cfg.connect)).items():
         conf.insert_json5(path, json.dumps(value))
