@@ -17,7 +17,8 @@ from omniwheel.planner.nlp import Nlp, NlpBuilder
 from omniwheel.planner.stages import (BODY_ACCELERATION, BODY_SPEED, COLLOCATION_DEGREE,
                                       DYNAMICS, OBSTACLE, ON_PATH, TORQUE_ENVELOPE, TURN,
                                       WHEEL_SPEED, WINDING, Shape, StageFunctions,
-                                      knot_times, parameter_sizes)
+                                      envelope_torques, knot_times, parameter_sizes,
+                                      wheel_speeds)
 from omniwheel.plant.model import Model
 
 __all__ = ["Problem"]
@@ -103,9 +104,8 @@ class Problem:
         shape, fn = self.shape, self.fn
         N = shape.total_intervals
         X0, X1 = X[:, :-1], X[:, 1:]
-        b.constrain(WHEEL_SPEED, fn.wheel_speed.map(N + 1)(X))
-        b.constrain(TORQUE_ENVELOPE, fn.torque_envelope.map(N)(X0, U, X1,
-                                                                p["envelope_slope"]))
+        b.constrain(WHEEL_SPEED, wheel_speeds(fn.K, X))
+        b.constrain(TORQUE_ENVELOPE, envelope_torques(U, p["envelope_slope"], fn.K, X0, X1))
         if shape.body_speed:
             b.constrain(BODY_SPEED, fn.body_speed.map(N + 1)(X))
         if shape.body_acceleration:

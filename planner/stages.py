@@ -53,7 +53,8 @@ __all__ = [
     "CircleGeometry", "LineGeometry",
     "INITIAL_BACKOFF", "OBSTACLE", "ON_PATH", "REGULARISATION", "SHOOTING_SUBSTEPS",
     "TORQUE_ENVELOPE", "TRACK_WEIGHTS", "TURN", "WHEEL_SPEED", "WHEEL_TORQUE", "WINDING",
-    "Shape", "StageFunctions", "constraint_bounds", "copper_loss_per_torque2", "knot_times",
+    "Shape", "StageFunctions", "constraint_bounds", "copper_loss_per_torque2",
+    "envelope_torques", "knot_times", "wheel_speeds",
     "parameter_sizes", "parameter_values", "path_error_function", "state_bounds",
     "tighten", "turn_about",
 ]
@@ -236,6 +237,19 @@ def turn_about(a, b, sense):
     return sense * ca.atan2(a[0, :] * b[1, :] - a[1, :] * b[0, :], ca.sum1(a * b))
 
 
+def wheel_speeds(K, x):
+    """The wheel speeds ``K xi`` (n x m) at states ``x`` (6 x m), SX or MX: the general form
+    takes them on all nodes at once (a matrix product, whose Jacobian CasADi forms at once;
+    mapped as a function it took twice as long, BENCHMARKS.md), the stage-wise form on one."""
+    return K @ x[3:6, :]
+
+
+def envelope_torques(u, ke, K, x0, x1):
+    """``u + ke psi_dot`` at both ends of intervals (2n x m): torques ``u`` (n x m) held
+    from states ``x0`` to ``x1`` (6 x m), the envelope's slope ``ke``."""
+    return ca.vertcat(u + ke * wheel_speeds(K, x0), u + ke * wheel_speeds(K, x1))
+
+
 def copper_loss_per_torque2(robot) -> float:
     """``R / k^2`` [W / (N m)^2]: the copper loss of a wheel per squared wheel torque (the
     wheel torque is ``k`` times the armature current): the energy objective's weight."""
@@ -263,10 +277,11 @@ class StageFunctions:
         self.step = ca.Function("rk4", [x, u, h], [rk4(self.ode, x, h, u,
                                                        steps=SHOOTING_SUBSTEPS)])
         #: ``wheel_speed(x)``: the wheel speeds ``K xi`` (n) at a node
-        self.wheel_speed = ca.Function(WHEEL_SPEED, [x], [K @ x[3:6]])
+        self.wheel_speed = ca.Function(WHEEL_SPEED, [x], [wheel_speeds(K, x)])
         #: ``torque_envelope(x, u, x1, ke)``: ``u + ke psi_dot`` at both ends (2n)
-        self.torque_envelope = ca.Function(TORQUE_ENVELOPE, [x, u, x1, ke], [ca.vertcat(
-            u + ke * (K @ x[3:6]), u + ke * (K @ x1[3:6]))])
+        self.torque_envelope = ca.Function(TORQUE_ENVELOPE, [x, u, x1, ke],
+                                           [envelope_torques(u, ke, K, x, x1)])
+        self.K = K
         #: ``body_speed(x)``: ``|v|^2`` at a node
         self.body_speed = ca.Function(BODY_SPEED, [x], [x[3] ** 2 + x[4] ** 2])
         acc = ca.sumsqr(model.body_acceleration(x[3:6], f[3:6]))  # body frame; |a| frame-free
