@@ -12,7 +12,9 @@ back to IPOPT. The next solve starts a new child.
 
 The child is a fresh interpreter started on first use (no copied threads or Zenoh state,
 and no re-import of the parent's main module), connected by a socket pair; the arrays cross
-by pickling: some 30 kB a solve, well under a millisecond.
+by pickling: some 30 kB a solve, well under a millisecond. It dies with its parent, however
+the parent ends (SIGKILL included: ``plant.lifetime``), so a hung solve never outlives the
+planner.
 """
 
 from __future__ import annotations
@@ -113,7 +115,8 @@ class IsolatedFatrop:
         ours, theirs = socket.socketpair()
         fd = theirs.fileno()
         self._proc = subprocess.Popen(
-            [sys.executable, "-c", f"from omniwheel.planner.fatrop_process import _main; _main({fd})"],
+            [sys.executable, "-c", "from omniwheel.planner.fatrop_process import _main; "
+                                   f"_main({fd}, {os.getpid()})"],
             pass_fds=(fd,), stdin=subprocess.DEVNULL)
         theirs.close()
         self._conn = Connection(ours.detach())
@@ -148,7 +151,12 @@ class IsolatedFatrop:
             proc.kill()
 
 
-def _main(fd: int) -> None:
-    """The child's entry point: serve on the inherited socket ``fd``."""
+def _main(fd: int, parent: int) -> None:
+    """The child's entry point: killed with its parent ``parent`` however that ends (even
+    in a Fatrop call that never returns, ``plant.lifetime``), serve on the inherited socket
+    ``fd``."""
+    from omniwheel.plant.lifetime import die_with_parent
+
+    die_with_parent(parent)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     _serve(Connection(fd))

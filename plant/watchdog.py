@@ -21,6 +21,11 @@ firmware implements (docs/serial.md). The rules:
   the wheels still following the plan instead of holding a stale speed.
 - "Stop now", an expired hold and no setpoint at all ramp the wheels to rest at ``decel``
   (rad/s^2, the torque-limited deceleration), never by a step.
+- **A stop is a floor.** After "stop now", a setpoint sent before it cannot restart the
+  wheels: a stamped one whose stamp is not later than the stop's is dropped
+  (``before_stop``), and on a link without stamps one whose seq is not after the stop's,
+  for ``ttl_max`` after the stop (a sender that restarts its seq from 0 is heard again
+  after that).
 """
 
 from __future__ import annotations
@@ -113,6 +118,7 @@ class Watchdog:
         self._hold: _Hold | None = None
         self._command = np.zeros(n)
         self._engaged = True
+        self._stop_floor: tuple[float | None, int | None, float] | None = None  # stamp, seq, at
         self.expirations = 0
         self.counts: Counter = Counter()
         self.ages: deque = deque(maxlen=200)  # s, arrival minus stamp of accepted setpoints
@@ -134,6 +140,8 @@ class Watchdog:
             if reason is None and self._hold is not None and seq is not None \
                     and seq == self._hold.seq and stamp == self._hold.stamp:
                 reason = "duplicate"
+            if reason is None and not stop and self._before_stop(now, stamp, seq):
+                reason = "before_stop"
             if reason is not None:
                 self.counts[reason] += 1
                 return reason
@@ -143,6 +151,7 @@ class Watchdog:
             if stop:
                 self.counts["stop"] += 1
                 self._hold = None
+                self._stop_floor = (stamp, seq, now)
                 return None
             if stamp is not None:
                 self.ages.append(now - stamp)
@@ -153,6 +162,17 @@ class Watchdog:
             self._hold = _Hold(rows, step, now, origin, until, seq, stamp)
             self.counts["accepted"] += 1
             return None
+
+    def _before_stop(self, now: float, stamp: float | None, seq: int | None) -> bool:
+        """Whether a motion setpoint was sent before the last "stop now" (module doc)."""
+        if self._stop_floor is None:
+            return False
+        stop_stamp, stop_seq, at = self._stop_floor
+        if stamp is not None and stop_stamp is not None:
+            return stamp <= stop_stamp
+        if seq is not None and stop_seq is not None and now < at + self.limits.ttl_max:
+            return not 0 < (seq - stop_seq) & 0xFFFFFFFF < 0x80000000
+        return False
 
     def take(self, now: float, sp: Setpoint) -> str | None:
         """:meth:`offer` of a stamped :class:`Setpoint` that arrived at ``now``."""

@@ -185,3 +185,28 @@ def test_a_late_sequence_starts_at_the_row_due_by_the_receivers_clock():
     # a stamp slightly ahead (within the skew) waits on the first row
     w.offer(2.0, SPEEDS, 1.0, stamp=2.01, seq=2, sequence=rows, step=0.02)
     assert np.allclose(w.command(2.0, TICK)[0], SPEEDS)
+
+
+def test_a_setpoint_sent_before_a_stop_does_not_restart_the_wheels():
+    """Issue 22: replaying the last motion setpoint right after "stop now" restarted the
+    wheels for 0.62 s. A stop is a floor: stamped, by the stamp; unstamped, by the seq."""
+    w = dog()
+    assert w.offer(1.00, SPEEDS, 0.3, stamp=1.00, seq=10) is None
+    assert w.offer(1.02, np.zeros(N), 0.1, stamp=1.02, seq=11, stop=True) is None
+    assert w.offer(1.03, SPEEDS, 0.3, stamp=1.00, seq=10) == "before_stop"  # the replay
+    assert w.offer(1.03, SPEEDS, 0.3, stamp=1.02, seq=12) == "before_stop"  # not later
+    assert w.counts["before_stop"] == 2
+    commands = [cmd for _, cmd, _ in run(w, 1.03, 1.10)]
+    assert all(np.all(np.abs(b) <= np.abs(a)) for a, b in zip(commands, commands[1:]))
+    assert w.engaged
+    assert w.offer(1.10, SPEEDS, 0.3, stamp=1.09, seq=13) is None  # a new run is heard
+    assert not w.command(1.10, TICK)[1]
+    # a link without stamps (serial): by the seq, for ttl_max after the stop
+    w = dog(ttl_max=0.5)
+    assert w.offer(1.00, SPEEDS, 0.3, seq=10) is None
+    assert w.offer(1.02, np.zeros(N), 0.1, seq=11, stop=True) is None
+    assert w.offer(1.03, SPEEDS, 0.3, seq=10) == "before_stop"
+    assert w.offer(1.03, SPEEDS, 0.3, seq=11) == "before_stop"
+    assert w.offer(1.04, SPEEDS, 0.3, seq=12) is None
+    w.offer(1.05, np.zeros(N), 0.1, seq=13, stop=True)
+    assert w.offer(1.60, SPEEDS, 0.3, seq=0) is None  # a sender that restarted, 0.55 s on

@@ -111,6 +111,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _main(argv: Sequence[str] | None) -> int:
+    from omniwheel.plant.lifetime import die_with_parent_from_environment
+
+    die_with_parent_from_environment()  # a service of `omniwheel up` ends with it
     parser = build_parser()
     args = parser.parse_args(argv)
     _configure_logging(args.verbose, args.quiet)

@@ -17,6 +17,7 @@ import threading
 import time
 
 import zenoh
+from omniwheel.plant.lifetime import PARENT_VARIABLE
 from omniwheel.bridge.transport.config import MpcConfig, PlannerConfig, PlantConfig, SessionConfig
 from omniwheel.bridge.wire.keys import default_endpoint
 from omniwheel.bridge.transport.net import (
@@ -260,15 +261,17 @@ class Supervisor:
 
     def spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
         """Start ``omniwheel <argv>`` as child ``name`` (its output to its log, when there is
-        a log directory)."""
+        a log directory). The child is sent SIGTERM when this process ends, however it ends
+        (``plant.lifetime``: a SIGKILL of ``up`` leaves no service behind)."""
         cmd = [sys.executable, "-m", "omniwheel", *argv]
+        env = {**os.environ, PARENT_VARIABLE: str(os.getpid())}
         if self.log_dir:  # the child writes to its own copy of the descriptor
             with open(os.path.join(self.log_dir, f"{name}.log"), "w") as log_file:
                 proc = subprocess.Popen(cmd, stdout=log_file, stderr=subprocess.STDOUT,
-                                        start_new_session=True)
+                                        start_new_session=True, env=env)
         else:
             proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
-                                    start_new_session=True)
+                                    start_new_session=True, env=env)
         self.children[name] = proc
         return proc
 
