@@ -38,6 +38,9 @@ from omniwheel.plant.errors import OmniwheelError
 
 _FINAL = {s.value for s in RunState if s.final}
 STATUS_SILENCE = 1.0  # s without a status: ask the MPC for the run's outcome
+#: s between the MPC's liveliness token going and "MPC gone", while the plant's stays: a
+#: router that is lost takes every token at once, the MPC's alone goes when it dies
+MPC_GONE_GRACE = 0.3
 CANCEL_WAIT = 3.0  # s a cancelling client waits for the MPC's final status
 REST_WAIT = 2.0  # s it then waits to see the robot at rest
 
@@ -227,8 +230,32 @@ class _Follower:
         self.path_t: list[float] = []
         self.path: list[np.ndarray] = []
         self.dropped: dict[str, int] = {}
+        self.alive: set[str] = set()  # the robot's services' tokens seen now
+        self.mpc_lost: float | None = None  # when the MPC's token went (monotonic)
         self._subs = [session.declare_subscriber(keys.status, self._on_status),
-                      session.declare_subscriber(keys.state, self._on_state)]
+                      session.declare_subscriber(keys.state, self._on_state),
+                      session.liveliness().declare_subscriber(
+                          f"{keys.prefix}/{keys.robot_id}/alive/*", self._on_token,
+                          history=True)]
+
+    def _on_token(self, sample) -> None:
+        role = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self.lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(role)
+                if role == "mpc":
+                    self.mpc_lost = None
+            else:
+                self.alive.discard(role)
+                if role == "mpc":
+                    self.mpc_lost = time.monotonic()
+
+    def mpc_gone(self, now: float) -> bool:
+        """Whether the MPC died: its token gone for :data:`MPC_GONE_GRACE` while the plant's
+        stays (a lost router takes both)."""
+        with self.lock:
+            return (self.mpc_lost is not None and now - self.mpc_lost > MPC_GONE_GRACE
+                    and "plant" in self.alive)
 
     def _drop(self, reason: str) -> None:
         with self.lock:
@@ -313,6 +340,12 @@ def _follow(session, keys: Keys, f: _Follower, run: str, traj: Trajectory, deadl
         now = time.monotonic()
         if cancel is not None and cancel.is_set():
             return _cancel_and_wait(session, keys, f, run)
+        if f.mpc_gone(now):
+            f.finish({"version": 1, "run": run, "state": "aborted",
+                      "reason": f"MPC gone: its liveliness token {keys.alive('mpc')} "
+                                "disappeared during the run (the robot's watchdog stops "
+                                "the wheels)"})
+            break
         if now - f.heard > STATUS_SILENCE and now - asked > STATUS_SILENCE:
             asked = now  # statuses stopped (router restart, MPC gone): ask for the outcome
             outcome = run_outcome(session, keys, run)

@@ -116,6 +116,57 @@ def test_kill_9_the_mpc_and_the_wheels_rest_within_ttl_plus_ramp(deployment, rob
     assert rest.stamp - expired.stamp <= ramp + lag, (rest.stamp - expired.stamp, ramp)
 
 
+def test_kill_9_the_mpc_and_track_says_the_mpc_is_gone(deployment, robot):
+    """Issue 22: after kill -9 of the MPC, ``track`` waited 22 s and said "timeout". It
+    watches the MPC's liveliness token: the run ends aborted, the reason naming the MPC.
+    How soon is measured (benchmarks/bench_operator.py), not asserted."""
+    from omniwheel.bridge.client import track
+
+    sup, session, _ = deployment
+    keys = Keys("r1")
+
+    def kill(reply):
+        time.sleep(1.0)
+        sup.children["mpc-r1"].send_signal(signal.SIGKILL)
+
+    report = track(session, keys, CIRCLE, robot.n_wheels, robot=robot,
+                   on_start=lambda reply: threading.Thread(target=kill, args=(reply,),
+                                                           daemon=True).start())
+    assert report.final["state"] == "aborted", report.final
+    assert report.final["reason"].startswith("MPC gone"), report.final
+
+
+def test_a_router_restarted_during_a_run_and_track_reports_the_real_outcome(deployment,
+                                                                             robot):
+    """Issue 22: after the router was killed and restarted during a run, ``track`` said
+    "timeout". The client's sessions reconnect, and it reports the outcome the MPC kept
+    (its stats), not one of its own. (Which outcome: the MPC ends a run whose client's
+    token went with the router, "client gone".)"""
+    from omniwheel.bridge.client import run_outcome, track
+
+    sup, session, endpoint = deployment
+    keys = Keys("r1")
+
+    def bounce(reply):
+        time.sleep(1.0)
+        router = sup.children["router"]
+        router.send_signal(signal.SIGKILL)
+        router.wait()
+        time.sleep(2.0)
+        sup.spawn("router", ["router", "--listen", endpoint, "--prefix", keys.prefix])
+
+    report = track(session, keys, CIRCLE, robot.n_wheels, robot=robot,
+                   on_start=lambda reply: threading.Thread(target=bounce, args=(reply,),
+                                                           daemon=True).start())
+    kept = None
+    for _ in range(20):
+        kept = run_outcome(session, keys, report.run)
+        if kept is not None:
+            break
+    assert kept is not None and report.final["state"] == kept["state"]
+    assert report.final.get("reason") == kept.get("reason"), (report.final, kept)
+
+
 def test_kill_the_plant_and_the_mpc_aborts_and_says_so(deployment, robot):
     sup, session, _ = deployment
     keys = Keys("r1")

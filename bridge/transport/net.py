@@ -79,6 +79,8 @@ def zenoh_config(connect=(), listen=(), config_file: str | None = None,
         conf.insert_json5("scouting/multicast/enabled", "false")
         if mode == "client":
             conf.insert_json5("transport/link/tx/lease", str(CLIENT_LEASE_MS))
+        if mode != "router":  # a lost router is tried again soon, and then every second
+            conf.insert_json5("connect/retry", json.dumps(RECONNECT))
         if not connect and mode != "router":
             connect = [default_endpoint()]
             try:
@@ -96,6 +98,10 @@ def zenoh_config(connect=(), listen=(), config_file: str | None = None,
 
 
 SERVICE_WAIT = 30.0  # s a secured service retries its router at start
+#: how a session retries a router it lost (Zenoh's default backs off to 4 s): the first try
+#: after 0.25 s, then every second at most, so that a restarted router has its clients back
+#: within about a second
+RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 #: the lease a client session announces [ms] (Zenoh's default: 10 s): the router drops a
 #: client whose network is lost this long after its last message, and with it the client's
 #: liveliness token, so that the MPC ends the run it owned (docs/protocol.md)
