@@ -29,7 +29,6 @@ from __future__ import annotations
 import json
 import math
 import queue
-import struct
 import threading
 import time
 from dataclasses import dataclass, field
@@ -133,7 +132,8 @@ class RecordingWriter:
             self._file = open(self.path, "wb")
         except OSError as exc:
             raise RecordingError(f"cannot write {self.path}: {exc.strerror}") from None
-        self._writer = Writer(self._file, compression=CompressionType.NONE)
+        self._writer = Writer(self._file, compression=CompressionType.NONE,
+                              enable_crcs=True, enable_data_crcs=True)
         self._writer.start(profile=PROFILE, library=f"omniwheel {__version__}")
         self._writer.add_metadata("omniwheel", {"robot_id": robot_id, "version": __version__,
                                                 **(metadata or {})})
@@ -273,7 +273,9 @@ class Recording:
     messages : channel (``state``, ``setpoint``, ``status``, ``plan``, ``track``) -> list of
         (log_time [s since the epoch], message dict)
     robot_id : from the file's metadata; metadata : the ``omniwheel`` and ``recorder``
-        metadata records; complete : False when the file was cut short (no summary: a crash)
+        metadata records; complete : whole and undamaged (False when it was cut short, a
+        crash, or any part failed its check); damage : what failed (each a dict: ``what``,
+        and where known the time range ``from``/``to`` [s] and the messages ``lost``)
     """
 
     path: Path
@@ -281,6 +283,7 @@ class Recording:
     messages: dict[str, list] = field(default_factory=dict)
     metadata: dict[str, dict] = field(default_factory=dict)
     complete: bool = False
+    damage: list[dict] = field(default_factory=list)
 
     def count(self, channel: str) -> int:
         """The number of messages on ``channel``."""
@@ -318,6 +321,7 @@ class Recording:
     def summary(self) -> dict:
         """The file, robot, whether it is complete, message counts and time span, as JSON."""
         out = {"file": str(self.path), "robot_id": self.robot_id, "complete": self.complete,
+               "damage": list(self.damage),
                "messages": {c: len(m) for c, m in self.messages.items()}}
         for channel in ("state", "setpoint"):
             rows = self.messages.get(channel, [])
@@ -333,11 +337,12 @@ class Recording:
 
 
 def read_recording(path: str | Path) -> Recording:
-    """Read an omniwheel MCAP recording, also one cut short (a crash, a full disk): every
-    whole message up to the cut. RecordingError names what is wrong with a file that is not
-    one."""
-    from mcap.exceptions import McapError
-    from mcap.records import Channel, Footer, Message, Metadata, Schema
+    """Read an omniwheel MCAP recording, also one cut short (a crash, a full disk) or
+    damaged: every whole message up to the cut, every chunk that passes its CRC. What was
+    lost or failed a check is in ``damage`` (a chunk whose CRC fails: its time range and
+    message count; a message that is not what its channel holds; the data section's CRC),
+    and such a recording is not ``complete``. RecordingError names what is wrong with a
+    file that is not one."""
     from mcap.stream_reader import StreamReader
 
     path = Path(path)
@@ -346,47 +351,192 @@ def read_recording(path: str | Path) -> Recording:
     except OSError as exc:
         raise RecordingError(f"cannot read {path}: {exc.strerror}") from None
     rec = Recording(path, robot_id="", messages={name: [] for name in SCHEMAS})
-    channels: dict[int, str] = {}
+    reading = _Reading(rec)
     with stream:
-        reader = StreamReader(stream, record_size_limit=1 << 28)
+        reader = StreamReader(stream, record_size_limit=1 << 28, emit_chunks=True,
+                              validate_crcs=True)
         records = reader.records
         while True:
             try:
                 record = next(records)
             except StopIteration:
                 break
-            except (McapError, EOFError, ValueError, struct.error) as exc:
-                if not channels and not rec.metadata:
-                    stream.seek(0)
-                    if stream.read(8) == _MAGIC:
-                        raise RecordingError(
-                            f"{path} was cut short before its first flush: no messages "
-                            f"(a recording flushes every {FLUSH_PERIOD:g} s)") from None
-                    raise RecordingError(f"{path} is not an MCAP recording "
-                                         f"({exc or type(exc).__name__})") from None
-                break  # cut short: everything before the cut is in
-            if isinstance(record, Schema):
-                continue
-            if isinstance(record, Channel):
-                channels[record.id] = record.topic.rsplit("/", 1)[-1]
-                rec.messages.setdefault(channels[record.id], [])
-            elif isinstance(record, Metadata):
-                rec.metadata[record.name] = dict(record.metadata)
-            elif isinstance(record, Message) and record.channel_id in channels:
-                try:
-                    doc = json.loads(record.data)
-                except ValueError:
-                    continue
-                rec.messages[channels[record.channel_id]].append((record.log_time * 1e-9, doc))
-            elif isinstance(record, Footer):
-                rec.complete = True
+            except Exception as exc:  # noqa: BLE001 (a hostile file raises anything)
+                reading.stopped(stream, exc)
+                break
+            reading.take(record)
     meta = rec.metadata.get("omniwheel")
     if meta is None:
         raise RecordingError(f"{path} is an MCAP file but not an omniwheel recording "
                              "(no omniwheel metadata)")
-    rec.robot_id = meta.get("robot_id", "")
+    rec.robot_id = str(meta.get("robot_id", ""))
+    rec.complete = reading.footer and not rec.damage
     return rec
 
+
+class _Reading:
+    """The state of one pass over a recording's records (:func:`read_recording`)."""
+
+    def __init__(self, rec: Recording):
+        self.rec = rec
+        self.channels: dict[int, str] = {}
+        self.footer = False
+        self.wheels = 0  # the first state's
+        self.bad_chunk: dict | None = None  # the damaged chunk whose message index follows
+
+    def take(self, record) -> None:
+        """One top-level record: a chunk (checked, then its records), an index, metadata."""
+        from mcap.records import Chunk, MessageIndex
+
+        if isinstance(record, Chunk):
+            self._chunk(record)
+        elif isinstance(record, MessageIndex):
+            if self.bad_chunk is not None:
+                self.bad_chunk["lost"] += len(record.records)
+        else:
+            self.bad_chunk = None
+            self._record(record)
+
+    def _chunk(self, chunk) -> None:
+        from mcap.stream_reader import breakup_chunk
+
+        self.bad_chunk = None
+        try:
+            inner = breakup_chunk(chunk, validate_crc=True)
+        except Exception as exc:  # noqa: BLE001 (CRC, decompression, garbage inside)
+            self.bad_chunk = {"what": f"a chunk failed its check ({_why(exc)})",
+                              "from": chunk.message_start_time * 1e-9,
+                              "to": chunk.message_end_time * 1e-9, "lost": 0}
+            self.rec.damage.append(self.bad_chunk)
+            return
+        for record in inner:
+            self._record(record)
+
+    def _record(self, record) -> None:
+        from mcap.records import Channel, Footer, Message, Metadata
+
+        rec = self.rec
+        if isinstance(record, Channel):
+            name = record.topic.rsplit("/", 1)[-1]
+            if name in SCHEMAS:
+                self.channels[record.id] = name
+        elif isinstance(record, Metadata):
+            rec.metadata[record.name] = dict(record.metadata)
+        elif isinstance(record, Message) and record.channel_id in self.channels:
+            channel = self.channels[record.channel_id]
+            problem, doc = _message_problem(channel, record.data)
+            if problem is None and channel == "state" and doc is not None:
+                self.wheels = self.wheels or len(doc["wheel_speed"])
+                if len(doc["wheel_speed"]) != self.wheels:
+                    problem = f"not the {self.wheels} wheels of the first state"
+            if problem is not None:
+                self._malformed(channel, problem, record.log_time * 1e-9)
+            else:
+                rec.messages[channel].append((record.log_time * 1e-9, doc))
+        elif isinstance(record, Footer):
+            self.footer = True
+
+    def _malformed(self, channel: str, problem: str, t: float) -> None:
+        for d in self.rec.damage:
+            if d.get("channel") == channel and d.get("problem") == problem:
+                d["lost"] += 1
+                d["to"] = t
+                return
+        self.rec.damage.append({"what": f"{channel} messages that are not {channel}s "
+                                        f"({problem})", "channel": channel,
+                                "problem": problem, "from": t, "to": t, "lost": 1})
+
+    def stopped(self, stream, exc: Exception) -> None:
+        """The records could not be read on: cut short (the file ends within a record), or
+        damaged (the file goes on: its closing magic is there, or a check failed)."""
+        from mcap.stream_reader import CRCValidationError
+
+        rec = self.rec
+        if isinstance(exc, CRCValidationError):
+            if not any("chunk" in d["what"] for d in rec.damage):  # else: that chunk's
+                rec.damage.append({"what": "the data section failed its CRC: a part outside "
+                                           "the chunks (a schema, channel or index) was "
+                                           "altered"})
+            return
+        if not self.channels and not rec.metadata:
+            stream.seek(0)
+            if stream.read(8) == _MAGIC:
+                if not _ends_with_magic(stream):
+                    raise RecordingError(
+                        f"{rec.path} was cut short before its first flush: no messages "
+                        f"(a recording flushes every {FLUSH_PERIOD:g} s)") from None
+            else:
+                raise RecordingError(f"{rec.path} is not an MCAP recording "
+                                     f"({_why(exc)})") from None
+        if _ends_with_magic(stream):
+            last = max((rows[-1][0] for rows in rec.messages.values() if rows), default=None)
+            rec.damage.append({"what": f"the file is damaged past its last readable record "
+                                       f"({_why(exc)}): what follows is lost",
+                               "from": last, "to": None, "lost": None})
+
+
+def _why(exc: Exception) -> str:
+    text = str(exc).splitlines()[0] if str(exc) else ""
+    return f"{type(exc).__name__}: {text}"[:120] if text else type(exc).__name__
+
+
+def _ends_with_magic(stream) -> bool:
+    """Whether the file ends as a finished MCAP file does (with the magic)."""
+    stream.seek(0, 2)
+    if stream.tell() < 16:
+        return False
+    stream.seek(-8, 2)
+    return stream.read(8) == _MAGIC
+
+
+def _message_problem(channel: str, data: bytes) -> tuple[str | None, dict | None]:
+    """(None, the message) when ``data`` is what ``channel`` holds, else (why not, None)."""
+    try:
+        doc = json.loads(data)
+    except (ValueError, UnicodeDecodeError, RecursionError):
+        return "not JSON", None
+    if not isinstance(doc, dict):
+        return "not a JSON object", None
+    required = SCHEMAS[channel].get("required", [])
+    missing = [k for k in required if k not in doc]
+    if missing:
+        return f"no {missing[0]}", None
+    if channel in ("state", "setpoint"):
+        problem = _numbers_problem(channel, doc)
+        if problem is not None:
+            return problem, None
+    if channel == "status":
+        from omniwheel.bridge.wire.messages import status_problem
+
+        problem = status_problem(doc)
+        if problem is not None:
+            return problem, None
+    return None, doc
+
+
+def _numbers_problem(channel: str, doc: dict) -> str | None:
+    """A state's or setpoint's fields: finite numbers, vectors of the right lengths."""
+    def finite(v) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+    if not finite(doc["stamp"]) or not isinstance(doc["seq"], int) \
+            or not isinstance(doc["flags"], int):
+        return "stamp, seq or flags not numbers"
+    vectors = ["wheel_speed"] + (["pose", "velocity"] if channel == "state" else [])
+    for name in vectors:
+        v = doc[name]
+        if not (isinstance(v, list) and v and all(finite(x) for x in v)):
+            return f"{name} not a vector of finite numbers"
+    if channel == "state":
+        if len(doc["pose"]) != 3 or len(doc["velocity"]) != 3:
+            return "pose or velocity not of 3"
+        currents = doc["wheel_current"]
+        if not (isinstance(currents, list) and len(currents) == len(doc["wheel_speed"])
+                and all(c is None or finite(c) for c in currents)):
+            return "wheel_current not one number (or null) per wheel"
+    elif not finite(doc["ttl"]):
+        return "ttl not a number"
+    return None
 
 
 # ----------------------------------------------------------------------------- plotting

@@ -77,11 +77,18 @@ def cmd_replay(args) -> int:
     if args.plot:
         plot_recording(rec, args.plot)
         doc["plot"] = args.plot
+    damaged = ExitCode.USAGE if doc["damage"] else ExitCode.OK
     if args.json:
         print(json.dumps(doc))
-        return ExitCode.OK
-    print(f"{doc['file']}: robot {doc['robot_id']}"
-          + ("" if doc["complete"] else " (cut short: no summary, read up to the cut)"))
+        return damaged
+    state = ("" if doc["complete"] else " (DAMAGED: read around what failed its check)"
+             if doc["damage"] else " (cut short: no summary, read up to the cut)")
+    print(f"{doc['file']}: robot {doc['robot_id']}{state}")
+    for d in doc["damage"]:
+        span = (f", {d['from']:.3f} to {d['to']:.3f} s" if isinstance(d.get("from"), float)
+                and isinstance(d.get("to"), float) else "")
+        lost = f", {d['lost']} messages lost" if d.get("lost") else ""
+        print(f"  damage: {d['what']}{span}{lost}")
     for channel, count in doc["messages"].items():
         rate = doc.get(f"{channel}_rate_hz")
         print(f"  {channel:9s} {count:7d}" + (f"  {rate:6.1f} Hz over "
@@ -95,7 +102,7 @@ def cmd_replay(args) -> int:
                  if run.get("max_heading_error") is not None else ""))
     if args.plot:
         print(f"  plot: {args.plot}")
-    return ExitCode.OK
+    return damaged
 
 
 def register(sub, parser_class) -> None:
