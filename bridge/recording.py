@@ -42,7 +42,8 @@ from omniwheel import __version__
 from omniwheel.plant.errors import OmniwheelError
 
 __all__ = ["FLUSH_PERIOD", "RECORDER_NICE", "Recorder", "Recording", "RecordingError",
-           "RecordingWriter", "plot_recording", "read_recording", "yield_to_control"]
+           "RecordingWriter", "MAX_QUEUED_BYTES", "plot_recording", "read_recording",
+           "yield_to_control"]
 
 #: niceness a recording process adds to its own: a control loop on the same cores goes first
 RECORDER_NICE = 5
@@ -60,6 +61,10 @@ def yield_to_control() -> None:
 
 #: s between chunk flushes: the most a crash can lose
 FLUSH_PERIOD = 1.0
+#: bytes of messages waiting for the writer, at most: beyond, a message is dropped and
+#: counted (``queue_full``), so that a flood (a peer publishing huge statuses) cannot grow
+#: the recorder's memory without bound
+MAX_QUEUED_BYTES = 64 << 20
 PROFILE = "omniwheel"
 _MAGIC = b"\x89MCAP0\r\n"
 
@@ -146,6 +151,8 @@ class RecordingWriter:
         self.counts = {name: 0 for name in SCHEMAS}
         self.dropped: dict[str, int] = {}
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._queued = 0  # bytes waiting
+        self._size_lock = threading.Lock()
         self._flush_period = flush_period
         self._closed = False
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
@@ -154,8 +161,16 @@ class RecordingWriter:
     def put(self, channel: str, payload, log_ns: int | None = None) -> None:
         """Queue one message: raw bytes for ``state``/``setpoint`` (decoded on the writer's
         thread), a dict (or JSON bytes) for the others."""
-        if not self._closed:
-            self._queue.put((channel, payload, time.time_ns() if log_ns is None else log_ns))
+        if self._closed:
+            return
+        size = len(payload) if isinstance(payload, (bytes, bytearray, memoryview)) else 1024
+        with self._size_lock:
+            if self._queued + size > MAX_QUEUED_BYTES:
+                self.dropped[f"{channel}:queue_full"] = \
+                    self.dropped.get(f"{channel}:queue_full", 0) + 1
+                return
+            self._queued += size
+        self._queue.put((channel, payload, time.time_ns() if log_ns is None else log_ns, size))
 
     def _decode(self, channel: str, payload) -> tuple[dict, int]:
         if channel == "state":
@@ -187,14 +202,17 @@ class RecordingWriter:
             if item is not None:
                 if item[0] is None:  # close
                     break
-                channel, payload, log_ns = item
+                channel, payload, log_ns, size = item
+                with self._size_lock:
+                    self._queued -= size
                 try:
                     doc, publish_ns = self._decode(channel, payload)
                     data = json.dumps(doc, allow_nan=False).encode()
                 except (CodecError, ValueError, TypeError, UnicodeDecodeError,
                         RecursionError) as exc:
                     reason = f"{channel}:{getattr(exc, 'reason', 'malformed')}"
-                    self.dropped[reason] = self.dropped.get(reason, 0) + 1
+                    with self._size_lock:
+                        self.dropped[reason] = self.dropped.get(reason, 0) + 1
                     continue
                 self._writer.add_message(self._channels[channel], log_time=log_ns,
                                          data=data, publish_time=publish_ns,
@@ -209,7 +227,7 @@ class RecordingWriter:
         if self._closed:
             return
         self._closed = True
-        self._queue.put((None, None, 0))
+        self._queue.put((None, None, 0, 0))
         self._thread.join()
         self._writer.add_metadata("recorder", {
             "messages": json.dumps(self.counts), "dropped": json.dumps(self.dropped)})

@@ -217,3 +217,26 @@ def test_track_record_and_replay_a_real_run(tmp_path, one_deployment):
     assert doc["runs"][-1]["state"] == finals[-1]["state"]
     assert (tmp_path / "line.png").stat().st_size > 10000
     assert 80 <= doc["state_rate_hz"] <= 120
+
+
+def test_a_flood_is_dropped_and_counted_not_queued_without_bound(tmp_path, monkeypatch):
+    """Issue 22: a recorder fed 2.4 GB of statuses in 20 s peaked at 1.58 GB. What waits for
+    the writer is bounded (MAX_QUEUED_BYTES); beyond, messages are dropped and counted."""
+    import omniwheel.bridge.recording as recording
+
+    monkeypatch.setattr(recording, "MAX_QUEUED_BYTES", 1 << 20)
+    w = RecordingWriter(tmp_path / "flood.mcap", "r1")
+    big = json.dumps({"version": 1, "run": "a", "state": "tracking", "t": 1.0,
+                      "pad": "x" * 100_000}).encode()
+    import threading
+
+    gate = threading.Event()  # the writer is held while the flood comes
+    decode = w._decode
+    w._decode = lambda channel, payload: (gate.wait(), decode(channel, payload))[1]
+    for _ in range(200):  # 20 MB offered at once
+        w.put("status", big)
+    assert w._queued <= 1 << 20 and w.dropped.get("status:queue_full", 0) >= 189
+    gate.set()
+    w.close()
+    dropped = json.loads(read_recording(tmp_path / "flood.mcap").metadata["recorder"]["dropped"])
+    assert dropped.get("status:queue_full", 0) > 0

@@ -477,3 +477,30 @@ def test_the_secured_demo_writes_its_deployment_and_picks_its_scheme(tmp_path):
     init_deployment(tmp_path / "other", ids=["r2"])
     with pytest.raises(ValueError, match="drives robot r1"):
         secure_endpoint(str(tmp_path / "other"))
+
+
+def test_denials_cost_bounded_memory_and_log_whatever_a_peer_sends(tmp_path):
+    """Issue 22: 200,000 denied puts on ever new keys grew the router's count and log with
+    each key. Counted per identity and key pattern, at most MAX_ENTRIES of them; the log
+    rate-limited."""
+    import os as _os
+
+    log = DenialLog()
+    r, w = _os.pipe()
+    log._out = w
+    zid = "8d9a45ae887d6a54"
+    pre = "TRACE rx-0 ThreadId(08) zenoh::net::routing::interceptor::access_control: "
+    for k in range(20000):
+        log.feed(pre + f"Using cached result: {zid} is unauthorized to Put (ingress) on "
+                       f"omniwheel/r1/x{k}\n")
+        log.feed(pre + f"Using cached result: {zid} is unauthorized to Put (ingress) on "
+                       f"omniwheel/r{k}/setpoint\n")
+    _os.close(w)
+    with _os.fdopen(r) as f:
+        printed = f.read().splitlines()
+    snap = log.snapshot()
+    assert snap["denied"] == 40000 and sum(snap["by"].values()) == 40000
+    assert len(snap["by"]) <= DenialLog.MAX_ENTRIES + 1 and snap["by"]["other"] > 0
+    assert snap["by"][f"{zid} put on omniwheel/r1/**"] == 20000
+    assert len(json.dumps(snap)) < 64_000
+    assert len(printed) <= DenialLog.LINES + 1, len(printed)
