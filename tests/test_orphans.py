@@ -150,7 +150,10 @@ def test_nothing_outlives_a_deployment_during_a_hung_fatrop_solve(target, sig):
             assert len(planner) == 1, tree
             os.kill(planner[0], sig)
             # a dead service: up names it and stops the rest
-        up.wait(15)
+        code = up.wait(15)
+        if target == "planner":  # up names the service that died, and says it failed
+            said = up.stdout.read()  # --json: the error object
+            assert code == 4 and "planner exited" in json.loads(said)["error"]["message"], said
         try:
             _wait_for(lambda: not _alive(tree), 15, "every process gone")
         except AssertionError:
