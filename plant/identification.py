@@ -53,7 +53,7 @@ from omniwheel.plant.robot import Robot
 from omniwheel.plant.errors import OmniwheelError
 
 __all__ = ["Estimate", "Fit", "IdentificationError", "MAX_RELATIVE_STD", "MIN_DURATION",
-           "ODOMETRY_MATCH",
+           "MIN_INTERVALS", "MIN_MOTION", "ODOMETRY_MATCH", "PLAUSIBLE",
            "Measurements", "identify", "parameter_names"]
 
 #: s of samples a fit needs at least
@@ -63,6 +63,12 @@ MAX_RELATIVE_STD = 0.25
 #: RMS [m/s, rad/s] under which recorded velocities are taken for odometry: the wheel
 #: speeds' own noise puts measured velocities some 1e-2 away from odometry
 ODOMETRY_MATCH = 1e-4
+#: at least this many intervals between consecutive states (no lost state between) to fit
+MIN_INTERVALS = 100
+#: RMS body velocity [m/s, rad/s] under which a recording is of a robot that did not move
+MIN_MOTION = 1e-3
+#: magnitudes past which a sample is not a measurement of a robot (m/s or rad/s, rad/s, A)
+PLAUSIBLE = {"velocity": 100.0, "wheel_speed": 1e4, "wheel_current": 1e3}
 _SUBSTEPS = 4
 #: an interval longer than this many of the recording's median state periods spans a lost
 #: state, and is not used: a State carries the mean current over its own period only, so the
@@ -355,6 +361,23 @@ def _checked(robot: Robot, data: Measurements, fix_radius: bool):
                                   "and friction, cannot be told from the accelerations")
     if not (np.all(np.isfinite(X)) and np.all(np.isfinite(W)) and np.all(np.diff(t) > 0)):
         raise IdentificationError("the samples must be finite and in increasing time")
+    for name, values in (("velocity", X), ("wheel_speed", W), ("wheel_current", I)):
+        worst = np.unravel_index(np.argmax(np.abs(values)), values.shape)
+        if abs(values[worst]) > PLAUSIBLE[name]:
+            raise IdentificationError(
+                f"state {worst[0]} (t = {t[worst[0]]:.3f} s) has {name} {values[worst]:.3g}: "
+                f"not a measurement of a robot (above {PLAUSIBLE[name]:g} in magnitude)")
+    if np.sqrt(np.mean(X**2)) < MIN_MOTION:
+        raise IdentificationError("the recording does not excite any parameter: the robot "
+                                  "did not move (record an excitation run: omniwheel "
+                                  "identify excite)")
+    usable = np.diff(t) <= _gap(t)
+    if usable.sum() < MIN_INTERVALS or np.diff(t)[usable].sum() < MIN_DURATION:
+        raise IdentificationError(
+            f"only {int(usable.sum())} intervals ({np.diff(t)[usable].sum():.1f} s) between "
+            f"consecutive states without a lost state between them; at least "
+            f"{MIN_INTERVALS} and {MIN_DURATION:g} s needed (states were lost: record again "
+            "on a less busy machine)")
     if not fix_radius:
         # velocities computed from the wheel speeds with the file's radii (odometry) say
         # nothing of the radii: the fit would return the file's, looking determined

@@ -225,3 +225,31 @@ def test_refuses_what_it_cannot_fit(robot, manoeuvre):
         assert fit.estimates["rotor_inertia"].ci95 > full.estimates["rotor_inertia"].ci95
 
 
+
+
+def test_hostile_measurements_are_refused_by_name(robot, manoeuvre):
+    """Issue 22: 1e300 velocities or 1e30 currents (an SVD that did not converge), two
+    states 6 s apart (CasADi's "Degenerate map operation"), and a robot standing still with
+    exact zeros (refused as "odometry") were tracebacks or the wrong reason."""
+    data = excitation_run(robot, manoeuvre, true_robot(robot), seed=1)
+    fast = data.velocity.copy()
+    fast[42, 0] = 1e300
+    with pytest.raises(IdentificationError, match="state 42 .* velocity 1e\\+300"):
+        identify(robot, dataclasses.replace(data, velocity=fast))
+    amps = data.wheel_current.copy()
+    amps[7, 2] = 1e30
+    with pytest.raises(IdentificationError, match="state 7 .* wheel_current"):
+        identify(robot, dataclasses.replace(data, wheel_current=amps))
+    apart = Measurements(np.array([0.0, 6.0]), data.velocity[:2], data.wheel_speed[:2],
+                         data.wheel_current[:2])
+    with pytest.raises(IdentificationError, match="too short|intervals"):
+        identify(robot, apart)
+    sparse = Measurements(*(a[::100] for a in (data.t, data.velocity, data.wheel_speed,
+                                               data.wheel_current)))
+    with pytest.raises(IdentificationError, match="intervals"):
+        identify(robot, sparse)
+    k = 1000
+    zeros = Measurements(np.arange(k) * 0.01, np.zeros((k, 3)), np.zeros((k, 4)),
+                         np.zeros((k, 4)))
+    with pytest.raises(IdentificationError, match="did not move"):
+        identify(robot, zeros)
