@@ -37,6 +37,10 @@ class PlannerOptions:
     #: answers, in ``auto``): Fatrop can loop forever (``planner.fatrop_process``). None (the
     #: default): in this process, no deadline. The planner service sets it.
     fatrop_deadline: float | None = None
+    #: s: the wall time one plan may take, every solve and tightening together; a plan that
+    #: runs out is refused ``timeout``, saying what was tried. None (the default): no
+    #: budget. The planner service sets one (docs/protocol.md).
+    budget: float | None = None
 
     def __post_init__(self):
         if not 0 < self.supply_fraction <= 1:
@@ -45,6 +49,8 @@ class PlannerOptions:
             raise ValueError(f"speed_fraction must be in (0, 1], got {self.speed_fraction}")
         if self.solver not in ("auto", "ipopt", "fatrop"):
             raise ValueError(f"solver must be 'auto', 'ipopt' or 'fatrop', got {self.solver!r}")
+        if self.budget is not None and not self.budget > 0:
+            raise ValueError(f"budget must be positive seconds or None, got {self.budget!r}")
         if self.fatrop_deadline is not None and not self.fatrop_deadline > 0:
             raise ValueError(f"fatrop_deadline must be positive seconds or None, got "
                              f"{self.fatrop_deadline!r}")

@@ -89,6 +89,7 @@ class Planner:
         iterations, solve_time, build_time = 0, 0.0, 0.0
         with self._shape_lock(setup.shape):
             for attempt in range(TIGHTENINGS + 1):
+                self._within_budget(t_wall, attempt, iterations)
                 problem, solution, stats, built = self._solve(setup, limits,
                                                               warm or attempt > 0, backoff)
                 build_time += built
@@ -110,6 +111,17 @@ class Planner:
             extra["timing"] = path_timing(request, traj, setup)
         return Trajectory(traj.t, traj.pose, traj.velocity, traj.wheel_speed, traj.wheel_torque,
                           setup.status, tuple(setup.notes), stats, traj.control, extra)
+
+    def _within_budget(self, t_wall: float, attempt: int, iterations: int) -> None:
+        """Raise ``timeout`` when the plan's budget (``PlannerOptions.budget``) is spent."""
+        budget = self.options.budget
+        spent = time.perf_counter() - t_wall
+        if budget is not None and spent > budget:
+            raise PlanError("timeout", f"the plan ran out of its budget of {budget:g} s "
+                                       f"({spent:.1f} s: {attempt} solves, {iterations} "
+                                       "iterations, its limits still violated)" if attempt
+                            else f"the plan ran out of its budget of {budget:g} s before "
+                                 f"its first solve ({spent:.1f} s setting it up)")
 
     def initial_guess(self, request) -> tuple[np.ndarray, np.ndarray]:
         """The guess a cold solve of ``request`` starts from: node states (6, N+1) and phase
@@ -172,7 +184,8 @@ class Planner:
                 # cached (a compile of up to 20 s would outlast a client's patience)
                 fallback = self.options.solver == "auto" and takes(shape)
                 problem = Problem(shape, self.model, "ipopt",
-                                  ipopt_options(self.options.tol, self.options.max_iter, shape),
+                                  ipopt_options(self.options.tol, self.options.max_iter, shape,
+                                                self.options.budget),
                                   compile_missing=not fallback)
             problem.nlp.solver("cold")
         with self._lock:

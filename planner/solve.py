@@ -39,7 +39,8 @@ _INFEASIBLE = {"Infeasible_Problem_Detected"}
 TIGHTENINGS = 3
 
 
-def ipopt_options(tol: float, max_iter: int, shape: Shape) -> dict:
+def ipopt_options(tol: float, max_iter: int, shape: Shape,
+                  max_wall_time: float | None = None) -> dict:
     """IPOPT settings, measured on the benchmark problems (BENCHMARKS.md): the monotone
     barrier update takes a third fewer iterations than the adaptive default, from mu = 1e-2
     for minimum-time and energy problems and from 1e-4 for tracking (45 -> 23 iterations on
@@ -52,6 +53,8 @@ def ipopt_options(tol: float, max_iter: int, shape: Shape) -> dict:
             "ipopt.mu_strategy": "monotone",
             "ipopt.mu_init": 1e-4 if shape.objective == "track" else 1e-2,
             "ipopt.linear_solver": "mumps"}
+    if max_wall_time is not None:  # the plan's budget (PlannerOptions.budget)
+        base["ipopt.max_wall_time"] = float(max_wall_time)
     warm = dict(base)
     warm.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-5,
                  "ipopt.warm_start_bound_push": 1e-7, "ipopt.warm_start_mult_bound_push": 1e-7,
@@ -144,6 +147,9 @@ class Solver:
         if status in _INFEASIBLE:
             raise PlanError("infeasible", "no trajectory keeps every limit and constraint "
                                           f"(IPOPT: {status})")
+        if status == "Maximum_WallTime_Exceeded":
+            raise PlanError("timeout", f"IPOPT ran out of the plan's budget after "
+                                       f"{st.get('iter_count', 0)} iterations")
         if status not in _SUCCESS:
             raise PlanError("solver_failed", f"the solver stopped with {status} after "
                                              f"{st.get('iter_count', 0)} iterations")

@@ -166,3 +166,41 @@ def test_nothing_outlives_a_deployment_during_a_hung_fatrop_solve(target, sig):
         for pid in _alive([*tree, *_descendants(up.pid)]):  # what a failure left behind
             os.kill(pid, signal.SIGKILL)
         up.wait(10)
+
+
+def test_a_request_that_waited_past_its_senders_patience_is_not_planned(monkeypatch,
+                                                                         robot):
+    """Issue 22: requests whose sender had given up were still solved, and kept the workers
+    from the next ones. One that waited in the queue past QUEUE_WAIT is answered
+    ``timeout`` unsolved (here behind a hung Fatrop solve, which holds the one worker)."""
+    import zenoh
+
+    import omniwheel.bridge.services.planner_node as node_module
+    from omniwheel.bridge.demo import free_endpoint
+    from omniwheel.bridge.services.planner_node import PlannerNode
+    from omniwheel.bridge.transport.net import zenoh_config
+    from omniwheel.bridge.wire.keys import Keys
+
+    monkeypatch.setattr(node_module, "QUEUE_WAIT", 1.0)
+    endpoint = free_endpoint()
+    with zenoh.open(zenoh_config(listen=[endpoint], mode="router")) as hub, \
+            zenoh.open(zenoh_config([endpoint], mode="client")) as client:
+        node = PlannerNode(hub, robot, "r1", workers=1)
+        try:
+            replies = {}
+
+            def ask(name, request):
+                for r in client.get(Keys("r1").plan, payload=json.dumps(request),
+                                    timeout=120.0):
+                    replies[name] = r.ok is not None or json.loads(r.err.payload.to_string())
+
+            hang = threading.Thread(target=ask, args=("hang", HANG))
+            hang.start()
+            time.sleep(0.5)  # the hang is the worker's
+            ask("late", {"task": {"type": "pose", "goal": [0.5, 0.0, 0.0]}})
+            hang.join(120)
+        finally:
+            node.close()
+    assert replies["late"]["error"]["code"] == "timeout", replies
+    assert "queue" in replies["late"]["error"]["message"]
+    assert node.stats["abandoned"] == 1

@@ -115,3 +115,18 @@ def test_request_json_round_trip():
                          "obstacles": [{"type": "circle", "center": [0.5, 0.5], "radius": 0.1}],
                          "limits": {"wheel_speed": 20}, "dt": 0.02})
     assert parse_request(json.dumps(req.to_json())) == req
+
+
+def test_a_plan_past_its_budget_is_refused_timeout(robot):
+    """Issue 22: a plan has a compute budget (PlannerOptions.budget); one that runs out is
+    answered ``timeout``, saying what was tried, never solved on and on."""
+    from omniwheel.planner import PlanError, Planner, PlannerOptions
+
+    planner = Planner(robot, PlannerOptions(solver="ipopt", budget=0.05))
+    request = {"task": {"type": "pose", "goal": [2.0, 0.5, 1.0]}, "intervals": 400,
+               "obstacles": [{"center": [1.0, 0.2], "radius": 0.25}]}
+    with pytest.raises(PlanError) as info:
+        planner.plan(request)
+    assert info.value.code == "timeout" and "budget" in info.value.message
+    with pytest.raises(ValueError, match="budget"):
+        PlannerOptions(budget=0.0)

@@ -29,6 +29,12 @@ log = logging.getLogger(__name__)
 
 MAX_REQUEST_BYTES = 4 << 20  # a request larger than 4 MiB is refused unread
 FATROP_DEADLINE = 5.0  # s a Fatrop solve may take in the service before IPOPT takes over
+#: s of wall time one plan may take in the service, every solve together
+#: (``PlannerOptions.budget``): then it is answered ``timeout``
+PLAN_BUDGET = 20.0
+#: s a request may wait in the queue: one that waited longer is answered ``timeout``
+#: unsolved (its sender, whose own wait is 30 s, has given up or soon will)
+QUEUE_WAIT = 20.0
 
 
 class PlannerNode:
@@ -43,7 +49,8 @@ class PlannerNode:
         self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
         self._stop = threading.Event()
         self._lock = threading.Lock()
-        self.stats: dict[str, Any] = {"received": 0, "answered": 0, "errors": {}, "busy": 0}
+        self.stats: dict[str, Any] = {"received": 0, "answered": 0, "errors": {}, "busy": 0,
+                                      "abandoned": 0}
         self._workers = [threading.Thread(target=self._work, name=f"planner-{i}", daemon=True)
                          for i in range(workers)]
         for w in self._workers:
@@ -76,13 +83,20 @@ class PlannerNode:
 
     def _work(self) -> None:
         # Fatrop in a child process with a deadline: a service must answer (planner.fatrop_process)
-        planner = Planner(self.robot, PlannerOptions(fatrop_deadline=FATROP_DEADLINE))
+        planner = Planner(self.robot, PlannerOptions(fatrop_deadline=FATROP_DEADLINE,
+                                                     budget=PLAN_BUDGET))
         while not self._stop.is_set():
             try:
-                query, _ = self._queue.get(timeout=0.2)
+                query, queued_at = self._queue.get(timeout=0.2)
             except queue.Empty:
                 continue
             try:
+                waited = time.monotonic() - queued_at
+                if waited > QUEUE_WAIT:
+                    self._count("abandoned")
+                    reply_error(query, "timeout", f"waited {waited:.0f} s in the planner's "
+                                                  "queue (it was busy): not planned")
+                    continue
                 self._serve(planner, query)
             finally:
                 try:
