@@ -173,14 +173,17 @@ def latest_state(session: zenoh.Session, keys: Keys, wheels: int, timeout: float
     return box["state"]
 
 
-def request_plan(session, keys: Keys, request: dict, timeout: float = 30.0) -> Trajectory:
-    """Ask the planner on ``keys.plan`` for ``request`` (a PlanRequest object); raises
-    :class:`planner.PlanError` with the planner's code, or ``timeout`` when none answered."""
+def request_plan(session, keys: Keys, request: dict, timeout: float = 30.0,
+                 key: str | None = None) -> Trajectory:
+    """Ask the planner on ``key`` (default ``keys.plan``) for ``request`` (a PlanRequest
+    object); raises :class:`planner.PlanError` with the planner's code, or ``timeout`` when
+    none answered."""
     started = time.monotonic()
-    reply = first_reply(session, keys.plan, json.dumps(request).encode(), timeout)
+    key = key or keys.plan
+    reply = first_reply(session, key, json.dumps(request).encode(), timeout)
     if reply is None:
         waited = time.monotonic() - started
-        raise PlanError("timeout", f"no planner answered on {keys.plan}"
+        raise PlanError("timeout", f"no planner answered on {key}"
                         + (f" within {timeout:g} s" if waited >= timeout - 0.5 else
                            f" (no planner serves it: asked for {waited:.1f} s)"))
     if reply.ok is not None:

@@ -204,3 +204,42 @@ def test_a_request_that_waited_past_its_senders_patience_is_not_planned(monkeypa
     assert replies["late"]["error"]["code"] == "timeout", replies
     assert "queue" in replies["late"]["error"]["message"]
     assert node.stats["abandoned"] == 1
+
+
+def test_the_mpcs_lane_is_served_while_one_off_requests_fill_the_queue(robot):
+    """Issue 22: the MPCs' own plan requests (``plan/mpc``) are never queued behind one-off
+    work: with the one worker held by a hung Fatrop solve and the queue full (a third
+    request answered ``busy``), a plan asked on the MPCs' lane is planned."""
+    import zenoh
+
+    from omniwheel.bridge.demo import free_endpoint
+    from omniwheel.bridge.services.planner_node import PlannerNode
+    from omniwheel.bridge.transport.net import zenoh_config
+    from omniwheel.bridge.wire.keys import Keys
+
+    endpoint = free_endpoint()
+    keys = Keys("r1")
+    small = {"task": {"type": "pose", "goal": [0.5, 0.0, 0.0]}}
+    with zenoh.open(zenoh_config(listen=[endpoint], mode="router")) as hub, \
+            zenoh.open(zenoh_config([endpoint], mode="client")) as client:
+        node = PlannerNode(hub, robot, "r1", workers=1, queue_size=1)
+        try:
+            def ask(key, request, timeout=120.0):
+                for r in client.get(key, payload=json.dumps(request), timeout=timeout):
+                    return "ok" if r.ok is not None else \
+                        json.loads(r.err.payload.to_string())["error"]["code"]
+                return None
+
+            held = [threading.Thread(target=ask, args=(keys.plan, HANG)),
+                    threading.Thread(target=ask, args=(keys.plan, small))]
+            held[0].start()
+            _wait_for(lambda: node.stats["received"] >= 1 and node._queue.qsize() == 0, 30,
+                      "the hang taken by the worker")
+            held[1].start()
+            _wait_for(lambda: node._queue.qsize() == 1, 30, "the queue full")
+            assert ask(keys.plan, small, 30.0) == "busy"
+            assert ask(keys.plan_mpc, small) == "ok"
+            for t in held:
+                t.join(120)
+        finally:
+            node.close()

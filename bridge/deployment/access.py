@@ -98,7 +98,7 @@ ROLES: dict[str, dict] = {
             "declare_subscriber": ["{r}/state"],
             "declare_queryable": ["{r}/track", "{r}/stats/mpc"],
             "reply": ["{r}/track", "{r}/stats/mpc"],
-            "query": ["{r}/plan"],
+            "query": ["{r}/plan", "{r}/plan/mpc"],
             "liveliness_token": ["{r}/alive/mpc"],
             "declare_liveliness_subscriber": ["{r}/alive/**"],
             "liveliness_query": ["{r}/alive/**"],
@@ -106,9 +106,9 @@ ROLES: dict[str, dict] = {
         "receive": {
             "put": ["{r}/state"],
             "query": ["{r}/track", "{r}/stats/mpc"],
-            "reply": ["{r}/plan"],
+            "reply": ["{r}/plan", "{r}/plan/mpc"],
             "declare_subscriber": ["{r}/setpoint", "{r}/status"],
-            "declare_queryable": ["{r}/plan"],
+            "declare_queryable": ["{r}/plan", "{r}/plan/mpc"],
             "liveliness_token": ["{r}/alive/**"],
         },
     },
@@ -116,12 +116,12 @@ ROLES: dict[str, dict] = {
         "bound": False,
         "doc": "answers plan queries (for every robot: planning moves no wheel)",
         "send": {
-            "declare_queryable": ["*/plan", "*/stats/planner"],
-            "reply": ["*/plan", "*/stats/planner"],
+            "declare_queryable": ["*/plan", "*/plan/mpc", "*/stats/planner"],
+            "reply": ["*/plan", "*/plan/mpc", "*/stats/planner"],
             "liveliness_token": ["*/alive/planner"],
         },
         "receive": {
-            "query": ["*/plan", "*/stats/planner"],
+            "query": ["*/plan", "*/plan/mpc", "*/stats/planner"],
         },
     },
     "operator": {

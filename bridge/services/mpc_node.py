@@ -336,7 +336,9 @@ class MpcNode:
             err.field = f"plan.{err.field}" if err.field else "plan"
             raise
         try:
-            return request_plan(self.session, self.keys, plan, self.plan_timeout)
+            # the MPCs' lane: never queued behind one-off plan requests
+            return request_plan(self.session, self.keys, plan, self.plan_timeout,
+                                self.keys.plan_mpc)
         except PlanError as err:
             if err.field:  # the planner names a field of the PlanRequest: here it is in "plan"
                 err.field = f"plan.{err.field}"

@@ -35,6 +35,7 @@ PLAN_BUDGET = 20.0
 #: s a request may wait in the queue: one that waited longer is answered ``timeout``
 #: unsolved (its sender, whose own wait is 30 s, has given up or soon will)
 QUEUE_WAIT = 20.0
+MPC_QUEUE = 32  # the MPCs' plan requests waiting, at most
 
 
 class PlannerNode:
@@ -47,15 +48,21 @@ class PlannerNode:
         self.robot = robot
         self.keys = Keys(robot_id, prefix)
         self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        #: the MPCs' plan requests (``keys.plan_mpc``), served by a worker of their own
+        self._urgent: queue.Queue = queue.Queue(maxsize=MPC_QUEUE)
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self.stats: dict[str, Any] = {"received": 0, "answered": 0, "errors": {}, "busy": 0,
                                       "abandoned": 0}
-        self._workers = [threading.Thread(target=self._work, name=f"planner-{i}", daemon=True)
+        self._workers = [threading.Thread(target=self._work, args=(self._queue,),
+                                          name=f"planner-{i}", daemon=True)
                          for i in range(workers)]
+        self._workers.append(threading.Thread(target=self._work, args=(self._urgent,),
+                                              name="planner-mpc", daemon=True))
         for w in self._workers:
             w.start()
         self._queryable = session.declare_queryable(self.keys.plan, self._on_query)
+        self._mpc_queryable = session.declare_queryable(self.keys.plan_mpc, self._on_mpc_query)
         self._stats_q = session.declare_queryable(self.keys.stats("planner"), self._on_stats)
         self._token = session.liveliness().declare_token(self.keys.alive("planner"))
 
@@ -66,28 +73,32 @@ class PlannerNode:
             else:
                 self.stats[key][sub] = self.stats[key].get(sub, 0) + 1
 
-    def _on_query(self, query) -> None:
+    def _on_query(self, query, lane: queue.Queue | None = None) -> None:
         self._count("received")
         try:
-            self._queue.put_nowait((query, time.monotonic()))
+            (lane or self._queue).put_nowait((query, time.monotonic()))
         except queue.Full:
             self._count("busy")
             reply_error(query, "busy", "the planner's queue is full; try again")
             query.drop()
 
+    def _on_mpc_query(self, query) -> None:
+        self._on_query(query, self._urgent)
+
     def _on_stats(self, query) -> None:
         with self._lock:
-            doc = {"role": "planner", "queued": self._queue.qsize(), **json.loads(
+            doc = {"role": "planner", "queued": self._queue.qsize(),
+                   "queued_mpc": self._urgent.qsize(), **json.loads(
                 json.dumps(self.stats))}
         reply_json(query, self.keys.stats("planner"), doc)
 
-    def _work(self) -> None:
+    def _work(self, lane: queue.Queue) -> None:
         # Fatrop in a child process with a deadline: a service must answer (planner.fatrop_process)
         planner = Planner(self.robot, PlannerOptions(fatrop_deadline=FATROP_DEADLINE,
                                                      budget=PLAN_BUDGET))
         while not self._stop.is_set():
             try:
-                query, queued_at = self._queue.get(timeout=0.2)
+                query, queued_at = lane.get(timeout=0.2)
             except queue.Empty:
                 continue
             try:
@@ -126,7 +137,7 @@ class PlannerNode:
     def close(self) -> None:
         """Stop taking requests and undeclare everything."""
         self._stop.set()
-        for entity in (self._token, self._queryable, self._stats_q):
+        for entity in (self._token, self._queryable, self._mpc_queryable, self._stats_q):
             try:
                 entity.undeclare()
             except Exception:

@@ -45,6 +45,9 @@ class Keys:
     setpoint = property(lambda self: self._k("setpoint"))
     state = property(lambda self: self._k("state"))
     pose = property(lambda self: self._k("pose"))  # extension: external pose source
+    #: extension: the MPCs' own plan requests, served before one-off ones (only the
+    #: controller role may ask there in a secured deployment)
+    plan_mpc = property(lambda self: self._k("plan/mpc"))
 
     def alive(self, role: str) -> str:
         """The liveliness token of ``role`` (plant, mpc, planner, ...)."""
