@@ -36,6 +36,7 @@ PLAN_BUDGET = 20.0
 #: unsolved (its sender, whose own wait is 30 s, has given up or soon will)
 QUEUE_WAIT = 20.0
 MPC_QUEUE = 32  # the MPCs' plan requests waiting, at most
+MPC_GRACE = 0.1  # s an MPC's plan request waits for a worker before the MPCs' own takes it
 
 
 class PlannerNode:
@@ -48,16 +49,17 @@ class PlannerNode:
         self.robot = robot
         self.keys = Keys(robot_id, prefix)
         self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
-        #: the MPCs' plan requests (``keys.plan_mpc``), served by a worker of their own
+        #: the MPCs' plan requests (``keys.plan_mpc``): every worker takes them first, and a
+        #: worker of their own when the others are all busy
         self._urgent: queue.Queue = queue.Queue(maxsize=MPC_QUEUE)
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self.stats: dict[str, Any] = {"received": 0, "answered": 0, "errors": {}, "busy": 0,
                                       "abandoned": 0}
-        self._workers = [threading.Thread(target=self._work, args=(self._queue,),
+        self._workers = [threading.Thread(target=self._work, args=(self._next,),
                                           name=f"planner-{i}", daemon=True)
                          for i in range(workers)]
-        self._workers.append(threading.Thread(target=self._work, args=(self._urgent,),
+        self._workers.append(threading.Thread(target=self._work, args=(self._next_urgent,),
                                               name="planner-mpc", daemon=True))
         for w in self._workers:
             w.start()
@@ -92,15 +94,40 @@ class PlannerNode:
                 json.dumps(self.stats))}
         reply_json(query, self.keys.stats("planner"), doc)
 
-    def _work(self, lane: queue.Queue) -> None:
+    def _next(self):
+        """A worker's next request: the MPCs' lane first, then the one-off requests."""
+        try:
+            return self._urgent.get_nowait()
+        except queue.Empty:
+            pass
+        try:
+            return self._queue.get(timeout=0.05)
+        except queue.Empty:
+            return None
+
+    def _next_urgent(self):
+        """The MPCs' worker's next request: one of the lane's that no other worker took
+        within ``MPC_GRACE`` (all busy). The others have planned the shapes before (their
+        problems built, warm); this one steps in when they cannot."""
+        with self._urgent.mutex:
+            waiting = self._urgent.queue[0][1] if self._urgent.queue else None
+        if waiting is None or time.monotonic() - waiting < MPC_GRACE:
+            time.sleep(0.02)
+            return None
+        try:
+            return self._urgent.get_nowait()
+        except queue.Empty:
+            return None
+
+    def _work(self, take) -> None:
         # Fatrop in a child process with a deadline: a service must answer (planner.fatrop_process)
         planner = Planner(self.robot, PlannerOptions(fatrop_deadline=FATROP_DEADLINE,
                                                      budget=PLAN_BUDGET))
         while not self._stop.is_set():
-            try:
-                query, queued_at = lane.get(timeout=0.2)
-            except queue.Empty:
+            item = take()
+            if item is None:
                 continue
+            query, queued_at = item
             try:
                 waited = time.monotonic() - queued_at
                 if waited > QUEUE_WAIT:
