@@ -142,15 +142,18 @@ def orphans_once() -> dict:
     while _alive(tree) and time.monotonic() - t0 < 30:
         time.sleep(0.02)
     left = _alive(tree)
+    took = time.monotonic() - t0
     for pid in left:
         os.kill(pid, signal.SIGKILL)
-    return {"ok": not left, "s": time.monotonic() - t0, "processes": len(tree)}
+    return {"ok": not left, "s": took, "processes": len(tree),
+            "left": [tree[p][:70] for p in left]}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--tries", type=int, default=10)
     ap.add_argument("--busy", type=int, default=0, help="CPU-bound processes beside it")
+    ap.add_argument("--only", nargs="*", choices=["mpc_kill", "router_restart", "orphans"])
     args = ap.parse_args()
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
             for _ in range(args.busy)]
@@ -158,6 +161,8 @@ def main() -> None:
     try:
         for name, once in (("mpc_kill", mpc_kill_once), ("router_restart", router_restart_once),
                            ("orphans", orphans_once)):
+            if args.only and name not in args.only:
+                continue
             rows = []
             for k in range(args.tries):
                 rows.append(once())
