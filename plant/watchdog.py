@@ -119,6 +119,8 @@ class Watchdog:
         self._command = np.zeros(n)
         self._engaged = True
         self._stop_floor: tuple[float | None, int | None, float] | None = None  # stamp, seq, at
+        #: the last setpoint taken: its arrival on this clock, stamp and seq (None before)
+        self.last_taken: dict | None = None
         self.expirations = 0
         self.counts: Counter = Counter()
         self.ages: deque = deque(maxlen=200)  # s, arrival minus stamp of accepted setpoints
@@ -160,6 +162,7 @@ class Watchdog:
             if len(rows) > 1:
                 until = min(until, origin + len(rows) * step)
             self._hold = _Hold(rows, step, now, origin, until, seq, stamp)
+            self.last_taken = {"arrival": now, "stamp": stamp, "seq": seq, "until": until}
             self.counts["accepted"] += 1
             return None
 

@@ -14,7 +14,7 @@ import zenoh
 from omniwheel.bridge.client import latest_state, request_plan, track
 from omniwheel.bridge.wire.codec import decode_state
 from omniwheel.mpc.controller import SEQUENCE_ROWS
-from omniwheel.bridge.transport.net import Keys, payload_bytes, zenoh_config
+from omniwheel.bridge.transport.net import Keys, first_reply, payload_bytes, zenoh_config
 from omniwheel.bridge.services.processes import wait_alive
 from omniwheel.bridge.transport.relay import LossyRelay
 from omniwheel.plant.model import Model
@@ -100,10 +100,13 @@ def test_kill_9_the_mpc_and_the_wheels_rest_within_ttl_plus_ramp(deployment, rob
     expired = log.wait(lambda s: s.stamp > moving.stamp and s.expired, 30.0)
     sp_sub.undeclare()
     assert expired is not None
-    last = max(t for t in stamps if t < expired.stamp)
-    # the plant may have taken one more setpoint than the wire showed here (0.02 s later),
-    # and it flags the expiry at its next State (0.01 s)
-    assert expired.stamp - last <= ttl + 0.02 + 0.01, (expired.stamp, last)
+    # the last setpoint the plant took, by its own record (the wire may drop setpoints to a
+    # loaded observer: they are sent best effort): held at most its rows' 0.3 s from its
+    # stamp; the first PID tick at or past that (5 ms) is flagged in the next State (10 ms)
+    taken = json.loads(first_reply(session, keys.stats("plant"), None, 5.0).ok.payload
+                       .to_bytes())["last_setpoint"]
+    assert taken["until"] <= taken["stamp"] + ttl + 1e-6
+    assert expired.stamp - taken["until"] <= 0.005 + 0.01 + 1e-6, (expired.stamp, taken)
     rest = log.wait(lambda s: s.stamp > expired.stamp and at_rest(s), 30.0)
     assert rest is not None
     # then the torque-limited ramp of the setpoints, which the PID-controlled wheels follow

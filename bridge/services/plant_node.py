@@ -90,6 +90,7 @@ class PlantNode:
                "published": self.published, "watchdog_expirations": self.watchdog.expirations,
                "seq_jumps": self.watchdog.counts["seq_jump"],
                "setpoint_age": self.watchdog.age(),
+               "last_setpoint": self.watchdog.last_taken,
                "behind_max": self.behind_max, "behind_ticks": self.behind_ticks,
                **self.counter.snapshot()}
         reply_json(query, self.keys.stats("plant"), doc)
