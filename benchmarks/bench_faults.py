@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -66,7 +67,10 @@ def _wait_tracking(session, keys, timeout=60.0) -> bool:
         sub.undeclare()
 
 
-def mpc_kill_once() -> dict:
+@contextlib.contextmanager
+def _a_run():
+    """A fresh deployment, a client session and `omniwheel track` 1 s into its run: yields
+    (supervisor, session, the track process), or None when the run did not start."""
     sup = Supervisor(free_endpoint())
     sup.start()
     session = sup.client()
@@ -74,14 +78,23 @@ def mpc_kill_once() -> dict:
         proc = _track(sup.endpoint)
         if not _wait_tracking(session, Keys("r1")):
             proc.kill()
+            yield None
+        else:
+            yield sup, session, proc
+    finally:
+        session.close()
+        sup.stop()
+
+
+def mpc_kill_once() -> dict:
+    with _a_run() as running:
+        if running is None:
             return {"ok": False, "why": "no run"}
+        sup, _, proc = running
         t0 = time.monotonic()
         sup.children["mpc-r1"].send_signal(signal.SIGKILL)
         out, _ = proc.communicate(timeout=120)
         took = time.monotonic() - t0
-    finally:
-        session.close()
-        sup.stop()
     try:
         reason = json.loads(out).get("reason", "")
     except (ValueError, AttributeError):
@@ -91,14 +104,10 @@ def mpc_kill_once() -> dict:
 
 
 def router_restart_once() -> dict:
-    sup = Supervisor(free_endpoint())
-    sup.start()
-    session = sup.client()
-    try:
-        proc = _track(sup.endpoint)
-        if not _wait_tracking(session, Keys("r1")):
-            proc.kill()
+    with _a_run() as running:
+        if running is None:
             return {"ok": False, "why": "no run"}
+        sup, session, proc = running
         router = sup.children["router"]
         router.send_signal(signal.SIGKILL)
         router.wait()
@@ -113,9 +122,6 @@ def router_restart_once() -> dict:
             kept = run_outcome(session, Keys("r1"), final.get("run", ""))
             if kept is not None:
                 break
-    finally:
-        session.close()
-        sup.stop()
     real = kept is not None and final.get("state") == kept.get("state") \
         and final.get("reason") == kept.get("reason")
     return {"ok": real, "s": took, "exit": proc.returncode, "state": final.get("state"),
