@@ -177,10 +177,21 @@ def request_plan(session, keys: Keys, request: dict, timeout: float = 30.0,
                  key: str | None = None) -> Trajectory:
     """Ask the planner on ``key`` (default ``keys.plan``) for ``request`` (a PlanRequest
     object); raises :class:`planner.PlanError` with the planner's code, or ``timeout`` when
-    none answered."""
+    none answered. The request tells the planner how long this client waits (``budget``,
+    unless it sets one) and names a liveliness token held while it waits (``client``): a
+    plan this client stops waiting for (timed out, interrupted, killed) is stopped."""
     started = time.monotonic()
     key = key or keys.plan
-    reply = first_reply(session, key, json.dumps(request).encode(), timeout)
+    request = {"budget": min(timeout, 3600.0), **request}
+    token = None
+    if "client" not in request:
+        request["client"] = keys.client(uuid.uuid4().hex[:16])
+        token = session.liveliness().declare_token(request["client"])
+    try:
+        reply = first_reply(session, key, json.dumps(request).encode(), timeout)
+    finally:
+        if token is not None:
+            token.undeclare()
     if reply is None:
         waited = time.monotonic() - started
         raise PlanError("timeout", f"no planner answered on {key}"

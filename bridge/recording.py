@@ -41,9 +41,9 @@ from omniwheel.bridge.wire.keys import Keys
 from omniwheel import __version__
 from omniwheel.plant.errors import OmniwheelError
 
-__all__ = ["FLUSH_PERIOD", "RECORDER_NICE", "Recorder", "Recording", "RecordingError",
-           "RecordingWriter", "MAX_QUEUED_BYTES", "plot_recording", "read_recording",
-           "yield_to_control"]
+__all__ = ["FLUSH_PERIOD", "Keep", "MAX_QUEUED_BYTES", "PLOT_KEEP", "RECORDER_NICE",
+           "Recorder", "Recording", "RecordingError", "RecordingWriter", "plot_recording",
+           "read_recording", "yield_to_control"]
 
 #: niceness a recording process adds to its own: a control loop on the same cores goes first
 RECORDER_NICE = 5
@@ -284,12 +284,68 @@ class Recorder:
 # ----------------------------------------------------------------------------- reading
 
 
+@dataclass(frozen=True)
+class Keep:
+    """Which messages of a channel a reading keeps (:func:`read_recording`): every one up to
+    ``most``, then evenly over the whole file, in runs of ``run`` consecutive messages (every
+    second run, then every fourth, ...: the memory stays bounded whatever the file's length);
+    or only the ``last`` ones. ``Keep()``: every message."""
+
+    most: int | None = None
+    run: int = 1
+    last: int | None = None
+
+
+#: what ``omniwheel replay --plot`` keeps of a recording: some 20,000 points per stream
+PLOT_KEEP = {"state": Keep(20_000), "setpoint": Keep(20_000), "status": Keep(20_000),
+             "plan": Keep(last=1), "track": Keep(last=1_000)}
+MAX_RUNS = 1_000  # final statuses a summary lists (the count of the rest is given)
+
+
+class _Kept(list):
+    """A channel's kept messages (a list of (log time, message)) under a :class:`Keep`."""
+
+    def __init__(self, keep: Keep):
+        super().__init__()
+        self.keep = keep
+        self.stride = 1  # runs: every ``stride``-th is kept
+        self._index: list[int] = []  # of each kept message, when thinning
+        self.seen = 0
+
+    def add(self, item) -> None:
+        """Offer the next message of the channel."""
+        k, keep = self.seen, self.keep
+        self.seen += 1
+        if keep.last is not None:
+            self.append(item)
+            if len(self) > keep.last:
+                del self[0]
+            return
+        if keep.most is None:
+            self.append(item)
+            return
+        if (k // keep.run) % self.stride:
+            return
+        self.append(item)
+        self._index.append(k)
+        if len(self) > keep.most:  # keep every second run of those kept, from now on too
+            self.stride *= 2
+            kept = [(i, m) for i, m in zip(self._index, self)
+                    if (i // keep.run) % self.stride == 0]
+            self[:] = [m for _, m in kept]
+            self._index = [i for i, _ in kept]
+
+
 @dataclass
 class Recording:
     """What a recording holds: per channel, the messages in arrival order.
 
     messages : channel (``state``, ``setpoint``, ``status``, ``plan``, ``track``) -> list of
-        (log_time [s since the epoch], message dict)
+        (log_time [s since the epoch], message dict): every one, or those a :class:`Keep`
+        kept; counts : every well-formed message read, by channel; spans : channel ->
+        [first, last] log time [s]; finals : the runs' final statuses (at most
+        :data:`MAX_RUNS`; ``more_runs``: how many more); thinned : channel -> the stride of
+        runs kept (every stride-th), where a :class:`Keep` thinned it
     robot_id : from the file's metadata; metadata : the ``omniwheel`` and ``recorder``
         metadata records; complete : whole and undamaged (False when it was cut short, a
         crash, or any part failed its check); damage : what failed (each a dict: ``what``,
@@ -302,10 +358,20 @@ class Recording:
     metadata: dict[str, dict] = field(default_factory=dict)
     complete: bool = False
     damage: list[dict] = field(default_factory=list)
+    counts: dict[str, int] = field(default_factory=dict)
+    spans: dict[str, list] = field(default_factory=dict)
+    finals: list[dict] = field(default_factory=list)
+    more_runs: int = 0
+
+    @property
+    def thinned(self) -> dict[str, int]:
+        """Channel -> stride, for the channels a :class:`Keep` thinned."""
+        return {c: m.stride for c, m in self.messages.items()
+                if isinstance(m, _Kept) and m.stride > 1}
 
     def count(self, channel: str) -> int:
-        """The number of messages on ``channel``."""
-        return len(self.messages.get(channel, []))
+        """The number of well-formed messages on ``channel`` (kept or not)."""
+        return self.counts.get(channel, 0)
 
     def _rows(self, channel: str) -> tuple[np.ndarray, list[dict]]:
         """Arrival times [s] and messages of ``channel``; RecordingError if it has none."""
@@ -315,7 +381,7 @@ class Recording:
         return np.array([t for t, _ in rows]), [d for _, d in rows]
 
     def states(self) -> dict[str, np.ndarray]:
-        """The states as arrays: t (robot clock) [s], received [s], pose (k, 3),
+        """The states kept as arrays: t (robot clock) [s], received [s], pose (k, 3),
         velocity (k, 3), wheel_speed (k, n), wheel_current (k, n; NaN where not measured),
         flags (k,)."""
         received, docs = self._rows("state")
@@ -328,7 +394,7 @@ class Recording:
                 "flags": np.array([d["flags"] for d in docs], int)}
 
     def setpoints(self) -> dict[str, np.ndarray]:
-        """The setpoints as arrays: t (stamp) [s], received [s], wheel_speed (k, n),
+        """The setpoints kept as arrays: t (stamp) [s], received [s], wheel_speed (k, n),
         ttl (k,), flags (k,)."""
         received, docs = self._rows("setpoint")
         return {"t": np.array([d["stamp"] for d in docs]), "received": received,
@@ -339,28 +405,34 @@ class Recording:
     def summary(self) -> dict:
         """The file, robot, whether it is complete, message counts and time span, as JSON."""
         out = {"file": str(self.path), "robot_id": self.robot_id, "complete": self.complete,
-               "damage": list(self.damage),
-               "messages": {c: len(m) for c, m in self.messages.items()}}
+               "damage": list(self.damage), "messages": dict(self.counts)}
         for channel in ("state", "setpoint"):
-            rows = self.messages.get(channel, [])
-            if len(rows) > 1:
-                span = rows[-1][0] - rows[0][0]
-                out[f"{channel}_span_s"] = span
-                out[f"{channel}_rate_hz"] = (len(rows) - 1) / span if span > 0 else None
-        finals = [d for _, d in self.messages.get("status", [])
-                  if d.get("state") in ("done", "aborted", "degraded")]
+            count, span = self.counts.get(channel, 0), self.spans.get(channel)
+            if count > 1 and span is not None:
+                out[f"{channel}_span_s"] = span[1] - span[0]
+                out[f"{channel}_rate_hz"] = ((count - 1) / (span[1] - span[0])
+                                             if span[1] > span[0] else None)
         out["runs"] = [{k: d.get(k) for k in ("run", "state", "reason", "rms_position_error",
-                                              "max_heading_error")} for d in finals]
+                                              "max_heading_error")} for d in self.finals]
+        if self.more_runs:
+            out["more_runs"] = self.more_runs
+        if self.thinned:
+            out["thinned"] = self.thinned
         return out
 
 
-def read_recording(path: str | Path) -> Recording:
+def read_recording(path: str | Path, keep: dict[str, Keep] | None = None) -> Recording:
     """Read an omniwheel MCAP recording, also one cut short (a crash, a full disk) or
     damaged: every whole message up to the cut, every chunk that passes its CRC. What was
     lost or failed a check is in ``damage`` (a chunk whose CRC fails: its time range and
     message count; a message that is not what its channel holds; the data section's CRC),
     and such a recording is not ``complete``. RecordingError names what is wrong with a
-    file that is not one."""
+    file that is not one.
+
+    The file is read as a stream, one chunk at a time. ``keep``: which messages to keep, by
+    channel (a channel not named is counted, its runs' ends listed, nothing kept): with
+    bounded :class:`Keep` s the memory is bounded whatever the file's length. None (the
+    default): every message of every channel."""
     from mcap.stream_reader import StreamReader
 
     path = Path(path)
@@ -368,7 +440,9 @@ def read_recording(path: str | Path) -> Recording:
         stream = open(path, "rb")
     except OSError as exc:
         raise RecordingError(f"cannot read {path}: {exc.strerror}") from None
-    rec = Recording(path, robot_id="", messages={name: [] for name in SCHEMAS})
+    keep = {name: Keep() for name in SCHEMAS} if keep is None else keep
+    rec = Recording(path, robot_id="", messages={name: _Kept(keep[name]) for name in SCHEMAS
+                                                 if name in keep})
     reading = _Reading(rec)
     with stream:
         reader = StreamReader(stream, record_size_limit=1 << 28, emit_chunks=True,
@@ -450,9 +524,25 @@ class _Reading:
             if problem is not None:
                 self._malformed(channel, problem, record.log_time * 1e-9)
             else:
-                rec.messages[channel].append((record.log_time * 1e-9, doc))
+                self._message(channel, record.log_time * 1e-9, doc)
         elif isinstance(record, Footer):
             self.footer = True
+
+    def _message(self, channel: str, t: float, doc: dict) -> None:
+        """A well-formed message: counted, its time in the channel's span, a run's end
+        listed, kept if its channel keeps it."""
+        rec = self.rec
+        rec.counts[channel] = rec.counts.get(channel, 0) + 1
+        span = rec.spans.setdefault(channel, [t, t])
+        span[1] = t
+        if channel == "status" and doc.get("state") in ("done", "aborted", "degraded"):
+            if len(rec.finals) < MAX_RUNS:
+                rec.finals.append(doc)
+            else:
+                rec.more_runs += 1
+        kept = rec.messages.get(channel)
+        if kept is not None:
+            kept.add((t, doc))
 
     def _malformed(self, channel: str, problem: str, t: float) -> None:
         for d in self.rec.damage:
@@ -487,7 +577,7 @@ class _Reading:
                 raise RecordingError(f"{rec.path} is not an MCAP recording "
                                      f"({_why(exc)})") from None
         if _ends_with_magic(stream):
-            last = max((rows[-1][0] for rows in rec.messages.values() if rows), default=None)
+            last = max((span[1] for span in rec.spans.values()), default=None)
             rec.damage.append({"what": f"the file is damaged past its last readable record "
                                        f"({_why(exc)}): what follows is lost",
                                "from": last, "to": None, "lost": None})
@@ -572,7 +662,7 @@ def plot_recording(rec: Recording, out: str | Path) -> None:
     fig = Figure(figsize=(13, 8), layout="constrained")
     grid = fig.add_gridspec(3, 2, width_ratios=(1, 1.4))
     ax = fig.add_subplot(grid[:, 0])
-    st = rec.states() if rec.count("state") else None
+    st = rec.states() if rec.messages.get("state") else None
     plan = _recorded_plan(rec)
     if st is not None:
         ax.plot(st["pose"][:, 0], st["pose"][:, 1], lw=1.8, color="C0",
@@ -605,7 +695,7 @@ def plot_recording(rec: Recording, out: str | Path) -> None:
             currents.plot(st["t"] - origin, column, lw=0.5, alpha=0.35, color=color)
             mean = np.convolve(np.nan_to_num(column), np.ones(10) / 10, mode="same")
             currents.plot(st["t"] - origin, mean, lw=1.2, color=color)
-    if rec.count("setpoint"):
+    if rec.messages.get("setpoint"):
         sp = rec.setpoints()
         for i, column in enumerate(sp["wheel_speed"].T):
             speeds.plot(sp["t"] - origin, column, "--", lw=0.8, color=wheel_style(i)["color"])

@@ -10,24 +10,18 @@ same stage-wise problems (from the disk cache of compiled NLPs) and solves what 
 sends; a solve that outlasts its deadline kills the child, and the parent's planner falls
 back to IPOPT. The next solve starts a new child.
 
-The child is a fresh interpreter started on first use (no copied threads or Zenoh state,
-and no re-import of the parent's main module), connected by a socket pair; the arrays cross
-by pickling: some 30 kB a solve, well under a millisecond. It dies with its parent, however
-the parent ends (SIGKILL included: ``plant.lifetime``), so a hung solve never outlives the
-planner.
+The child (``planner.child``) is a fresh interpreter started on first use, connected by a
+socket pair; the arrays cross by pickling: some 30 kB a solve, well under a millisecond. It
+dies with its parent, however the parent ends, so a hung solve never outlives the planner.
 """
 
 from __future__ import annotations
 
-import os
-import socket
-import subprocess
-import sys
 import threading
 import time
-from multiprocessing.connection import Connection
 
 import numpy as np
+from omniwheel.planner.child import Child
 from omniwheel.planner.request import PlanError
 
 __all__ = ["IsolatedFatrop"]
@@ -74,11 +68,14 @@ class IsolatedFatrop:
     def __init__(self, deadline: float = 5.0, build_allowance: float = 10.0):
         self.deadline = deadline
         self.build_allowance = build_allowance
-        self._proc: subprocess.Popen | None = None
-        self._conn: Connection | None = None
+        self._child = Child(__name__)
         self._known: set = set()
         self._lock = threading.Lock()
-        self.kills = 0
+
+    @property
+    def kills(self) -> int:
+        """Children stopped for missing their deadline (or ending on their own)."""
+        return self._child.kills
 
     def solve(self, problem, variant: str, arrays: dict):
         """``(x, stats)`` of ``problem`` (a StageProblem of this process: its shape, model
@@ -87,18 +84,19 @@ class IsolatedFatrop:
         key = (problem.model.robot, problem.shape)
         job = (problem.model.robot, problem.shape, problem.nlp.options, variant, arrays)
         with self._lock:
-            self._start()
-            assert self._conn is not None
+            if not self._child.running:
+                self._known = set()
+            conn = self._child.start()
             allowed = self.deadline + (0.0 if key in self._known else self.build_allowance)
             try:
-                self._conn.send(job)
-                ready = self._conn.poll(allowed)
-                reply = self._conn.recv() if ready else None
+                conn.send(job)
+                ready = conn.poll(allowed)
+                reply = conn.recv() if ready else None
             except (EOFError, OSError):
                 reply = None
                 ready = True  # the child died: not a timeout
             if reply is None:
-                self._kill()
+                self._child.kill()
                 if not ready:
                     raise PlanError("solver_failed", f"Fatrop did not finish in {allowed:.0f} s "
                                                      "(stopped; a known Fatrop hang)")
@@ -109,54 +107,7 @@ class IsolatedFatrop:
             raise PlanError("solver_failed", f"Fatrop stopped: {x}")
         return x, stats
 
-    def _start(self) -> None:
-        if self._proc is not None and self._proc.poll() is None:
-            return
-        ours, theirs = socket.socketpair()
-        fd = theirs.fileno()
-        self._proc = subprocess.Popen(
-            [sys.executable, "-c", "from omniwheel.planner.fatrop_process import _main; "
-                                   f"_main({fd}, {os.getpid()})"],
-            pass_fds=(fd,), stdin=subprocess.DEVNULL)
-        theirs.close()
-        self._conn = Connection(ours.detach())
-        self._known = set()
-
-    def _kill(self) -> None:
-        self.kills += 1
-        if self._proc is not None:
-            self._proc.kill()
-            self._proc.wait(timeout=5.0)
-        if self._conn is not None:
-            self._conn.close()
-        self._proc = self._conn = None
-        self._known = set()
-
     def close(self) -> None:
         """Stop the child (it ends when its socket closes)."""
         with self._lock:
-            if self._conn is not None:
-                self._conn.close()
-            if self._proc is not None:
-                try:
-                    self._proc.wait(timeout=2.0)
-                except subprocess.TimeoutExpired:
-                    self._proc.kill()
-                    self._proc.wait()
-            self._proc = self._conn = None
-
-    def __del__(self):
-        proc = getattr(self, "_proc", None)
-        if proc is not None and proc.poll() is None:
-            proc.kill()
-
-
-def _main(fd: int, parent: int) -> None:
-    """The child's entry point: killed with its parent ``parent`` however that ends (even
-    in a Fatrop call that never returns, ``plant.lifetime``), serve on the inherited socket
-    ``fd``."""
-    from omniwheel.plant.lifetime import die_with_parent
-
-    die_with_parent(parent)
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    _serve(Connection(fd))
+            self._child.close()

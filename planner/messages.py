@@ -138,6 +138,12 @@ class PlanRequestMessage(_Message):
     intervals: Annotated[int, Meta(ge=4, le=MAX_INTERVALS)] = 100  # extension
     transcription: Literal["multiple_shooting", "collocation"] = "multiple_shooting"  # ext.
     margin: NonNegative = 0.05  # extension: m beyond footprint and obstacle radius
+    #: extension: s of the planner service's time the sender allows, from the request's
+    #: arrival (its wait in the queue included): at most its lane's budget
+    budget: Optional[Annotated[float, Meta(gt=0, le=3600)]] = None
+    #: extension: the key of a liveliness token the sender holds while it waits (under
+    #: ``<prefix>/<id>/alive/client/``): when it goes, the planner stops the plan
+    client: Optional[str] = None
 
 
 class ControlMessage(Struct):
@@ -445,6 +451,8 @@ _REQUEST_WORDS = {
     "intervals": lambda v: f"must be an integer in 4..{MAX_INTERVALS}, got {v!r}",
     "transcription": lambda v: f"must be 'multiple_shooting' or 'collocation', got {v!r}",
     "margin": lambda v: _number(v, non_negative=True),
+    "budget": lambda v: f"must be a number of seconds in (0, 3600], got {v!r}",
+    "client": lambda v: "client must be the key of a liveliness token (a string)",
 }
 
 _REPLY_ARRAYS = {"t": "must be an array of numbers", "pose": "must be an array of numbers",

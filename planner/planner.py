@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from typing import Callable
 
 import numpy as np
 from omniwheel.planner.checker import check_trajectory
@@ -76,22 +77,32 @@ class Planner:
         return limits_for(self.robot, request, self.options.supply_fraction,
                           self.options.speed_fraction)
 
-    def plan(self, request, warm: bool = False) -> Trajectory:
+    def plan(self, request, warm: bool = False, budget: float | None = None,
+             progress: Callable[[str], None] | None = None) -> Trajectory:
         """Plan ``request`` (PlanRequest, dict or JSON). ``warm``: start from the previous
-        solution of the same problem shape (replanning)."""
+        solution of the same problem shape (replanning). ``budget``: this plan's wall time
+        [s] in place of ``PlannerOptions.budget`` (the request's own ``budget`` may lower
+        it). ``progress``: told each phase the plan
+        enters, in words ("solving with ipopt, attempt 1")."""
         t_wall = time.perf_counter()
+        say = progress or (lambda phase: None)
+        say("reading the request")
         if not isinstance(request, PlanRequest):
             request = parse_request(request)
         validate_against_robot(request, self.robot)
         limits = self.limits(request)
+        say("setting the problem up")
         setup = self.tasks.setup(request, limits)
         backoff = dict(INITIAL_BACKOFF)
         iterations, solve_time, build_time = 0, 0.0, 0.0
+        budget = min((b for b in (self.options.budget if budget is None else budget,
+                                  request.budget) if b is not None), default=None)
         with self._shape_lock(setup.shape):
             for attempt in range(TIGHTENINGS + 1):
-                self._within_budget(t_wall, attempt, iterations)
+                self._within_budget(t_wall, budget, attempt, iterations)
                 problem, solution, stats, built = self._solve(setup, limits,
-                                                              warm or attempt > 0, backoff)
+                                                              warm or attempt > 0, backoff,
+                                                              say, attempt + 1)
                 build_time += built
                 iterations += stats.iterations
                 solve_time += stats.solve_time
@@ -112,15 +123,16 @@ class Planner:
         return Trajectory(traj.t, traj.pose, traj.velocity, traj.wheel_speed, traj.wheel_torque,
                           setup.status, tuple(setup.notes), stats, traj.control, extra)
 
-    def _within_budget(self, t_wall: float, attempt: int, iterations: int) -> None:
-        """Raise ``timeout`` when the plan's budget (``PlannerOptions.budget``) is spent."""
-        budget = self.options.budget
+    @staticmethod
+    def _within_budget(t_wall: float, budget: float | None, attempt: int,
+                       iterations: int) -> None:
+        """Raise ``timeout`` when the plan's ``budget`` [s] is spent."""
         spent = time.perf_counter() - t_wall
         if budget is not None and spent > budget:
-            raise PlanError("timeout", f"the plan ran out of its budget of {budget:g} s "
+            raise PlanError("timeout", f"the plan ran out of its budget of {budget:.3g} s "
                                        f"({spent:.1f} s: {attempt} solves, {iterations} "
                                        "iterations, its limits still violated)" if attempt
-                            else f"the plan ran out of its budget of {budget:g} s before "
+                            else f"the plan ran out of its budget of {budget:.3g} s before "
                                  f"its first solve ({spent:.1f} s setting it up)")
 
     def initial_guess(self, request) -> tuple[np.ndarray, np.ndarray]:
@@ -137,10 +149,11 @@ class Planner:
         with self._lock:
             return self._shape_locks.setdefault(shape, threading.Lock())
 
-    def _solve(self, setup, limits, warm: bool, backoff: dict):
+    def _solve(self, setup, limits, warm: bool, backoff: dict, say, attempt: int):
         """One solve: Fatrop on the stage-wise form where the options and the shape allow
         it, IPOPT on the general form otherwise and when Fatrop fails. Returns the problem
-        solved, the solution, its stats and the time spent building structures."""
+        solved, the solution, its stats and the time spent building structures. ``say``:
+        told each phase (``plan``'s ``progress``)."""
         shape = setup.shape
         choice = self.options.solver
         if choice == "fatrop" and shape.transcription != "multiple_shooting":
@@ -149,9 +162,10 @@ class Planner:
                             "transcription")
         built = 0.0
         if choice == "fatrop" or (choice == "auto" and takes(shape)):
-            stage, t = self._problem("fatrop", shape)
+            stage, t = self._problem("fatrop", shape, say)
             built += t
             assert isinstance(stage, StageProblem)
+            say(f"solving with fatrop, attempt {attempt}")
             try:
                 solution, stats = self.solver.solve_stagewise(stage, setup, limits, backoff,
                                                               warm)
@@ -160,18 +174,22 @@ class Planner:
                 if choice == "fatrop":
                     raise
                 log.info("Fatrop failed (%s); solving with IPOPT", exc.message)
-        general, t = self._problem("ipopt", shape)
+        general, t = self._problem("ipopt", shape, say)
         built += t
         assert isinstance(general, Problem)
+        say(f"solving with ipopt, attempt {attempt}")
         solution, stats = self.solver.solve(general, setup, limits, warm, backoff)
         return general, solution, stats, built
 
-    def _problem(self, solver: str, shape: Shape) -> tuple[Problem | StageProblem, float]:
+    def _problem(self, solver: str, shape: Shape,
+                 say=lambda phase: None) -> tuple[Problem | StageProblem, float]:
         key = (solver, shape)
         with self._lock:
             problem = self._problems.get(key)
         if problem is not None:
             return problem, 0.0
+        say(f"building the {solver} problem ({shape.transcription}, "
+            f"{shape.total_intervals} intervals, {shape.obstacle_slots} obstacle slots)")
         t0 = time.perf_counter()
         with SYMBOLIC_LOCK:  # another planner's thread may be building too
             if solver == "fatrop":

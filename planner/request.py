@@ -145,6 +145,16 @@ class PlanRequest:
         return float(self.message.margin)
 
     @property
+    def budget(self) -> float | None:
+        """s of the planner service's time the sender allows (extension), or None."""
+        return None if self.message.budget is None else float(self.message.budget)
+
+    @property
+    def client(self) -> str | None:
+        """The key of the sender's liveliness token (extension), or None."""
+        return self.message.client
+
+    @property
     def version(self) -> int:
         """The contract's version of the message."""
         return self.message.version

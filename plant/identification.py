@@ -53,7 +53,8 @@ from omniwheel.plant.robot import Robot
 from omniwheel.plant.errors import OmniwheelError
 
 __all__ = ["Estimate", "Fit", "IdentificationError", "MAX_RELATIVE_STD", "MIN_DURATION",
-           "MIN_INTERVALS", "MIN_MOTION", "ODOMETRY_MATCH", "PLAUSIBLE",
+           "FIT_RUN", "MAX_FIT_STATES", "MIN_INTERVALS", "MIN_MOTION", "ODOMETRY_MATCH",
+           "PLAUSIBLE",
            "Measurements", "identify", "parameter_names"]
 
 #: s of samples a fit needs at least
@@ -67,6 +68,11 @@ ODOMETRY_MATCH = 1e-4
 MIN_INTERVALS = 100
 #: RMS body velocity [m/s, rad/s] under which a recording is of a robot that did not move
 MIN_MOTION = 1e-3
+#: the most states one fit takes (a fit's memory and time grow with them: measured in
+#: BENCHMARKS.md, issue 22); a longer recording is fitted on runs of :data:`FIT_RUN`
+#: consecutive states spread evenly over all of it (``omniwheel identify`` says how many)
+MAX_FIT_STATES = 20_000
+FIT_RUN = 500
 #: magnitudes past which a sample is not a measurement of a robot (m/s or rad/s, rad/s, A)
 PLAUSIBLE = {"velocity": 100.0, "wheel_speed": 1e4, "wheel_current": 1e3}
 _SUBSTEPS = 4

@@ -168,20 +168,18 @@ def test_nothing_outlives_a_deployment_during_a_hung_fatrop_solve(target, sig):
         up.wait(10)
 
 
-def test_a_request_that_waited_past_its_senders_patience_is_not_planned(monkeypatch,
-                                                                         robot):
+def test_a_request_that_waited_past_its_budget_is_not_planned(robot):
     """Issue 22: requests whose sender had given up were still solved, and kept the workers
-    from the next ones. One that waited in the queue past QUEUE_WAIT is answered
-    ``timeout`` unsolved (here behind a hung Fatrop solve, which holds the one worker)."""
+    from the next ones. A request's budget counts from its arrival: one that waited in the
+    queue past it (here behind a hung Fatrop solve, which holds the one worker until its own
+    budget stops it) is answered ``timeout`` unsolved, and the hang is stopped."""
     import zenoh
 
-    import omniwheel.bridge.services.planner_node as node_module
     from omniwheel.bridge.demo import free_endpoint
     from omniwheel.bridge.services.planner_node import PlannerNode
     from omniwheel.bridge.transport.net import zenoh_config
     from omniwheel.bridge.wire.keys import Keys
 
-    monkeypatch.setattr(node_module, "QUEUE_WAIT", 1.0)
     endpoint = free_endpoint()
     with zenoh.open(zenoh_config(listen=[endpoint], mode="router")) as hub, \
             zenoh.open(zenoh_config([endpoint], mode="client")) as client:
@@ -194,16 +192,19 @@ def test_a_request_that_waited_past_its_senders_patience_is_not_planned(monkeypa
                                     timeout=120.0):
                     replies[name] = r.ok is not None or json.loads(r.err.payload.to_string())
 
-            hang = threading.Thread(target=ask, args=("hang", HANG))
+            hang = threading.Thread(target=ask, args=("hang", {**HANG, "budget": 4.0}))
             hang.start()
-            time.sleep(0.5)  # the hang is the worker's
-            ask("late", {"task": {"type": "pose", "goal": [0.5, 0.0, 0.0]}})
+            _wait_for(lambda: node.stats["received"] >= 1
+                      and node._queue.counts()["queued"] == 0, 30, "the hang taken")
+            ask("late", {"task": {"type": "pose", "goal": [0.5, 0.0, 0.0]}, "budget": 1.0})
             hang.join(120)
         finally:
             node.close()
     assert replies["late"]["error"]["code"] == "timeout", replies
     assert "queue" in replies["late"]["error"]["message"]
-    assert node.stats["abandoned"] == 1
+    assert replies["hang"]["error"]["code"] == "timeout", replies
+    assert replies["hang"]["error"]["message"].startswith("stopped after"), replies
+    assert node.stats["abandoned"] == 1 and node.stats["stopped"] == 1, node.stats
 
 
 def test_the_mpcs_lane_is_served_while_one_off_requests_fill_the_queue(robot):
@@ -233,10 +234,10 @@ def test_the_mpcs_lane_is_served_while_one_off_requests_fill_the_queue(robot):
             held = [threading.Thread(target=ask, args=(keys.plan, HANG)),
                     threading.Thread(target=ask, args=(keys.plan, small))]
             held[0].start()
-            _wait_for(lambda: node.stats["received"] >= 1 and node._queue.qsize() == 0, 30,
-                      "the hang taken by the worker")
+            _wait_for(lambda: node.stats["received"] >= 1
+                      and node._queue.counts()["queued"] == 0, 30, "the hang taken by the worker")
             held[1].start()
-            _wait_for(lambda: node._queue.qsize() == 1, 30, "the queue full")
+            _wait_for(lambda: node._queue.counts()["queued"] == 1, 30, "the queue full")
             assert ask(keys.plan, small, 30.0) == "busy"
             assert ask(keys.plan_mpc, small) == "ok"
             for t in held:

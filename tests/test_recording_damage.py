@@ -130,3 +130,26 @@ def test_a_thousand_mutations_never_crash_and_never_pass_as_whole(original, tmp_
                 code = main(["replay", str(path), "--json"])
             assert code == (2 if rec.damage else 0), k
     assert outcomes["damaged"] > 100 and outcomes["refused"] > 0, outcomes
+
+
+def test_a_bounded_reading_keeps_a_bounded_even_sample_and_counts_everything(tmp_path):
+    """Issue 22: reading held every message, 1.6 GB for a 1e6-state file. A reading with
+    bounded ``Keep`` s holds at most that many messages per channel, spread evenly over the
+    whole file in runs of consecutive ones, and still counts, spans and lists the runs as
+    the full reading does; with nothing kept, the summary is the full reading's."""
+    from omniwheel.bridge.recording import Keep
+
+    path = tmp_path / "run.mcap"
+    _write(path)
+    full = read_recording(path)
+    states = [doc["seq"] for _, doc in full.messages["state"]]
+    bounded = read_recording(path, {"state": Keep(most=50, run=5), "plan": Keep(last=1)})
+    kept = [doc["seq"] for _, doc in bounded.messages["state"]]
+    assert len(kept) <= 50 and bounded.thinned == {"state": 8}
+    assert kept == [s for s in states if (s // 5) % 8 == 0]  # runs of 5, every 8th run
+    assert kept[0] == 0 and kept[-1] > 0.8 * states[-1]  # the whole file, not its start
+    assert "setpoint" not in bounded.messages and bounded.count("setpoint") == 120
+    nothing = read_recording(path, {})
+    assert nothing.summary() == {**full.summary()} and not nothing.messages
+    lasts = read_recording(path, {"status": Keep(last=2)})
+    assert [d["state"] for _, d in lasts.messages["status"]] == ["tracking", "done"]

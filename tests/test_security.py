@@ -344,6 +344,39 @@ def test_observer_cannot_answer_a_plan_query(secured):
 
 
 @pytest.mark.slow
+def test_the_observer_plans_on_its_own_lane_only_with_its_lower_budget(secured):
+    """Issue 22: the read-only observer could submit any planning work on the robots' own
+    lane. Its plan requests now go on ``plan/as/observer`` only (the router drops them on
+    ``plan``, and on another identity's lane), where the planner gives them the observer's
+    budget: work over it is refused at once, naming the budget; a small plan is answered."""
+    from omniwheel.bridge.services.planner_node import BUDGET
+
+    root, endpoint, get, _ = secured
+    keys = Keys("r1")
+    small = json.dumps({"task": {"type": "pose", "goal": [0.3, 0.0, 0.0]}}).encode()
+    observer = get("observer")
+
+    def answers(key, body):
+        return [json.loads(r.ok.payload.to_bytes()) if r.ok is not None else
+                json.loads(r.err.payload.to_bytes()) for r in
+                observer.get(key, payload=body, timeout=30.0)]
+
+    assert answers(keys.plan, small) == []
+    assert answers(keys.plan_as("operator-r1"), small) == []
+    mine = answers(keys.plan_as("observer"), small)
+    assert len(mine) == 1 and mine[0]["status"] in ("optimal", "limited"), mine
+    big = json.dumps({"task": {"type": "pose", "goal": [0.3, 0.0, 0.0]}, "intervals": 200,
+                      "transcription": "collocation"}).encode()
+    refused = answers(keys.plan_as("observer"), big)
+    assert refused[0]["error"]["code"] == "invalid_request", refused
+    assert f"budget of {BUDGET['observer']:g} s" in refused[0]["error"]["message"]
+    # the same request within the operator's budget is admitted on its lane
+    operator = [r for r in get("operator", "r1").get(keys.plan_as("operator-r1"), payload=big,
+                                                      timeout=60.0)]
+    assert len(operator) == 1 and operator[0].ok is not None, operator
+
+
+@pytest.mark.slow
 def test_forged_status_and_foreign_cancel_leave_the_run_alone(secured, robot):
     """While operator-r1's run goes, an observer, r1's robot and r2's operator forge an
     `aborted` status for it and try to cancel it; r2's controller forges one on r1's key.

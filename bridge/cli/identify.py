@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
 
 from omniwheel.bridge.cli.common import (
@@ -139,8 +140,10 @@ def _plan_excitation(robot, state, args, excitation, Planner):
 
 
 def _fit(args) -> int:
-    from omniwheel.bridge.recording import RecordingError, read_recording
+    from omniwheel.bridge.recording import Keep, RecordingError, read_recording
     from omniwheel.plant.identification import (
+        FIT_RUN,
+        MAX_FIT_STATES,
         IdentificationError,
         Measurements,
         identify,
@@ -148,11 +151,15 @@ def _fit(args) -> int:
     from omniwheel.plant.robot import robot_to_toml
 
     robot = load_robot(args.robot)
-    try:
-        rec = read_recording(args.target)
+    try:  # streamed, at most MAX_FIT_STATES kept: the fit's memory is bounded
+        rec = read_recording(args.target, {"state": Keep(MAX_FIT_STATES, FIT_RUN)})
         data = Measurements.from_states(rec.states())
     except RecordingError as exc:
         raise UsageError(str(exc), "file") from None
+    if rec.thinned:
+        print(f"{args.target}: {rec.count('state')} states, over the {MAX_FIT_STATES} one fit "
+              f"takes: fitting {len(data.t)} of them, every {rec.thinned['state']}th run of "
+              f"{FIT_RUN} consecutive states", file=sys.stderr)
     if data.wheel_speed.shape[1] != robot.n_wheels:
         raise UsageError(f"{args.target} holds {data.wheel_speed.shape[1]}-wheel states; the "
                          f"robot file has {robot.n_wheels} wheels", "robot")

@@ -64,13 +64,14 @@ def cmd_record(args) -> int:
 def cmd_replay(args) -> int:
     """``omniwheel replay``: a recording's summary and plots."""
     from omniwheel.bridge.recording import (
+        PLOT_KEEP,
         RecordingError,
         plot_recording,
         read_recording,
     )
 
-    try:
-        rec = read_recording(args.file)
+    try:  # streamed: what the summary needs is counted; only a plot keeps messages
+        rec = read_recording(args.file, PLOT_KEEP if args.plot else {})
     except RecordingError as exc:
         raise UsageError(str(exc), "file") from None
     doc = rec.summary()
@@ -100,8 +101,11 @@ def cmd_replay(args) -> int:
                  if run.get("rms_position_error") is not None else "")
               + (f", max heading {math.degrees(run['max_heading_error']):.3f} deg"
                  if run.get("max_heading_error") is not None else ""))
+    if doc.get("more_runs"):
+        print(f"  ... and {doc['more_runs']} more runs")
     if args.plot:
-        print(f"  plot: {args.plot}")
+        thinned = ", ".join(f"every {k}th {c}" for c, k in doc.get("thinned", {}).items())
+        print(f"  plot: {args.plot}" + (f" ({thinned})" if thinned else ""))
     return damaged
 
 

@@ -116,19 +116,24 @@ ROLES: dict[str, dict] = {
         "bound": False,
         "doc": "answers plan queries (for every robot: planning moves no wheel)",
         "send": {
-            "declare_queryable": ["*/plan", "*/plan/mpc", "*/stats/planner"],
-            "reply": ["*/plan", "*/plan/mpc", "*/stats/planner"],
+            "declare_queryable": ["*/plan", "*/plan/mpc", "*/plan/as/*", "*/stats/planner"],
+            "reply": ["*/plan", "*/plan/mpc", "*/plan/as/*", "*/stats/planner"],
             "liveliness_token": ["*/alive/planner"],
+            # the tokens plan clients hold while they wait: a plan whose client went stops
+            "declare_liveliness_subscriber": ["*/alive/client/*"],
+            "liveliness_query": ["*/alive/client/*"],
         },
         "receive": {
-            "query": ["*/plan", "*/plan/mpc", "*/stats/planner"],
+            "query": ["*/plan", "*/plan/mpc", "*/plan/as/*", "*/stats/planner"],
+            "liveliness_token": ["*/alive/client/*"],
         },
     },
     "operator": {
         "bound": True,
         "doc": "requests plans and tracks of its robot, cancels them, reads its state",
         "send": {
-            "query": ["{r}/plan", "{r}/track", "{r}/stats/*", ROUTER_STATS],
+            "query": ["{r}/plan", "{r}/plan/as/operator-{r}", "{r}/track", "{r}/stats/*",
+                      ROUTER_STATS],
             # setpoints to read (a recording holds them), never to put
             "declare_subscriber": ["{r}/status", "{r}/state", "{r}/setpoint"],
             "declare_liveliness_subscriber": ["{r}/alive/**", "*/alive/planner"],
@@ -138,8 +143,10 @@ ROLES: dict[str, dict] = {
         },
         "receive": {
             "put": ["{r}/status", "{r}/state", "{r}/setpoint"],
-            "reply": ["{r}/plan", "{r}/track", "{r}/stats/*", ROUTER_STATS],
-            "declare_queryable": ["{r}/plan", "{r}/track", "{r}/stats/*", ROUTER_STATS],
+            "reply": ["{r}/plan", "{r}/plan/as/operator-{r}", "{r}/track", "{r}/stats/*",
+                      ROUTER_STATS],
+            "declare_queryable": ["{r}/plan", "{r}/plan/as/operator-{r}", "{r}/track",
+                                  "{r}/stats/*", ROUTER_STATS],
             "liveliness_token": ["{r}/alive/**", "*/alive/planner"],
         },
     },
@@ -148,14 +155,15 @@ ROLES: dict[str, dict] = {
         "doc": "reads state, status, plans and counters of every robot; acts on none",
         "send": {
             "declare_subscriber": ["*/state", "*/status", "*/setpoint"],
-            "query": ["*/plan", "*/stats/*", ROUTER_STATS],
+            # plans on its own lane only: its budget is the lowest (docs/protocol.md)
+            "query": ["*/plan/as/observer", "*/stats/*", ROUTER_STATS],
             "declare_liveliness_subscriber": ["*/alive/**"],
             "liveliness_query": ["*/alive/**"],
         },
         "receive": {
             "put": ["*/state", "*/status", "*/setpoint"],
-            "reply": ["*/plan", "*/stats/*", ROUTER_STATS],
-            "declare_queryable": ["*/plan", "*/stats/*", ROUTER_STATS],
+            "reply": ["*/plan/as/observer", "*/stats/*", ROUTER_STATS],
+            "declare_queryable": ["*/plan/as/observer", "*/stats/*", ROUTER_STATS],
             "liveliness_token": ["*/alive/**"],
         },
     },
@@ -342,12 +350,15 @@ class Deployment:
 
     def router_config(self, listen=()) -> dict:
         """The router's Zenoh config: ``DIR/router.json5`` with ``listen`` instead of the
-        deployment's endpoint when given."""
+        deployment's endpoint when given, and the access control of this version's roles
+        (written again from the deployment's ids, so that a deployment made by an older
+        version gets the rules this one's services need)."""
         path = self.root / "router.json5"
         try:
             conf = json.loads(path.read_text())
         except (OSError, ValueError) as exc:
             raise SecurityError(f"deployment {self.root}: cannot read {path}: {exc}") from None
+        conf["access_control"] = acl_config(identities_for(self.ids), self.prefix, self.tls)
         if listen:
             for ep in listen:
                 self._check_scheme(ep, "listen endpoint")

@@ -187,7 +187,8 @@ def run_planner(cfg: PlannerConfig, robot) -> int:
     from omniwheel.bridge.services.planner_node import PlannerNode
 
     return _run_node(cfg.session, lambda s: PlannerNode(s, robot, cfg.id, workers=cfg.workers,
-                                                        prefix=cfg.session.prefix),
+                                                        prefix=cfg.session.prefix,
+                                                        secured=cfg.session.secure is not None),
                      f"omniwheel planner for {cfg.id} ({cfg.workers} workers)")
 
 

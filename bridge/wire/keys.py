@@ -49,6 +49,11 @@ class Keys:
     #: controller role may ask there in a secured deployment)
     plan_mpc = property(lambda self: self._k("plan/mpc"))
 
+    def plan_as(self, name: str) -> str:
+        """Extension: the plan lane of identity ``name`` (a secured router lets only that
+        identity ask there): its requests are served in turn with other identities'."""
+        return self._k(f"plan/as/{name}")
+
     def alive(self, role: str) -> str:
         """The liveliness token of ``role`` (plant, mpc, planner, ...)."""
         return self._k(f"alive/{role}")

@@ -1,0 +1,119 @@
+"""Whole plans in a child process: stopped the moment their time is up or their client goes.
+
+A plan spends its time in C (CasADi's symbolic build, the C compiler, IPOPT, Fatrop) that no
+Python thread can interrupt, and threads of one process share one interpreter lock. So the
+planner service plans each request in a child process of its worker
+(:class:`IsolatedPlanner`): the child keeps its planner (problem structures built, warm)
+from one request to the next; the parent watches the clock and the client and, when the
+request's time is up or its client has gone, kills the child (the CPU is free at once) and
+starts the next one. The child reports each phase it enters, so a request stopped in the
+middle is answered with how far it got.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Callable
+
+from omniwheel.planner.child import Child
+from omniwheel.planner.options import PlannerOptions
+from omniwheel.planner.request import PlanError
+
+__all__ = ["IsolatedPlanner", "POLL", "GRACE"]
+
+POLL = 0.05  # s between the parent's looks at the clock and the client
+#: s the parent allows past a request's budget before it kills the child: the child's own
+#: budget checks answer first where they can (between solves, IPOPT's wall-time limit)
+GRACE = 0.5
+
+
+def _serve(conn) -> None:
+    """The child: plan what the parent sends, report the phases, answer; until the pipe
+    closes."""
+    from omniwheel.planner.planner import Planner
+
+    planners: dict = {}
+    while True:
+        try:
+            robot, options, data, budget = conn.recv()
+        except (EOFError, OSError):
+            return
+        key = (robot, options)
+        planner = planners.get(key)
+        if planner is None:
+            planner = planners[key] = Planner(robot, options)
+        try:
+            traj = planner.plan(data, budget=budget,
+                                progress=lambda phase: conn.send(("progress", phase)))
+            conn.send(("ok", traj.to_json()))
+        except PlanError as err:
+            conn.send(("error", err.code, err.message, err.field))
+        except Exception as exc:  # a bug: named, and the child goes on
+            conn.send(("error", "solver_failed", f"internal error: {type(exc).__name__}: {exc}",
+                       None))
+
+
+class IsolatedPlanner:
+    """Plans for ``robot`` in a child process that the caller can stop at any moment.
+    Thread-safe: one plan at a time per instance (a worker owns one)."""
+
+    def __init__(self, robot, options: PlannerOptions | None = None):
+        self.robot = robot
+        self.options = options or PlannerOptions()
+        self._child = Child(__name__)
+        self._lock = threading.Lock()
+        self.stopped = 0  # plans stopped by the clock or a departed client
+
+    def start(self) -> None:
+        """Start the child now (it imports the planner: a second or two), not on first use."""
+        with self._lock:
+            self._child.start()
+
+    def plan(self, data: bytes | str, deadline: float, budget: str = "its budget",
+             gone: Callable[[], str | None] = lambda: None) -> dict:
+        """The PlanReply document of request ``data`` (JSON), planned by ``deadline``
+        (``time.monotonic()``); ``budget`` says in words what set it. ``gone``: asked every
+        ``POLL`` s; a reason (text) when the request's client has left, and the plan is
+        stopped. Raises PlanError: the planner's own, or ``timeout`` (deadline passed, or
+        client gone) saying how far the plan got."""
+        t0 = time.monotonic()
+        with self._lock:
+            conn = self._child.start()
+            phase = "waiting for the planning process"
+            try:
+                conn.send((self.robot, self.options, data, max(deadline - t0, 1e-3)))
+                while True:
+                    if conn.poll(POLL):
+                        reply = conn.recv()
+                        if reply[0] == "progress":
+                            phase = reply[1]
+                            continue
+                        break
+                    now = time.monotonic()
+                    reason = gone()
+                    if reason is None and now <= deadline + GRACE:
+                        continue
+                    self._stop()
+                    raise PlanError("timeout", f"stopped after {now - t0:.1f} s, {phase}: "
+                                    + (reason or f"{budget} is spent"))
+            except (EOFError, OSError):
+                self._stop()
+                raise PlanError("solver_failed", f"the planning process ended while {phase} "
+                                                 "(out of memory?)") from None
+        if reply[0] == "ok":
+            return reply[1]
+        _, code, message, field = reply
+        raise PlanError(code, message, field)
+
+    def _stop(self) -> None:
+        """Kill the child and start its successor (it imports while the worker waits for
+        its next request)."""
+        self.stopped += 1
+        self._child.kill()
+        self._child.start()
+
+    def close(self) -> None:
+        """Stop the child."""
+        with self._lock:
+            self._child.close()
