@@ -67,13 +67,16 @@ class Ticket:
     urgent: bool = False
     seen: bool = False  # its client's token has been seen alive
 
-    def deadline(self, start: float) -> tuple[float, str]:
-        """When its plan, started at ``start`` (monotonic), must end, and what sets it, in
-        words."""
-        lane, asked = start + self.budget, self.received + self.patience
-        if self.asked and asked < lane:
-            return asked, f"the request's budget of {self.patience:g} s from its arrival"
-        return lane, f"the plan's budget of {self.budget:g} s"
+    @property
+    def latest(self) -> tuple[float, str]:
+        """When its plan must have ended whatever happens (monotonic), and what sets it in
+        words: its own budget from its arrival where it asked one, else its wait and its
+        lane's budget."""
+        if self.asked:
+            return (self.received + self.patience,
+                    f"the request's budget of {self.patience:g} s from its arrival")
+        return (self.received + self.patience + self.budget,
+                f"{self.patience + self.budget:g} s since its arrival")
 
 
 @dataclass

@@ -12,6 +12,7 @@ middle is answered with how far it got.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from typing import Callable
@@ -29,8 +30,9 @@ GRACE = 0.5
 
 
 def _serve(conn) -> None:
-    """The child: plan what the parent sends, report the phases, answer; until the pipe
-    closes."""
+    """The child: build the planner the parent names (before any request: its models and
+    integrators), then plan what the parent sends, report the phases, answer; until the
+    pipe closes."""
     from omniwheel.planner.planner import Planner
 
     planners: dict = {}
@@ -43,6 +45,8 @@ def _serve(conn) -> None:
         planner = planners.get(key)
         if planner is None:
             planner = planners[key] = Planner(robot, options)
+        if data is None:  # warm-up only
+            continue
         try:
             traj = planner.plan(data, budget=budget,
                                 progress=lambda phase: conn.send(("progress", phase)))
@@ -64,39 +68,56 @@ class IsolatedPlanner:
         self._child = Child(__name__)
         self._lock = threading.Lock()
         self.stopped = 0  # plans stopped by the clock or a departed client
+        self.closing = False  # set by the owner that is stopping: a stopped child is not replaced
 
     def start(self) -> None:
-        """Start the child now (it imports the planner: a second or two), not on first use."""
+        """Start the child now and have it build its planner (a few seconds: imports, the
+        model's functions), so that no request waits for that."""
         with self._lock:
-            self._child.start()
+            self._start()
 
-    def plan(self, data: bytes | str, deadline: float, budget: str = "its budget",
-             gone: Callable[[], str | None] = lambda: None) -> dict:
-        """The PlanReply document of request ``data`` (JSON), planned by ``deadline``
-        (``time.monotonic()``); ``budget`` says in words what set it. ``gone``: asked every
-        ``POLL`` s; a reason (text) when the request's client has left, and the plan is
-        stopped. Raises PlanError: the planner's own, or ``timeout`` (deadline passed, or
-        client gone) saying how far the plan got."""
+    def _start(self):
+        if self._child.running:
+            return self._child.conn
+        conn = self._child.start()
+        conn.send((self.robot, self.options, None, None))
+        return conn
+
+    def plan(self, data: bytes | str, budget: float, latest: float | None = None,
+             words: str = "", gone: Callable[[], str | None] = lambda: None) -> dict:
+        """The PlanReply document of request ``data`` (JSON), planned within ``budget``
+        seconds from the moment the child starts on it (a child still building its planner,
+        after a kill, is not the request's time), and by ``latest`` (``time.monotonic()``)
+        in any case, ``words`` saying what set it. ``gone``: asked every ``POLL`` s; a
+        reason (text) when the request's client has left, and the plan is stopped. Raises
+        PlanError: the planner's own, or ``timeout`` (time up, or client gone) saying how far
+        the plan got."""
         t0 = time.monotonic()
+        deadline = latest if latest is not None else math.inf
         with self._lock:
-            conn = self._child.start()
+            conn = self._start()
             phase = "waiting for the planning process"
             try:
-                conn.send((self.robot, self.options, data, max(deadline - t0, 1e-3)))
+                conn.send((self.robot, self.options, data, budget))
                 while True:
                     if conn.poll(POLL):
                         reply = conn.recv()
-                        if reply[0] == "progress":
-                            phase = reply[1]
-                            continue
-                        break
+                        if reply[0] != "progress":
+                            break
+                        if phase.startswith("waiting"):  # the child starts on it now
+                            deadline = min(deadline, time.monotonic() + budget)
+                        phase = reply[1]
+                        continue
                     now = time.monotonic()
                     reason = gone()
                     if reason is None and now <= deadline + GRACE:
                         continue
                     self._stop()
                     raise PlanError("timeout", f"stopped after {now - t0:.1f} s, {phase}: "
-                                    + (reason or f"{budget} is spent"))
+                                    + (reason or (words if latest is not None and
+                                                  deadline == latest else
+                                                  f"the plan's budget of {budget:g} s")
+                                       + " is spent"))
             except (EOFError, OSError):
                 self._stop()
                 raise PlanError("solver_failed", f"the planning process ended while {phase} "
@@ -111,7 +132,8 @@ class IsolatedPlanner:
         its next request)."""
         self.stopped += 1
         self._child.kill()
-        self._child.start()
+        if not self.closing:
+            self._start()
 
     def close(self) -> None:
         """Stop the child."""

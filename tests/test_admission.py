@@ -115,11 +115,10 @@ def test_budgets_by_who_asks(identity, secured, budget):
     assert BUDGET["observer"] < BUDGET["unsecured"] < BUDGET["secured"]
 
 
-def test_a_plan_ends_at_its_lanes_budget_or_sooner_where_its_request_asked():
-    """The lane's budget counts from the start of planning; a request's own ``budget``, from
-    its arrival (its wait included), and only where it is the sooner."""
+def test_a_plan_ends_by_its_requests_own_budget_or_its_wait_and_its_lanes():
+    """A request's own ``budget`` counts from its arrival (its wait included); without one,
+    it may wait its patience and then plan its lane's budget."""
     plain = Ticket(None, "a", b"", received=100.0, budget=10.0, patience=20.0)
-    assert plain.deadline(105.0) == (115.0, "the plan's budget of 10 s")
+    assert plain.latest == (130.0, "30 s since its arrival")
     asked = Ticket(None, "a", b"", received=100.0, budget=10.0, patience=8.0, asked=True)
-    assert asked.deadline(105.0) == (108.0, "the request's budget of 8 s from its arrival")
-    assert asked.deadline(90.0) == (100.0, "the plan's budget of 10 s")
+    assert asked.latest == (108.0, "the request's budget of 8 s from its arrival")

@@ -363,17 +363,23 @@ def test_the_observer_plans_on_its_own_lane_only_with_its_lower_budget(secured):
 
     assert answers(keys.plan, small) == []
     assert answers(keys.plan_as("operator-r1"), small) == []
+    # the planner answers there: a plan (or, on a machine too busy for the observer's
+    # budget, a timeout: an answer of the planner's, where the router gave none above)
     mine = answers(keys.plan_as("observer"), small)
-    assert len(mine) == 1 and mine[0]["status"] in ("optimal", "limited"), mine
-    big = json.dumps({"task": {"type": "pose", "goal": [0.3, 0.0, 0.0]}, "intervals": 200,
+    assert len(mine) == 1 and (mine[0].get("status") in ("optimal", "limited")
+                               or mine[0]["error"]["code"] == "timeout"), mine
+    big = json.dumps({"task": {"type": "pose", "goal": [0.3, 0.0, 0.0]}, "intervals": 400,
                       "transcription": "collocation"}).encode()
     refused = answers(keys.plan_as("observer"), big)
     assert refused[0]["error"]["code"] == "invalid_request", refused
     assert f"budget of {BUDGET['observer']:g} s" in refused[0]["error"]["message"]
-    # the same request within the operator's budget is admitted on its lane
-    operator = [r for r in get("operator", "r1").get(keys.plan_as("operator-r1"), payload=big,
-                                                      timeout=60.0)]
-    assert len(operator) == 1 and operator[0].ok is not None, operator
+    # the same request within the operator's budget is admitted on its lane (planned, or
+    # stopped by the budget on a busy machine: not refused unsolved)
+    operator = [json.loads((r.ok or r.err).payload.to_bytes()) for r in
+                get("operator", "r1").get(keys.plan_as("operator-r1"), payload=big,
+                                          timeout=90.0)]
+    assert len(operator) == 1 and (operator[0].get("status") in ("optimal", "limited")
+                                   or operator[0]["error"]["code"] == "timeout"), operator
 
 
 @pytest.mark.slow

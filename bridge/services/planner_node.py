@@ -35,8 +35,9 @@ log = logging.getLogger(__name__)
 MAX_REQUEST_BYTES = 4 << 20  # a request larger than 4 MiB is refused unread
 FATROP_DEADLINE = 5.0  # s a Fatrop solve may take in the service before IPOPT takes over
 #: s of wall time one plan may take, from the start of its planning, by who asks
-#: (docs/protocol.md): an unsecured deployment authenticates no one
-BUDGET = {"secured": 20.0, "observer": 5.0, "unsecured": 15.0}
+#: (docs/protocol.md): an unsecured deployment authenticates no one. Ten to sixty times what
+#: an ordinary plan takes on an idle 2-core machine: a plan is cut short by abuse, not load
+BUDGET = {"secured": 30.0, "observer": 10.0, "unsecured": 20.0}
 #: s a request that sets no ``budget`` may wait in the queue: one that waited longer is
 #: answered ``timeout`` unsolved (its sender, whose own wait is 30 s, has given up or soon will)
 QUEUE_WAIT = 20.0
@@ -213,9 +214,9 @@ class PlannerNode:
                            else f"the {ticket.patience:g} s its sender waits")
                         + ": not planned")
             return
-        deadline, words = ticket.deadline(start)
+        latest, words = ticket.latest
         try:
-            doc = planner.plan(ticket.data, deadline, words,
+            doc = planner.plan(ticket.data, ticket.budget, latest, words,
                                lambda: self._gone(ticket) or
                                ("the planner is stopping" if self._stop.is_set() else None))
             reply_json(query, key, doc)
@@ -232,7 +233,9 @@ class PlannerNode:
 
     def close(self) -> None:
         """Stop taking requests, answer the queued ones ``busy``, undeclare everything and
-        stop the planning processes."""
+        stop the planning processes (a plan under way is stopped within ``POLL``)."""
+        for p in self._planners:
+            p.closing = True
         self._stop.set()
         for entity in (self._token, *self._queryables, self._stats_q, self._client_sub):
             try:
