@@ -135,7 +135,9 @@ class IsolatedPlanner:
         if not self.closing:
             self._start()
 
-    def close(self) -> None:
-        """Stop the child."""
+    def close(self, wait: float = 0.5) -> None:
+        """Stop the child: it ends when its socket closes, or is killed after ``wait`` s (a
+        child in the middle of its warm-up or of a plan holds nothing worth waiting for)."""
+        self.closing = True
         with self._lock:
-            self._child.close()
+            self._child.close(wait)

@@ -251,4 +251,4 @@ class PlannerNode:
         for w in self._workers:
             w.join(timeout=2.0)
         for p in self._planners:
-            p.close()
+            p.close(0.3)
