@@ -441,8 +441,8 @@ def read_recording(path: str | Path, keep: dict[str, Keep] | None = None) -> Rec
     except OSError as exc:
         raise RecordingError(f"cannot read {path}: {exc.strerror}") from None
     keep = {name: Keep() for name in SCHEMAS} if keep is None else keep
-    rec = Recording(path, robot_id="", messages={name: _Kept(keep[name]) for name in SCHEMAS
-                                                 if name in keep})
+    kept: dict[str, list] = {name: _Kept(keep[name]) for name in SCHEMAS if name in keep}
+    rec = Recording(path, robot_id="", messages=kept)
     reading = _Reading(rec)
     with stream:
         reader = StreamReader(stream, record_size_limit=1 << 28, emit_chunks=True,
@@ -521,8 +521,8 @@ class _Reading:
                 self.wheels = self.wheels or len(doc["wheel_speed"])
                 if len(doc["wheel_speed"]) != self.wheels:
                     problem = f"not the {self.wheels} wheels of the first state"
-            if problem is not None:
-                self._malformed(channel, problem, record.log_time * 1e-9)
+            if problem is not None or doc is None:
+                self._malformed(channel, problem or "empty", record.log_time * 1e-9)
             else:
                 self._message(channel, record.log_time * 1e-9, doc)
         elif isinstance(record, Footer):
@@ -541,7 +541,7 @@ class _Reading:
             else:
                 rec.more_runs += 1
         kept = rec.messages.get(channel)
-        if kept is not None:
+        if isinstance(kept, _Kept):
             kept.add((t, doc))
 
     def _malformed(self, channel: str, problem: str, t: float) -> None:

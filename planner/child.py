@@ -23,8 +23,9 @@ class Child:
     """One child process running ``module._serve`` (started on first use, again after a
     kill). Not thread-safe: its owner serialises the calls."""
 
-    def __init__(self, module: str):
+    def __init__(self, module: str, nice: int = 0):
         self.module = module
+        self.nice = nice  # added to the child's niceness (its own children inherit it)
         self.process: subprocess.Popen | None = None
         self.conn: Connection | None = None
         self.kills = 0
@@ -43,7 +44,8 @@ class Child:
         fd = theirs.fileno()
         self.process = subprocess.Popen(
             [sys.executable, "-c", "from omniwheel.planner.child import child_main; "
-                                   f"child_main({self.module!r}, {fd}, {os.getpid()})"],
+                                   f"child_main({self.module!r}, {fd}, {os.getpid()}, "
+                                   f"{self.nice})"],
             pass_fds=(fd,), stdin=subprocess.DEVNULL)
         theirs.close()
         self.conn = Connection(ours.detach())
@@ -85,13 +87,16 @@ class Child:
             proc.kill()
 
 
-def child_main(module: str, fd: int, parent: int) -> None:
+def child_main(module: str, fd: int, parent: int, nice: int = 0) -> None:
     """A child's entry point: killed with its parent ``parent`` however that ends (even in a
-    C call that never returns), serve ``module._serve`` on the inherited socket ``fd``."""
+    C call that never returns), ``nice`` added to its niceness, serve ``module._serve`` on
+    the inherited socket ``fd``."""
     import importlib
 
     from omniwheel.plant.lifetime import die_with_parent
 
     die_with_parent(parent)
+    if nice:
+        os.nice(nice)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     importlib.import_module(module)._serve(Connection(fd))

@@ -21,9 +21,13 @@ from omniwheel.planner.child import Child
 from omniwheel.planner.options import PlannerOptions
 from omniwheel.planner.request import PlanError
 
-__all__ = ["IsolatedPlanner", "POLL", "GRACE"]
+__all__ = ["GRACE", "IsolatedPlanner", "PLANNING_NICE", "POLL"]
 
 POLL = 0.05  # s between the parent's looks at the clock and the client
+#: niceness the planning processes add to the service's: on cores shared with a control loop
+#: (the MPC, the plant), the loop goes first (a plan is seconds of CPU, a tick is due every
+#: 20 ms); the budgets leave plans ten times the time they take idle
+PLANNING_NICE = 5
 #: s the parent allows past a request's budget before it kills the child: the child's own
 #: budget checks answer first where they can (between solves, IPOPT's wall-time limit)
 GRACE = 0.5
@@ -65,7 +69,7 @@ class IsolatedPlanner:
     def __init__(self, robot, options: PlannerOptions | None = None):
         self.robot = robot
         self.options = options or PlannerOptions()
-        self._child = Child(__name__)
+        self._child = Child(__name__, PLANNING_NICE)
         self._lock = threading.Lock()
         self.stopped = 0  # plans stopped by the clock or a departed client
         self.closing = False  # set by the owner that is stopping: a stopped child is not replaced

@@ -256,8 +256,11 @@ def parse_request(data) -> PlanRequest:
             raise
         except (json.JSONDecodeError, RecursionError) as exc:
             raise _invalid(None, f"malformed JSON: {exc}") from None
+    # budget and client: the planner service's extensions of issue 22 (the unknown-field
+    # message lists every field the contract accepts)
     top = _object(data, None, {"version", "start", "task", "objective", "obstacles", "limits",
-                               "dt", "intervals", "transcription", "margin"})
+                               "dt", "intervals", "transcription", "margin", "budget",
+                               "client"})
     version = top.get("version", 1)
     if version != 1 or isinstance(version, bool):
         raise _invalid("version", f"unsupported version {version!r} (this service speaks 1)")

@@ -152,9 +152,9 @@ class PlannerNode:
             raise PlanError("invalid_request", "client must be the key of a liveliness token "
                             f"(e.g. {self.keys.prefix}/{robot}/alive/client/<token>; the "
                             f"planner watches that space), got {client[:80]!r}", "client")
-        asked = request.budget is not None
+        asked = request.budget
         return Ticket(query, identity, data, received, lane_budget,
-                      request.budget if asked else QUEUE_WAIT, asked, client, urgent)
+                      QUEUE_WAIT if asked is None else asked, asked is not None, client, urgent)
 
     def _on_client(self, sample) -> None:
         key = str(sample.key_expr)
@@ -237,7 +237,8 @@ class PlannerNode:
         for p in self._planners:
             p.closing = True
         self._stop.set()
-        for entity in (self._token, *self._queryables, self._stats_q, self._client_sub):
+        entities: list[Any] = [self._token, *self._queryables, self._stats_q, self._client_sub]
+        for entity in entities:
             try:
                 entity.undeclare()
             except Exception:
