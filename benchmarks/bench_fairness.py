@@ -7,7 +7,8 @@ abusive requests: the hung Fatrop solve (``tests/fatrop_hang_request.json``), th
 objective over 0.01 s, 32 obstacles on 400 collocation intervals, 32 obstacles on 400
 multiple-shooting intervals. Meanwhile another client asks ``--normal`` ordinary pose plans
 (random goals, one after the other) on the robot's lane: how many are answered with a plan,
-and their latency (median, p99). Then the abandonment: a hung plan asked with a client token
+and their latency (median, p99), against the same plans asked with no flood first (the
+baseline, in the same run). Then the abandonment: a hung plan asked with a client token
 that goes 2 s into its solve; the time from the token's going to the end of the planning
 process that was solving it (its CPU freed).
 
@@ -86,10 +87,20 @@ def normal_plans(session, n: int, seed: int = 0) -> list[dict]:
         t0 = time.monotonic()
         doc = _ask(session, KEYS.plan, {"task": {"type": "pose",
                                                  "goal": [float(g) for g in goal]}}, 30.0)
+        solver = (doc or {}).get("solver", {})
         rows.append({"s": time.monotonic() - t0,
                      "ok": doc is not None and doc.get("status") in ("optimal", "limited"),
-                     "error": None if doc is None else doc.get("error")})
+                     "error": None if doc is None else doc.get("error"),
+                     "wall_time": solver.get("wall_time"), "build_time": solver.get("build_time")})
     return rows
+
+
+def _normal_summary(rows: list[dict]) -> dict:
+    times = [r["s"] for r in rows]
+    return {"answered": sum(r["ok"] for r in rows), "of": len(rows), "s": summary(times),
+            "p99_s": float(np.percentile(times, 99)),
+            "errors": [r["error"] for r in rows if not r["ok"]][:5],
+            "slowest": sorted(rows, key=lambda r: -r["s"])[:3]}
 
 
 def _descendants(pid: int) -> list[int]:
@@ -131,10 +142,10 @@ def abandonment(sup: Supervisor, session) -> dict:
     th = threading.Thread(target=lambda: reply.update(
         doc=_ask(session, KEYS.plan, {**HANG, "client": token_key}, 60.0)))
     th.start()
-    time.sleep(1.0)
+    time.sleep(2.5)  # into the Fatrop solve, which never returns
     before = {p: _cpu(p) for p in _descendants(planner)}
-    time.sleep(2.0)
-    busy = [p for p in before if _cpu(p) - before[p] > 0.5]  # solving: up to 2 s of CPU
+    time.sleep(0.5)
+    busy = [p for p in before if _cpu(p) - before[p] > 0.2]  # solving: up to 0.5 s of CPU
     t0 = time.monotonic()
     token.undeclare()
     while any(_running(p) for p in busy) and time.monotonic() - t0 < 30:
@@ -161,15 +172,14 @@ def main() -> None:
     flooder, user = sup.client(), sup.client()
     try:
         normal_plans(user, 3)  # the workers' problems built for the normal shape
+        alone = normal_plans(user, args.normal, seed=1)  # the baseline: no flood
+        result["alone"] = _normal_summary(alone)
         stop, tally = threading.Event(), {}
         threads = flood(flooder, args.flood, stop, tally)
         time.sleep(5.0)  # the flood in full
         rows = normal_plans(user, args.normal, seed=1)
         stop.set()
-        times = [r["s"] for r in rows]
-        result["normal"] = {"answered": sum(r["ok"] for r in rows), "of": len(rows),
-                            "s": summary(times), "p99_s": float(np.percentile(times, 99)),
-                            "errors": [r["error"] for r in rows if not r["ok"]][:5]}
+        result["normal"] = _normal_summary(rows)
         result["flood_answers"] = tally
         print(json.dumps(result, indent=1, default=str), flush=True)
         for t in threads:
