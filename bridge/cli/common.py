@@ -148,6 +148,14 @@ def positive_float(text: str) -> float:
 rate_factor = positive_float
 
 
+def ros_domain(text: str) -> int:
+    """A ROS 2 domain id: an integer in 0..232 (the range ROS 2 allows)."""
+    value = _integer_at_least(0, "non-negative")(text)
+    if value > 232:
+        raise argparse.ArgumentTypeError(f"a ROS 2 domain id is 0..232, got {text!r}")
+    return value
+
+
 def robot_id(text: str) -> str:
     """An argument that must be a robot id (a key chunk, docs/protocol.md)."""
     try:

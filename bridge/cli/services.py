@@ -17,10 +17,12 @@ from omniwheel.bridge.cli.common import (
     baud,
     existing_directory,
     load_robot,
+    positive_float,
     positive_int,
     rate_factor,
     refuse_exposure,
     robot_id,
+    ros_domain,
     seed,
     session_config,
 )
@@ -142,6 +144,20 @@ def cmd_planner(args) -> int:
 
 
 @session_errors
+def cmd_ros2(args) -> int:
+    """``omniwheel ros2``."""
+    from omniwheel.bridge.services.processes import run_ros2
+    from omniwheel.bridge.transport.config import Ros2Config
+
+    if args.secure:
+        raise UsageError("--secure: the ROS 2 keys have no role in a secured deployment yet "
+                         "(docs/ros2.md); run ros2 on an unsecured deployment", "secure")
+    return run_ros2(Ros2Config(session_config(args), args.id, args.domain, args.ros_distro,
+                               args.cmd_vel == "stamped", args.cmd_vel_timeout),
+                    load_robot(args.robot))
+
+
+@session_errors
 def cmd_mpc(args) -> int:
     """``omniwheel mpc``."""
     from omniwheel.bridge.transport.config import MpcConfig
@@ -184,6 +200,9 @@ def cmd_up(args) -> int:
     from omniwheel.bridge.transport.net import install_shutdown, port_in_use
     from omniwheel.bridge.services.processes import Supervisor
 
+    if args.ros2 and args.secure:
+        raise UsageError("--ros2 and --secure exclude each other for now: the ROS 2 keys have "
+                         "no role in a secured deployment yet (docs/ros2.md)")
     if args.fleet and args.secure:
         raise UsageError("--fleet and --secure exclude each other: a secured robot process "
                          "holds one robot's credentials")
@@ -217,7 +236,8 @@ def cmd_up(args) -> int:
     sup = Supervisor(endpoint, ids=ids, robot_file=args.robot,
                      preset=args.preset, rate_factor=args.rate_factor, prefix=args.prefix,
                      log_dir=args.log_dir, secure=args.secure, insecure=args.insecure,
-                     fleet=args.fleet, plant_robot_file=args.plant_robot)
+                     fleet=args.fleet, plant_robot_file=args.plant_robot,
+                     ros2=args.ros2)
     print(f"omniwheel up: starting router, planner, plant and MPC of {', '.join(ids)} on "
           f"{endpoint}" + (f", secured by {args.secure}" if args.secure else "") + " ...",
           file=sys.stderr, flush=True)
@@ -285,7 +305,8 @@ def register(sub, parser_class) -> None:
                  "The PlanRequest service: plans for one robot id, or for all (*).",
                  cmd_planner, robot_id_default="*", role="planner")
     pn.add_argument("--workers", type=positive_int, default=2,
-                    help="requests planned at once (default 2; more wait in a queue of 256, then 'busy')")
+                    help="requests planned at once (default 2; more wait in a queue, 64 per "
+                         "identity and 256 in all, then 'busy')")
     mp = service("mpc", "the tracking service (TrackRequest) of one robot",
                  "The tracking service of one robot: plans a TrackRequest's trajectory and "
                  "tracks it with the MPC, sending wheel-speed setpoints.", cmd_mpc,
@@ -294,8 +315,26 @@ def register(sub, parser_class) -> None:
     mp.add_argument("--rate-factor", type=rate_factor, default=1.0,
                     help="the robot's clock seconds per wall second: the plant's --rate-factor "
                          "(default 1; the state gate judges stamps by it)")
+    _register_ros2(service)
     _register_robot_bridge(sub, parser_class)
     _register_up(sub)
+
+
+def _register_ros2(service) -> None:
+    r2 = service("ros2", "one robot as a ROS 2 node (rmw_zenoh's wire format, no bridge)",
+                 "Robot ID as the ROS 2 node /ID/omniwheel on the deployment's router: "
+                 "odometry, TF, joint states and the run's status out; cmd_vel in "
+                 "(docs/ros2.md).", cmd_ros2, role="observer")
+    r2.add_argument("--domain", type=ros_domain, default=0,
+                    help="ROS 2 domain id (ROS_DOMAIN_ID; default 0)")
+    r2.add_argument("--ros-distro", choices=("jazzy", "kilted", "humble"), default="jazzy",
+                    help="the rmw_zenoh wire format of this distribution (humble: no type "
+                         "hashes; default jazzy)")
+    r2.add_argument("--cmd-vel", choices=("stamped", "twist"), default="stamped",
+                    help="cmd_vel as geometry_msgs/TwistStamped (Jazzy's controllers, the "
+                         "default) or Twist")
+    r2.add_argument("--cmd-vel-timeout", type=positive_float, default=0.5,
+                    help="s a cmd_vel command holds the wheels (default 0.5, as ros2_control)")
 
 
 def _register_robot_bridge(sub, parser_class) -> None:
@@ -336,6 +375,8 @@ def _register_up(sub) -> None:
     up.add_argument("--plant-robot", metavar="FILE",
                     help="the robot file the plants simulate, where it is not --robot (a "
                          "robot unlike its file: try omniwheel identify on it)")
+    up.add_argument("--ros2", action="store_true",
+                    help="each robot as a ROS 2 node too (omniwheel ros2, docs/ros2.md)")
     add_json(up, "print the ready line as JSON: every service and its key")
     add_zenoh(up)
     up.set_defaults(func=cmd_up, role="observer")

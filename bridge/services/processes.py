@@ -18,7 +18,8 @@ import time
 
 import zenoh
 from omniwheel.plant.lifetime import PARENT_VARIABLE
-from omniwheel.bridge.transport.config import MpcConfig, PlannerConfig, PlantConfig, SessionConfig
+from omniwheel.bridge.transport.config import (MpcConfig, PlannerConfig, PlantConfig,
+                                              Ros2Config, SessionConfig)
 from omniwheel.bridge.wire.keys import default_endpoint
 from omniwheel.bridge.transport.net import (
     CLIENT_LEASE_MS,
@@ -172,10 +173,10 @@ def run_plant(cfg: PlantConfig, robot) -> int:
     return stop.exit_code
 
 
-def _run_node(cfg: SessionConfig, make, banner: str) -> int:
-    """Open the session, build the node, serve until a signal, close both."""
+def _run_node(cfg: SessionConfig, make, banner: str, mode: str = "peer") -> int:
+    """Open the session (``mode``), build the node, serve until a signal, close both."""
     stop = install_shutdown()
-    with open_session(cfg) as session:
+    with open_session(cfg, mode) as session:
         node = make(session)
         print(banner, flush=True)
         _serve(stop, node.close)
@@ -200,6 +201,17 @@ def run_mpc(cfg: MpcConfig, robot) -> int:
     return _run_node(cfg.session, lambda s: MpcNode(s, robot, cfg.id, cfg.session.prefix,
                                                     clock_rate=cfg.rate_factor),
                      f"omniwheel mpc {cfg.id}")
+
+
+def run_ros2(cfg: Ros2Config, robot) -> int:
+    """Robot ``cfg.id`` as a ROS 2 node: a client of the router, as rmw_zenoh's sessions are
+    (its routers do not broker between peers)."""
+    from omniwheel.bridge.ros2.node import Ros2Node
+
+    return _run_node(cfg.session, lambda s: Ros2Node(
+        s, robot, cfg.id, cfg.session.prefix, cfg.domain, cfg.distro, cfg.stamped,
+        cfg.cmd_vel_timeout), f"omniwheel ros2 {cfg.id}: node /{cfg.id}/omniwheel on ROS 2 "
+                              f"domain {cfg.domain} ({cfg.distro})", mode="client")
 
 
 def wait_alive(session: zenoh.Session, keys: list[str], timeout: float) -> set[str]:
@@ -233,7 +245,8 @@ class Supervisor:
                  preset: str = "realistic", rate_factor: float = 1.0, prefix: str = "omniwheel",
                  router: bool = True, log_dir: str | None = None, seeds=None,
                  mpc: bool = True, secure: str | None = None, insecure: bool = False,
-                 fleet: bool = False, plant_robot_file: str | None = None):
+                 fleet: bool = False, plant_robot_file: str | None = None,
+                 ros2: bool = False):
         self.endpoint = endpoint
         self.secure = secure  # a deployment directory: every child opens a secured session
         self.insecure = insecure  # the router may listen beyond loopback unsecured
@@ -249,6 +262,7 @@ class Supervisor:
         self.fleet = fleet  # one plant process for every robot (consecutive seeds)
         # the robot the plants simulate, when it is not the one planned for (identification)
         self.plant_robot_file = plant_robot_file
+        self.ros2 = ros2  # each robot as a ROS 2 node too (``omniwheel ros2``)
         self.children: dict[str, subprocess.Popen] = {}
 
     def _common(self, robot_file: str | None = None) -> list[str]:
@@ -311,6 +325,8 @@ class Supervisor:
             if self.mpc:
                 self.spawn(f"mpc-{rid}", ["mpc", "--id", rid, "--rate-factor",
                                           str(self.rate_factor), *common])
+            if self.ros2:
+                self.spawn(f"ros2-{rid}", ["ros2", "--id", rid, *common])
 
     def services(self) -> list[tuple[str, str]]:
         """(name, key) of every service of the deployment, in start order: the router (its
@@ -323,6 +339,8 @@ class Supervisor:
             out.append((f"plant {rid}", k.state))
             if self.mpc:
                 out.append((f"mpc {rid}", k.track))
+            if self.ros2:
+                out.append((f"ros2 {rid}", f"/{rid}/omniwheel"))
         return out
 
     def _checks(self) -> dict[str, str]:
@@ -333,6 +351,8 @@ class Supervisor:
             checks[f"plant {rid}"] = k.stats("plant")
             if self.mpc:
                 checks[f"mpc {rid}"] = k.stats("mpc")
+            if self.ros2:
+                checks[f"ros2 {rid}"] = k.stats("ros2")
         return checks
 
     def _wait_up(self, timeout: float, stop: threading.Event | None = None) -> None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["MpcConfig", "PlannerConfig", "PlantConfig", "SessionConfig"]
+__all__ = ["MpcConfig", "PlannerConfig", "PlantConfig", "Ros2Config", "SessionConfig"]
 
 
 @dataclass(frozen=True)
@@ -82,3 +82,16 @@ class MpcConfig:
     id: str = "r1"
     rate_factor: float = 1.0
     nice: int | None = None
+
+
+@dataclass(frozen=True)
+class Ros2Config:
+    """``omniwheel ros2``: robot ``id`` as the ROS 2 node ``/<id>/omniwheel`` on ROS 2
+    ``domain`` in the wire format of ``distro``'s rmw_zenoh (``bridge.ros2``)."""
+
+    session: SessionConfig
+    id: str = "r1"
+    domain: int = 0
+    distro: str = "jazzy"
+    stamped: bool = True  # cmd_vel is TwistStamped (Jazzy's controllers), else Twist
+    cmd_vel_timeout: float = 0.5

@@ -1,0 +1,209 @@
+"""``omniwheel ros2 --id r1``: robot r1 as the ROS 2 node ``/r1/omniwheel``, on the router.
+
+It speaks rmw_zenoh's wire format (``bridge.ros2.graph``) on the deployment's own router, so
+a ROS 2 node with ``RMW_IMPLEMENTATION=rmw_zenoh_cpp`` connected to it sees the robot with no
+bridge in between (docs/ros2.md):
+
+* publishes ``/r1/odom`` (nav_msgs/Odometry) and ``/tf`` (tf2_msgs/TFMessage, ``r1/odom`` ->
+  ``r1/base_link``) and ``/r1/joint_states`` (sensor_msgs/JointState) for every State, and
+  ``/r1/omniwheel/status`` (diagnostic_msgs/DiagnosticStatus) for every TrackStatus;
+* subscribes ``/r1/cmd_vel`` (geometry_msgs/TwistStamped, or Twist with ``--cmd-vel
+  twist``): a body twist, clipped to the robot's wheel speed limit through its kinematic
+  matrix, sent as a Setpoint whose ttl is ``cmd_vel_timeout`` (0.5 s): the robot's own
+  watchdog stops the wheels when the commands stop. Refused (counted, logged) while the
+  MPC runs a track, or when malformed, not finite, stale or from before the robot's clock
+  is known.
+
+Nothing a ROS 2 message claims is trusted beyond what this process checks: its size, that it
+decodes, that its numbers are finite; the wheels' limits are the robot file's.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import zenoh
+from omniwheel.bridge.ros2.graph import BEST_EFFORT, Attachment, Endpoint, Graph, Qos
+from omniwheel.bridge.ros2.messages import TYPES, CommandError, Ros2Types
+from omniwheel.bridge.transport.net import Keys, payload_bytes, reply_json
+from omniwheel.bridge.wire.codec import CodecError, decode_state, encode_setpoint
+from omniwheel.plant.motor import MotorParameters, torque_per_amp
+from omniwheel.plant.robot import Robot
+from omniwheel.plant.watchdog import Setpoint
+
+__all__ = ["CMD_VEL_TIMEOUT", "Ros2Node"]
+
+log = logging.getLogger(__name__)
+
+#: s a cmd_vel command holds the wheels (the setpoint's ttl), as ros2_control's
+#: omni_wheel_drive_controller's ``cmd_vel_timeout``
+CMD_VEL_TIMEOUT = 0.5
+_ACTIVE = ("tracking",)  # run states during which cmd_vel is refused
+ABSURD = 10.0  # a twist asking more than this many times the wheel speed limit is refused
+
+
+class Ros2Node:
+    """Robot ``robot_id`` of a deployment, presented as the ROS 2 node ``/<id>/omniwheel``."""
+
+    def __init__(self, session: zenoh.Session, robot: Robot, robot_id: str = "r1",
+                 prefix: str = "omniwheel", domain: int = 0, distro: str = "jazzy",
+                 stamped: bool = True, cmd_vel_timeout: float = CMD_VEL_TIMEOUT):
+        self.session, self.robot = session, robot
+        self.keys = Keys(robot_id, prefix)
+        self.types = Ros2Types(distro)
+        self.graph = Graph(str(session.zid()), f"/{robot_id}", "omniwheel", domain)
+        self.stamped, self.cmd_vel_timeout = stamped, cmd_vel_timeout
+        self.frames = (f"{robot_id}/odom", f"{robot_id}/base_link")
+        self._names = [w.name for w in robot.wheels]
+        self._torque_per_amp = float(np.mean(torque_per_amp(MotorParameters.from_motor(
+            robot.motor))))
+        self._lock = threading.Lock()
+        self._angles = np.zeros(robot.n_wheels)
+        self._last_state: tuple[float, float] | None = None  # (robot stamp, monotonic)
+        self._run_state: str | None = None
+        self._seq: dict[str, int] = {}
+        self.stats: dict[str, Any] = {"published": {}, "cmd_vel": {"accepted": 0},
+                                      "dropped": {}}
+        ours = {
+            "odom": Endpoint("MP", f"/{robot_id}/odom", TYPES["odom"],
+                             self.types.hash(TYPES["odom"])),
+            "tf": Endpoint("MP", "/tf", TYPES["tf"], self.types.hash(TYPES["tf"]),
+                           Qos(depth=100)),
+            "joint_states": Endpoint("MP", f"/{robot_id}/joint_states", TYPES["joint_states"],
+                                     self.types.hash(TYPES["joint_states"])),
+            "status": Endpoint("MP", f"/{robot_id}/omniwheel/status", TYPES["status"],
+                               self.types.hash(TYPES["status"])),
+        }
+        command = TYPES["cmd_vel" if stamped else "cmd_vel_twist"]
+        self.cmd_vel = Endpoint("MS", f"/{robot_id}/cmd_vel", command,
+                                self.types.hash(command), Qos(reliability=BEST_EFFORT))
+        self.endpoints = ours
+        self._tokens = [session.liveliness().declare_token(self.graph.node_token())]
+        self._publishers: dict[str, tuple[Any, bytes, Endpoint]] = {}
+        for k, (name, ep) in enumerate(ours.items(), start=1):
+            token = self.graph.endpoint_token(k, ep)
+            self._tokens.append(session.liveliness().declare_token(token))
+            self._publishers[name] = (session.declare_publisher(self.graph.data_key(ep)),
+                                      Graph.gid(token), ep)
+        self._tokens.append(session.liveliness().declare_token(
+            self.graph.endpoint_token(len(ours) + 1, self.cmd_vel)))
+        self._setpoints = session.declare_publisher(self.keys.setpoint)
+        self._subs = [
+            session.declare_subscriber(self.keys.state, self._on_state),
+            session.declare_subscriber(self.keys.status, self._on_status),
+            session.declare_subscriber(self.graph.any_hash_key(self.cmd_vel), self._on_cmd_vel),
+        ]
+        self._stats_q = session.declare_queryable(self.keys.stats("ros2"), self._on_stats)
+        self._token = session.liveliness().declare_token(self.keys.alive("ros2"))
+
+    # ------------------------------------------------------------------ out
+
+    def _count(self, group: str, key: str) -> None:
+        with self._lock:
+            self.stats[group][key] = self.stats[group].get(key, 0) + 1
+
+    def _publish(self, name: str, msg, stamp_ns: int) -> None:
+        publisher, gid, ep = self._publishers[name]
+        with self._lock:  # 1, 2, 3... per publisher: a subscriber counts a gap as lost
+            seq = self._seq[name] = self._seq.get(name, 0) + 1
+        publisher.put(self.types.encode(msg, ep.type),
+                      attachment=Attachment(seq, stamp_ns, gid).encode())
+        self._count("published", name)
+
+    def _on_state(self, sample) -> None:
+        try:
+            state = decode_state(payload_bytes(sample), self.robot.n_wheels)
+        except CodecError as exc:
+            self._count("dropped", f"state:{exc.reason}")
+            return
+        now = time.monotonic()
+        with self._lock:
+            if self._last_state is not None:
+                dt = state.stamp - self._last_state[0]
+                if 0 < dt < 1.0:  # the wheel angles, integrated from consecutive States
+                    self._angles = self._angles + dt * np.asarray(state.wheel_speed, float)
+            self._last_state = (state.stamp, now)
+            angles = self._angles.copy()
+        stamp_ns = time.time_ns()
+        odom, base = self.frames
+        self._publish("odom", self.types.odometry(state, odom, base), stamp_ns)
+        self._publish("tf", self.types.transform(state, odom, base), stamp_ns)
+        self._publish("joint_states", self.types.joint_state(state, self._names, angles,
+                                                             self._torque_per_amp), stamp_ns)
+
+    def _on_status(self, sample) -> None:
+        try:
+            doc = json.loads(payload_bytes(sample))
+            if not isinstance(doc, dict):
+                raise ValueError
+        except ValueError:
+            self._count("dropped", "status:malformed")
+            return
+        with self._lock:
+            self._run_state = str(doc.get("state"))
+        self._publish("status", self.types.status(doc, self.keys.robot_id), time.time_ns())
+
+    # ------------------------------------------------------------------ in
+
+    def _robot_clock(self) -> float | None:
+        """The robot's clock now, from the latest State (None before one came)."""
+        with self._lock:
+            if self._last_state is None:
+                return None
+            stamp, at = self._last_state
+        return stamp + (time.monotonic() - at)
+
+    def _on_cmd_vel(self, sample) -> None:
+        try:
+            if sample.attachment is None:
+                raise CommandError("no attachment (rmw_zenoh sends one with every sample)")
+            Attachment.decode(sample.attachment.to_bytes())
+            twist = self.types.body_twist(payload_bytes(sample), self.stamped)
+            with self._lock:
+                running = self._run_state in _ACTIVE
+            if running:
+                raise CommandError("a tracking run is active")
+            clock = self._robot_clock()
+            if clock is None:
+                raise CommandError("no State yet: the robot's clock is not known")
+            speeds = self.wheel_speeds(twist)
+        except (CommandError, ValueError) as exc:
+            tag = exc.tag if isinstance(exc, CommandError) else "not an rmw_zenoh attachment"
+            self._count("dropped", f"cmd_vel:{tag}")
+            log.info("cmd_vel refused: %s", exc)
+            return
+        self._setpoints.put(encode_setpoint(Setpoint(speeds, clock, self.cmd_vel_timeout)))
+        self._count("cmd_vel", "accepted")
+
+    def wheel_speeds(self, twist: np.ndarray) -> np.ndarray:
+        """Wheel speeds [rad/s] of body twist (v1, v2, omega) through the robot's kinematic
+        matrix, scaled down as a whole (its direction kept) to the wheel speed limit.
+        CommandError for a twist that asks over ``ABSURD`` times the limit (no operator's
+        command: a unit error, or an attack)."""
+        speeds = self.robot.kinematic_matrix @ np.asarray(twist, float)
+        peak = float(np.max(np.abs(speeds)))
+        limit = self.robot.limits.wheel_speed
+        if peak > ABSURD * limit:
+            raise CommandError(f"absurd: wheel speeds of {peak:.3g} rad/s, over {ABSURD} "
+                               f"times the limit of {limit:g}")
+        return speeds * (limit / peak) if peak > limit else speeds
+
+    def _on_stats(self, query) -> None:
+        with self._lock:
+            doc = {"role": "ros2", **json.loads(json.dumps(self.stats))}
+        reply_json(query, self.keys.stats("ros2"), doc)
+
+    def close(self) -> None:
+        """Undeclare everything."""
+        entities: list[Any] = [*self._subs, self._stats_q, self._token, self._setpoints,
+                               *(p for p, _, _ in self._publishers.values()), *self._tokens]
+        for entity in entities:
+            try:
+                entity.undeclare()
+            except Exception:
+                pass

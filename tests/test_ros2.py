@@ -1,0 +1,266 @@
+"""ROS 2 native (issue 23): robot r1 as the rmw_zenoh node /r1/omniwheel, seen and driven by
+a stand-in for a ROS 2 node written from rmw_zenoh's documentation (tests/rmw_zenoh_client.py,
+CDR and hashes by rosbags), on a real deployment's router."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from rmw_zenoh_client import (STORE, RosGraph, RosPublisher, RosSubscriber, data_key,
+                              parse_token, twist_stamped)
+
+from omniwheel.bridge.ros2.graph import Attachment, Endpoint, Graph, Qos
+from omniwheel.bridge.ros2.messages import Ros2Types
+from omniwheel.bridge.ros2.node import CMD_VEL_TIMEOUT, Ros2Node
+from omniwheel.bridge.transport.net import zenoh_config
+from omniwheel.bridge.wire.codec import decode_state
+from omniwheel.bridge.wire.keys import Keys
+
+KEYS = Keys("r1")
+#: m/s of body speed under which the robot is at rest: the realistic plant's measured
+#: velocity at rest stays under 0.03 m/s (its wheel speeds, quantised by the encoders, jump
+#: by 0.33 rad/s); driven at 0.3 m/s it is at 0.3
+AT_REST = 0.05
+
+
+def _speed(state) -> float:
+    return float(np.hypot(state.velocity[0], state.velocity[1]))
+
+
+def _accepted_setpoints(session) -> int:
+    """The plant's own count of the setpoints it took."""
+    import json
+
+    for reply in session.get(KEYS.stats("plant"), timeout=5.0):
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_bytes())["accepted"].get("setpoint", 0)
+    raise AssertionError("no stats from the plant")
+
+
+# ----------------------------------------------------------------------------- the format
+
+@pytest.mark.parametrize("type_name, published", [
+    # rmw_zenoh's docs/design.md; the issue; an rmw_zenoh key seen elsewhere
+    ("std_msgs/msg/String", "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18"),
+    ("geometry_msgs/msg/Twist", "RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a"),
+    ("sensor_msgs/msg/Imu", "RIHS01_7d9a00ff131080897a5ec7e26e315954b8eae3353c3f995c55faf71574000b5b"),
+])
+def test_type_hashes_are_the_published_ones(type_name, published):
+    assert Ros2Types("jazzy").hash(type_name) == published
+    assert Ros2Types("humble").hash(type_name) == "TypeHashNotSupported"
+
+
+def test_tokens_and_keys_are_rmw_zenohs():
+    # the token `ros2 topic echo` declared, as rmw_zenoh's router logged it
+    cli = Graph("22363ddafe5dc19901b95b42cce0393b", "/", "_ros2cli_1106")
+    assert cli.node_token() == "@ros2_lv/0/22363ddafe5dc19901b95b42cce0393b/0/0/NN/%/%/_ros2cli_1106"
+    g = Graph("100f0e0d0c0b0a090807060504030201", "/", "nucleo_h743zi2")
+    imu = Endpoint("MP", "/nucleo/imu/data", "sensor_msgs/msg/Imu",
+                   Ros2Types().hash("sensor_msgs/msg/Imu"))
+    assert g.data_key(imu) == ("0/nucleo/imu/data/sensor_msgs::msg::dds_::Imu_/RIHS01_7d9a00ff"
+                               "131080897a5ec7e26e315954b8eae3353c3f995c55faf71574000b5b")
+    token = g.endpoint_token(11, imu)
+    assert token.startswith("@ros2_lv/0/100f0e0d0c0b0a090807060504030201/0/11/MP/%/%/"
+                            "nucleo_h743zi2/%nucleo%imu%data/sensor_msgs::msg::dds_::Imu_/RIHS01_7d9")
+    # qos.cpp: empty where rmw_zenoh's default (reliable, volatile, keep last 42) holds
+    assert Qos().keyexpr() == "::,10:,:,:,,"
+    assert Qos(reliability=2, depth=42).keyexpr() == "2::,:,:,:,,"
+    assert Qos(durability=1, depth=1).keyexpr() == ":1:,1:,:,:,,"
+    e = parse_token(token)
+    assert (e.kind, e.namespace, e.node, e.topic, e.type) == (
+        "MP", "/", "nucleo_h743zi2", "/nucleo/imu/data", "sensor_msgs::msg::dds_::Imu_")
+
+
+def test_attachments_are_33_bytes_and_read_back():
+    a = Attachment(7, 1_700_000_000_123_456_789, bytes(range(16)))
+    data = a.encode()
+    assert len(data) == 33 and data[16] == 16 and Attachment.decode(data) == a
+    for bad in (b"", data[:20], data[:16] + b"\x0f" + data[17:32], b"\xff" * 40):
+        with pytest.raises(ValueError):
+            Attachment.decode(bad)
+
+
+# ----------------------------------------------------------------------------- live
+
+@pytest.fixture
+def ros2(one_deployment, robot):
+    """The ros2 process' node on the deployment (a client of its router, as rmw_zenoh's
+    sessions are), and a second client session for the ROS 2 stand-in."""
+    _, endpoint = one_deployment
+    with zenoh.open(zenoh_config([endpoint], mode="client")) as ours, \
+            zenoh.open(zenoh_config([endpoint], mode="client")) as theirs:
+        node = Ros2Node(ours, robot, "r1")
+        try:
+            yield node, theirs
+        finally:
+            node.close()
+
+
+def _wait(predicate, timeout, what):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"{what} not within {timeout} s")
+
+
+def _states(session):
+    got = []
+    sub = session.declare_subscriber(KEYS.state, lambda s: got.append(
+        decode_state(s.payload.to_bytes())))
+    return got, sub
+
+
+@pytest.mark.slow
+def test_a_ros2_node_sees_the_robot_in_the_graph_and_its_odometry_is_the_state(ros2, robot):
+    node, session = ros2
+    graph = RosGraph(session)
+    odom = RosSubscriber(session, "/r1/odom", "nav_msgs/msg/Odometry")
+    joints = RosSubscriber(session, "/r1/joint_states", "sensor_msgs/msg/JointState")
+    tf = RosSubscriber(session, "/tf", "tf2_msgs/msg/TFMessage")
+    states, state_sub = _states(session)
+    try:
+        _wait(lambda: len(graph.of_kind("MP")) >= 4 and graph.of_kind("MS"), 10, "the graph")
+        [n] = [e for e in graph.of_kind("NN") if e.node == "omniwheel"]
+        assert n.namespace == "/r1"
+        topics = {e.topic: e for e in graph.of_kind("MP") if e.zid == n.zid}
+        for topic, type_name in (("/r1/odom", "nav_msgs/msg/Odometry"),
+                                 ("/tf", "tf2_msgs/msg/TFMessage"),
+                                 ("/r1/joint_states", "sensor_msgs/msg/JointState")):
+            e = topics[topic]
+            assert e.type_hash == STORE.hash_rihs01(type_name), e
+            assert e.type == type_name.replace("/msg/", "::msg::dds_::") + "_"
+        [cmd] = [e for e in graph.of_kind("MS") if e.zid == n.zid]
+        assert (cmd.topic, cmd.type_hash) == ("/r1/cmd_vel",
+                                              STORE.hash_rihs01("geometry_msgs/msg/TwistStamped"))
+        _wait(lambda: len(odom.taken()) >= 50 and len(joints.taken()) >= 50, 20, "50 odometry")
+        by_stamp = {s.stamp: s for s in list(states)}
+        matched = 0
+        seqs = []
+        for att, msg, _ in odom.taken():
+            assert att is not None  # rmw_zenoh drops a sample without one
+            seqs.append(att[0])
+            t = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+            st = min(by_stamp.values(), key=lambda s: abs(s.stamp - t)) if by_stamp else None
+            if st is None or abs(st.stamp - t) > 1e-9:
+                continue
+            matched += 1
+            q = msg.pose.pose.orientation
+            yaw = math.atan2(2 * q.w * q.z, 1 - 2 * q.z ** 2)
+            assert msg.pose.pose.position.x == pytest.approx(st.pose[0], abs=1e-9)
+            assert msg.pose.pose.position.y == pytest.approx(st.pose[1], abs=1e-9)
+            assert math.remainder(yaw - st.pose[2], math.tau) == pytest.approx(0, abs=1e-9)
+            assert [msg.twist.twist.linear.x, msg.twist.twist.linear.y,
+                    msg.twist.twist.angular.z] == pytest.approx(list(st.velocity), abs=1e-9)
+            assert (msg.header.frame_id, msg.child_frame_id) == ("r1/odom", "r1/base_link")
+        assert matched >= 20, matched
+        assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+        assert np.all(np.diff(seqs) == 1) or seqs[0] > 0  # contiguous per publisher
+        att, js, _ = joints.taken()[-1]
+        assert list(js.name) == [w.name for w in robot.wheels]
+        assert len(js.velocity) == robot.n_wheels and len(js.effort) == robot.n_wheels
+        assert tf.taken()[-1][1].transforms[0].child_frame_id == "r1/base_link"
+    finally:
+        for x in (graph, odom, joints, tf, state_sub):
+            x.close() if hasattr(x, "close") else x.undeclare()
+
+
+@pytest.mark.slow
+def test_cmd_vel_drives_the_robot_and_it_stops_when_the_commands_do(ros2, robot):
+    node, session = ros2
+    states, state_sub = _states(session)
+    teleop = RosPublisher(session, "/r1/cmd_vel", "geometry_msgs/msg/TwistStamped")
+    try:
+        _wait(lambda: states, 10, "a State")
+        _wait(lambda: node._robot_clock() is not None, 10, "the ros2 node's first State")
+        for _ in range(30):  # 1.5 s at 20 Hz
+            teleop.put(twist_stamped(0.3, 0.0, 0.0))
+            time.sleep(0.05)
+        assert node.stats["cmd_vel"]["accepted"] >= 1, node.stats
+        driven = [s for s in list(states) if _speed(s) > 0.15]
+        assert driven, "the wheels never turned"
+        expected = robot.kinematic_matrix @ np.array([0.3, 0.0, 0.0])
+        fastest = max(driven, key=lambda s: np.max(np.abs(s.wheel_speed)))
+        assert np.sign(fastest.wheel_speed) @ np.sign(expected) == robot.n_wheels
+        last_driven = driven[-1].stamp
+        _wait(lambda: _speed(states[-1]) < AT_REST, 10, "the robot at rest")
+        rest = next(s for s in list(states) if s.stamp > last_driven and _speed(s) < AT_REST)
+        # the robot's own rules: the last command held for its ttl, then the ramp to rest
+        assert rest.stamp - last_driven <= CMD_VEL_TIMEOUT + 1.0, rest.stamp - last_driven
+    finally:
+        teleop.close()
+        state_sub.undeclare()
+
+
+@pytest.mark.slow
+def test_hostile_cmd_vel_is_dropped_and_counted_and_never_moves_a_wheel(ros2, robot):
+    node, session = ros2
+    states, state_sub = _states(session)
+    pub = session.declare_publisher(data_key("/r1/cmd_vel", "geometry_msgs/msg/TwistStamped"))
+    teleop = RosPublisher(session, "/r1/cmd_vel", "geometry_msgs/msg/TwistStamped")
+    good = bytes(STORE.serialize_cdr(twist_stamped(0.3, 0.0, 0.0),
+                                     "geometry_msgs/msg/TwistStamped"))
+    try:
+        _wait(lambda: node._robot_clock() is not None, 10, "the ros2 node's first State")
+        before = _accepted_setpoints(session)
+        hostile = {
+            "garbage": dict(raw=b"\x00\x01\x00\x00" + b"\xab" * 13),
+            "truncated": dict(raw=good[:30]),
+            "nan": dict(msg=twist_stamped(float("nan"), 0.0, 0.0)),
+            "absurd": dict(msg=twist_stamped(1e30, 0.0, 0.0)),
+            "too large": dict(raw=b"\x00\x01\x00\x00" + bytes(10 << 20)),
+            "no attachment": dict(raw=good, with_attachment=False),
+        }
+        for kw in hostile.values():
+            for _ in range(5):
+                teleop.put(**kw)
+        pub.put(good, attachment=b"\x01\x02")  # an attachment that is none
+        _wait(lambda: sum(v for k, v in node.stats["dropped"].items()
+                          if k.startswith("cmd_vel")) >= 31, 20, "every hostile command counted")
+        time.sleep(1.0)
+        assert node.stats["cmd_vel"]["accepted"] == 0, node.stats
+        assert _accepted_setpoints(session) == before  # nothing reached the wheels
+        assert all(_speed(s) < AT_REST for s in list(states)), "a hostile command moved it"
+        dropped = node.stats["dropped"]
+        for tag in ("cmd_vel:absurd", "cmd_vel:too large", "cmd_vel:a twist that is not finite",
+                    "cmd_vel:no attachment", "cmd_vel:not an rmw_zenoh attachment"):
+            assert dropped.get(tag, 0) >= 1, (tag, dropped)
+    finally:
+        teleop.close()
+        pub.undeclare()
+        state_sub.undeclare()
+
+
+@pytest.mark.slow
+def test_up_with_ros2_starts_a_node_per_robot_and_ros2_refuses_secure(free_endpoint, tmp_path):
+    """``up --ros2`` (the supervisor's ``ros2``): every robot is a node of the graph once the
+    deployment says it is ready; ``ros2 --secure`` is refused naming why."""
+    import subprocess
+    import sys
+
+    from omniwheel.bridge.services.processes import Supervisor
+
+    sup = Supervisor(free_endpoint, ids=("r1", "r2"), mpc=False, ros2=True,
+                     log_dir=str(tmp_path))
+    names = [n for n, _ in sup.start(timeout=90)]
+    try:
+        assert "ros2 r1" in names and "ros2 r2" in names
+        with zenoh.open(zenoh_config([free_endpoint], mode="client")) as session:
+            graph = RosGraph(session)
+            try:
+                _wait(lambda: {e.namespace for e in graph.of_kind("NN")
+                               if e.node == "omniwheel"} >= {"/r1", "/r2"}, 20, "two nodes")
+            finally:
+                graph.close()
+    finally:
+        codes = sup.stop()
+    assert all(c == 0 for c in codes.values()), codes
+    out = subprocess.run([sys.executable, "-m", "omniwheel", "ros2", "--secure", str(tmp_path)],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "secured deployment" in out.stderr, out.stderr
