@@ -45,7 +45,7 @@ CANCEL_WAIT = 3.0  # s a cancelling client waits for the MPC's final status
 REST_WAIT = 2.0  # s it then waits to see the robot at rest
 
 __all__ = ["MissingService", "RunReport", "WrongRobot", "cancel_run",
-           "latest_state", "request_plan", "run_outcome", "start_detached", "track",
+           "latest_state", "request_plan", "run_outcome", "start_detached", "start_run", "track",
            "wait_for_services"]
 
 log = logging.getLogger(__name__)
@@ -421,9 +421,18 @@ def start_detached(session: zenoh.Session, keys: Keys, request: dict, wheels: in
     """Plan ``request`` from where the robot stands and start a run that outlives this
     client (``"detach": true``); returns (TrackReply, plan) without following the run.
     Stop it with :func:`cancel_run`."""
+    return start_run(session, keys, request, wheels, None, tolerances)
+
+
+def start_run(session: zenoh.Session, keys: Keys, request: dict, wheels: int,
+              owner: str | None, tolerances: dict | None = None) -> tuple[dict, Trajectory]:
+    """Plan ``request`` from where the robot stands (at rest) and start its run, owned by
+    the liveliness token ``owner`` the caller holds (the MPC ends the run when it goes), or
+    detached when None; returns (TrackReply, plan) without following the run."""
     traj, _ = _plan_from_here(session, keys, request, wheels, None)
-    reply = _start_run(session, keys, traj, tolerances, None)
-    log.info("run %s started detached (%.2f s)", reply["run"], traj.duration)
+    reply = _start_run(session, keys, traj, tolerances, owner)
+    log.info("run %s started%s (%.2f s)", reply["run"], "" if owner else " detached",
+             traj.duration)
     return reply, traj
 
 

@@ -85,6 +85,41 @@ def test_attachments_are_33_bytes_and_read_back():
             Attachment.decode(bad)
 
 
+def test_every_message_the_node_publishes_encodes_and_reads_back(robot):
+    """Each converter's message is one of its type (rosbags serialises it, and reads back the
+    values), the status at every level."""
+    from omniwheel.bridge.wire.codec import State
+
+    t = Ros2Types()
+    st = State(np.array([1.0, -2.0, 0.3]), np.array([0.1, 0.2, -0.5]),
+               np.array([1.0, -1.0, 2.0, -2.0]), np.array([0.5, np.nan, 0.1, 0.2]), 12.25, 7)
+    messages = {
+        "nav_msgs/msg/Odometry": t.odometry(st, "r1/odom", "r1/base_link"),
+        "tf2_msgs/msg/TFMessage": t.transform(st, "r1/odom", "r1/base_link"),
+        "sensor_msgs/msg/JointState": t.joint_state(st, ["a", "b", "c", "d"], np.zeros(4), 0.5),
+        "nav_msgs/msg/Path": t.path(3.0, np.array([[0, 0, 0], [1.0, 0.5, 2.0]]), "r1/odom"),
+        **{f"diagnostic_msgs/msg/DiagnosticStatus#{state}": t.status(
+            {"version": 1, "run": "x", "state": state, "t": 1.5}, "r1")
+           for state in ("tracking", "done", "degraded", "aborted")},
+    }
+    for name, msg in messages.items():
+        type_name = name.split("#")[0]
+        back = STORE.deserialize_cdr(t.encode(msg, type_name), type_name)
+        assert type(back).__name__ == type(msg).__name__
+    odom = STORE.deserialize_cdr(t.encode(messages["nav_msgs/msg/Odometry"],
+                                          "nav_msgs/msg/Odometry"), "nav_msgs/msg/Odometry")
+    assert (odom.header.stamp.sec, odom.header.stamp.nanosec) == (12, 250_000_000)
+    effort = STORE.deserialize_cdr(t.encode(messages["sensor_msgs/msg/JointState"],
+                                            "sensor_msgs/msg/JointState"),
+                                   "sensor_msgs/msg/JointState").effort
+    assert effort[0] == 0.25 and np.isnan(effort[1])
+    levels = [STORE.deserialize_cdr(t.encode(messages[f"diagnostic_msgs/msg/DiagnosticStatus#{s}"],
+                                             "diagnostic_msgs/msg/DiagnosticStatus"),
+                                    "diagnostic_msgs/msg/DiagnosticStatus").level
+              for s in ("tracking", "done", "degraded", "aborted")]
+    assert levels == [0, 0, 1, 2]
+
+
 # ----------------------------------------------------------------------------- live
 
 @pytest.fixture
@@ -126,7 +161,8 @@ def test_a_ros2_node_sees_the_robot_in_the_graph_and_its_odometry_is_the_state(r
     tf = RosSubscriber(session, "/tf", "tf2_msgs/msg/TFMessage")
     states, state_sub = _states(session)
     try:
-        _wait(lambda: len(graph.of_kind("MP")) >= 4 and graph.of_kind("MS"), 10, "the graph")
+        _wait(lambda: len(graph.of_kind("MP")) >= 5 and len(graph.of_kind("MS")) >= 2, 10,
+              "the graph")
         [n] = [e for e in graph.of_kind("NN") if e.node == "omniwheel"]
         assert n.namespace == "/r1"
         topics = {e.topic: e for e in graph.of_kind("MP") if e.zid == n.zid}
@@ -136,9 +172,12 @@ def test_a_ros2_node_sees_the_robot_in_the_graph_and_its_odometry_is_the_state(r
             e = topics[topic]
             assert e.type_hash == STORE.hash_rihs01(type_name), e
             assert e.type == type_name.replace("/msg/", "::msg::dds_::") + "_"
-        [cmd] = [e for e in graph.of_kind("MS") if e.zid == n.zid]
-        assert (cmd.topic, cmd.type_hash) == ("/r1/cmd_vel",
-                                              STORE.hash_rihs01("geometry_msgs/msg/TwistStamped"))
+        subs = {e.topic: e.type_hash for e in graph.of_kind("MS") if e.zid == n.zid}
+        assert subs == {"/r1/cmd_vel": STORE.hash_rihs01("geometry_msgs/msg/TwistStamped"),
+                        "/r1/goal_pose": STORE.hash_rihs01("geometry_msgs/msg/PoseStamped")}
+        assert topics["/r1/plan"].type_hash == STORE.hash_rihs01("nav_msgs/msg/Path")
+        assert topics["/r1/omniwheel/status"].type_hash == STORE.hash_rihs01(
+            "diagnostic_msgs/msg/DiagnosticStatus")
         _wait(lambda: len(odom.taken()) >= 50 and len(joints.taken()) >= 50, 20, "50 odometry")
         by_stamp = {s.stamp: s for s in list(states)}
         matched = 0
@@ -234,6 +273,57 @@ def test_hostile_cmd_vel_is_dropped_and_counted_and_never_moves_a_wheel(ros2, ro
     finally:
         teleop.close()
         pub.undeclare()
+        state_sub.undeclare()
+
+
+def _goal(x, y, yaw, frame="r1/odom"):
+    T = STORE.types
+    return T["geometry_msgs/msg/PoseStamped"](
+        header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=0, nanosec=0),
+                                        frame_id=frame),
+        pose=T["geometry_msgs/msg/Pose"](
+            position=T["geometry_msgs/msg/Point"](x=x, y=y, z=0.0),
+            orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(yaw / 2),
+                                                          w=math.cos(yaw / 2))))
+
+
+@pytest.mark.slow
+def test_a_goal_pose_is_planned_tracked_and_its_path_published(ros2):
+    """RViz's 2D Goal Pose: a PoseStamped on /r1/goal_pose is planned from where the robot
+    stands and tracked; its Path is published on /r1/plan; the run's end comes on the status
+    topic, and the robot stands at the goal. A goal in another frame, or not finite, is
+    refused and counted."""
+    node, session = ros2
+    states, state_sub = _states(session)
+    plan = RosSubscriber(session, "/r1/plan", "nav_msgs/msg/Path")
+    status = RosSubscriber(session, "/r1/omniwheel/status", "diagnostic_msgs/msg/DiagnosticStatus")
+    rviz = RosPublisher(session, "/r1/goal_pose", "geometry_msgs/msg/PoseStamped", node="rviz")
+    try:
+        _wait(lambda: node._robot_clock() is not None, 10, "the ros2 node's first State")
+        rviz.put(_goal(0.4, 0.2, 0.5, frame="map"))
+        rviz.put(_goal(float("nan"), 0.2, 0.5))
+        _wait(lambda: node.stats["dropped"].get("goal_pose:frame", 0) == 1
+              and node.stats["dropped"].get("goal_pose:a goal that is not a finite pose "
+                                            "within 1 km", 0) == 1, 10, "the bad goals counted")
+        rviz.put(_goal(0.4, 0.2, 0.5))
+        _wait(lambda: plan.taken(), 60, "the Path")
+        path = plan.taken()[0][1]
+        end = path.poses[-1].pose
+        assert (end.position.x, end.position.y) == pytest.approx((0.4, 0.2), abs=1e-3)
+        assert path.header.frame_id == "r1/odom" and len(path.poses) > 10
+
+        def final():
+            return [m for _, m, _ in status.taken() if m.message.split(":")[0] in
+                    ("done", "aborted", "degraded")]
+        _wait(final, 60, "the run's end")
+        assert final()[-1].message == "done", final()[-1].message
+        st = states[-1]
+        assert st.pose[:2] == pytest.approx([0.4, 0.2], abs=0.01)
+        assert math.remainder(st.pose[2] - 0.5, math.tau) == pytest.approx(0.0, abs=0.01)
+        assert node.stats["goals"]["started"] == 1
+    finally:
+        for x in (plan, status, rviz):
+            x.close()
         state_sub.undeclare()
 
 

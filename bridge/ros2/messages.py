@@ -148,7 +148,7 @@ class Ros2Types:
         kv = self._t("diagnostic_msgs/msg/KeyValue")
         level = {"aborted": 2, "degraded": 1}.get(str(doc.get("state")), 0)
         return self._t("diagnostic_msgs/msg/DiagnosticStatus")(
-            level=bytes([level]), name=f"omniwheel/{robot}/run",
+            level=level, name=f"omniwheel/{robot}/run",
             message=f"{doc.get('state')}" + (f": {doc['reason']}" if doc.get("reason") else ""),
             hardware_id=robot, values=[kv(key=str(k), value=str(v)) for k, v in doc.items()])
 

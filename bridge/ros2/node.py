@@ -7,6 +7,10 @@ bridge in between (docs/ros2.md):
 * publishes ``/r1/odom`` (nav_msgs/Odometry) and ``/tf`` (tf2_msgs/TFMessage, ``r1/odom`` ->
   ``r1/base_link``) and ``/r1/joint_states`` (sensor_msgs/JointState) for every State, and
   ``/r1/omniwheel/status`` (diagnostic_msgs/DiagnosticStatus) for every TrackStatus;
+* publishes ``/r1/plan`` (nav_msgs/Path) of each run it starts;
+* subscribes ``/r1/goal_pose`` (geometry_msgs/PoseStamped, RViz's 2D Goal Pose): plans a
+  pose task from where the robot stands and tracks it, as ``omniwheel track`` would (the
+  run is this node's: it ends if the node goes); a new goal cancels the previous run first;
 * subscribes ``/r1/cmd_vel`` (geometry_msgs/TwistStamped, or Twist with ``--cmd-vel
   twist``): a body twist, clipped to the robot's wheel speed limit through its kinematic
   matrix, sent as a Setpoint whose ttl is ``cmd_vel_timeout`` (0.5 s): the robot's own
@@ -22,8 +26,11 @@ from __future__ import annotations
 
 import json
 import logging
+import math
+import queue
 import threading
 import time
+import uuid
 from typing import Any
 
 import numpy as np
@@ -65,9 +72,11 @@ class Ros2Node:
         self._lock = threading.Lock()
         self._angles = np.zeros(robot.n_wheels)
         self._last_state: tuple[float, float] | None = None  # (robot stamp, monotonic)
+        self._phi = 0.0  # the robot's heading in the latest State (goals turn the short way)
         self._run_state: str | None = None
         self._seq: dict[str, int] = {}
         self.stats: dict[str, Any] = {"published": {}, "cmd_vel": {"accepted": 0},
+                                      "goals": {"accepted": 0, "started": 0, "failed": {}},
                                       "dropped": {}}
         ours = {
             "odom": Endpoint("MP", f"/{robot_id}/odom", TYPES["odom"],
@@ -78,10 +87,14 @@ class Ros2Node:
                                      self.types.hash(TYPES["joint_states"])),
             "status": Endpoint("MP", f"/{robot_id}/omniwheel/status", TYPES["status"],
                                self.types.hash(TYPES["status"])),
+            "plan": Endpoint("MP", f"/{robot_id}/plan", TYPES["plan"],
+                             self.types.hash(TYPES["plan"]), Qos(depth=1)),
         }
         command = TYPES["cmd_vel" if stamped else "cmd_vel_twist"]
         self.cmd_vel = Endpoint("MS", f"/{robot_id}/cmd_vel", command,
                                 self.types.hash(command), Qos(reliability=BEST_EFFORT))
+        self.goal_pose = Endpoint("MS", f"/{robot_id}/goal_pose", TYPES["goal_pose"],
+                                  self.types.hash(TYPES["goal_pose"]), Qos(depth=1))
         self.endpoints = ours
         self._tokens = [session.liveliness().declare_token(self.graph.node_token())]
         self._publishers: dict[str, tuple[Any, bytes, Endpoint]] = {}
@@ -90,13 +103,24 @@ class Ros2Node:
             self._tokens.append(session.liveliness().declare_token(token))
             self._publishers[name] = (session.declare_publisher(self.graph.data_key(ep)),
                                       Graph.gid(token), ep)
-        self._tokens.append(session.liveliness().declare_token(
-            self.graph.endpoint_token(len(ours) + 1, self.cmd_vel)))
+        for k, ep in enumerate((self.cmd_vel, self.goal_pose), start=len(ours) + 1):
+            self._tokens.append(session.liveliness().declare_token(
+                self.graph.endpoint_token(k, ep)))
+        # the runs this node starts belong to it: the MPC ends them when this token goes
+        self.owner = self.keys.client(f"ros2-{uuid.uuid4().hex[:12]}")
+        self._tokens.append(session.liveliness().declare_token(self.owner))
+        self._goals: queue.Queue = queue.Queue(maxsize=1)  # the latest goal only
+        self._run: str | None = None
+        self._stop = threading.Event()
+        self._goal_worker = threading.Thread(target=self._pursue_goals, name="ros2-goals",
+                                             daemon=True)
+        self._goal_worker.start()
         self._setpoints = session.declare_publisher(self.keys.setpoint)
         self._subs = [
             session.declare_subscriber(self.keys.state, self._on_state),
             session.declare_subscriber(self.keys.status, self._on_status),
             session.declare_subscriber(self.graph.any_hash_key(self.cmd_vel), self._on_cmd_vel),
+            session.declare_subscriber(self.graph.any_hash_key(self.goal_pose), self._on_goal),
         ]
         self._stats_q = session.declare_queryable(self.keys.stats("ros2"), self._on_stats)
         self._token = session.liveliness().declare_token(self.keys.alive("ros2"))
@@ -109,10 +133,15 @@ class Ros2Node:
 
     def _publish(self, name: str, msg, stamp_ns: int) -> None:
         publisher, gid, ep = self._publishers[name]
+        try:
+            data = self.types.encode(msg, ep.type)
+        except Exception:  # a bug: said (a Zenoh callback would swallow it), and counted
+            log.exception("cannot encode a %s", ep.type)
+            self._count("dropped", f"{name}:unencodable")
+            return
         with self._lock:  # 1, 2, 3... per publisher: a subscriber counts a gap as lost
             seq = self._seq[name] = self._seq.get(name, 0) + 1
-        publisher.put(self.types.encode(msg, ep.type),
-                      attachment=Attachment(seq, stamp_ns, gid).encode())
+        publisher.put(data, attachment=Attachment(seq, stamp_ns, gid).encode())
         self._count("published", name)
 
     def _on_state(self, sample) -> None:
@@ -128,6 +157,7 @@ class Ros2Node:
                 if 0 < dt < 1.0:  # the wheel angles, integrated from consecutive States
                     self._angles = self._angles + dt * np.asarray(state.wheel_speed, float)
             self._last_state = (state.stamp, now)
+            self._phi = float(state.pose[2])
             angles = self._angles.copy()
         stamp_ns = time.time_ns()
         odom, base = self.frames
@@ -193,13 +223,74 @@ class Ros2Node:
                                f"times the limit of {limit:g}")
         return speeds * (limit / peak) if peak > limit else speeds
 
+    def _on_goal(self, sample) -> None:
+        """A goal pose (RViz's 2D Goal Pose): checked here, planned and tracked by the goal
+        worker; a newer goal replaces one not yet taken."""
+        try:
+            if sample.attachment is None:
+                raise CommandError("no attachment (rmw_zenoh sends one with every sample)")
+            Attachment.decode(sample.attachment.to_bytes())
+            frame = self.types.decode(payload_bytes(sample), TYPES["goal_pose"]).header.frame_id
+            if frame not in ("", self.frames[0]):
+                raise CommandError(f"frame: a goal in {frame!r}, not {self.frames[0]!r}")
+            x, y, yaw = self.types.goal(payload_bytes(sample))
+        except (CommandError, ValueError) as exc:
+            tag = exc.tag if isinstance(exc, CommandError) else "not an rmw_zenoh attachment"
+            self._count("dropped", f"goal_pose:{tag}")
+            log.info("goal_pose refused: %s", exc)
+            return
+        with self._lock:
+            phi = self._phi + math.remainder(yaw - self._phi, math.tau)  # the short way
+        try:
+            self._goals.get_nowait()  # the older goal, not started yet, is dropped
+        except queue.Empty:
+            pass
+        self._goals.put_nowait((x, y, phi))
+        with self._lock:
+            self.stats["goals"]["accepted"] += 1
+
+    def _pursue_goals(self) -> None:
+        """Plan each goal from where the robot stands and track it, as ``omniwheel track``
+        would; a new goal first cancels the run of the previous one (the wheels to rest)."""
+        from omniwheel.bridge.client import cancel_run, start_run
+        from omniwheel.plant.errors import OmniwheelError
+
+        while not self._stop.is_set():
+            try:
+                goal = self._goals.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            try:
+                if self._run is not None:
+                    cancel_run(self.session, self.keys, self._run)
+                    self._run = None
+                reply, traj = start_run(self.session, self.keys,
+                                        {"task": {"type": "pose", "goal": list(goal)}},
+                                        self.robot.n_wheels, self.owner)
+            except OmniwheelError as exc:
+                code = getattr(exc, "code", type(exc).__name__)
+                with self._lock:
+                    failed = self.stats["goals"]["failed"]
+                    failed[code] = failed.get(code, 0) + 1
+                log.warning("goal %s not tracked: %s", goal, exc)
+                continue
+            self._run = reply["run"]
+            with self._lock:
+                self.stats["goals"]["started"] += 1
+            t0 = float(reply.get("t0") or 0.0)
+            self._publish("plan", self.types.path(t0, traj.pose, self.frames[0]),
+                          time.time_ns())
+
     def _on_stats(self, query) -> None:
         with self._lock:
             doc = {"role": "ros2", **json.loads(json.dumps(self.stats))}
         reply_json(query, self.keys.stats("ros2"), doc)
 
     def close(self) -> None:
-        """Undeclare everything."""
+        """Stop pursuing goals (a run this node started ends with its token: client gone),
+        undeclare everything."""
+        self._stop.set()
+        self._goal_worker.join(timeout=2.0)
         entities: list[Any] = [*self._subs, self._stats_q, self._token, self._setpoints,
                                *(p for p, _, _ in self._publishers.values()), *self._tokens]
         for entity in entities:
