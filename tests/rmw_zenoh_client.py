@@ -134,7 +134,11 @@ class RosPublisher:
             f"@ros2_lv/0/{zid}/7/7/NN/%/%/{node}"), session.liveliness().declare_token(
             f"@ros2_lv/0/{zid}/7/8/MP/%/%/{node}/{topic.replace('/', '%')}/"
             f"{dds_type(type_name)}/{STORE.hash_rihs01(type_name)}/{qos}")]
-        self._pub = session.declare_publisher(data_key(topic, type_name))
+        import zenoh
+
+        # delivered whatever the load (a test counts what arrives): blocking, not dropping
+        self._pub = session.declare_publisher(data_key(topic, type_name),
+                                              congestion_control=zenoh.CongestionControl.BLOCK)
 
     def put(self, msg=None, raw: bytes | None = None, with_attachment: bool = True) -> None:
         self._seq += 1

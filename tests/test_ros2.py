@@ -241,7 +241,8 @@ def test_cmd_vel_drives_the_robot_and_it_stops_when_the_commands_do(ros2, robot)
 def test_hostile_cmd_vel_is_dropped_and_counted_and_never_moves_a_wheel(ros2, robot):
     node, session = ros2
     states, state_sub = _states(session)
-    pub = session.declare_publisher(data_key("/r1/cmd_vel", "geometry_msgs/msg/TwistStamped"))
+    pub = session.declare_publisher(data_key("/r1/cmd_vel", "geometry_msgs/msg/TwistStamped"),
+                                    congestion_control=zenoh.CongestionControl.BLOCK)
     teleop = RosPublisher(session, "/r1/cmd_vel", "geometry_msgs/msg/TwistStamped")
     good = bytes(STORE.serialize_cdr(twist_stamped(0.3, 0.0, 0.0),
                                      "geometry_msgs/msg/TwistStamped"))

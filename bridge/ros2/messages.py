@@ -9,6 +9,7 @@ own wire.
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -24,6 +25,7 @@ TYPES = {"odom": "nav_msgs/msg/Odometry", "tf": "tf2_msgs/msg/TFMessage",
          "cmd_vel": "geometry_msgs/msg/TwistStamped", "cmd_vel_twist": "geometry_msgs/msg/Twist",
          "goal_pose": "geometry_msgs/msg/PoseStamped"}
 HUMBLE_HASH = "TypeHashNotSupported"  # what Humble's rmw_zenoh writes in place of a hash
+_ZEROS36 = np.zeros(36)  # a covariance nothing here measures
 MAX_COMMAND_BYTES = 1024  # a Twist(Stamped) is under 100 bytes: anything larger is not one
 
 
@@ -68,7 +70,27 @@ class Ros2Types:
 
     def encode(self, msg, type_name: str) -> bytes:
         """CDR (little-endian, with its encapsulation header)."""
-        return bytes(self.store.serialize_cdr(msg, type_name))
+        return bytes(self.store.serialize_cdr(msg, type_name, little_endian=True))
+
+    def fixed_encoder(self, type_name: str):
+        """A faster :meth:`encode` for a stream whose messages keep one size (the odometry,
+        TF and joint states of one robot: fixed frame names, wheel count): rosbags' own
+        serializer into a buffer sized on the first message, without its sizing pass each
+        time; a message of another size is encoded by :meth:`encode`."""
+        msgdef = self.store.get_msgdef(type_name)
+        buffer: list[bytearray] = []
+
+        def encode(msg) -> bytes:
+            if not buffer:
+                buffer.append(bytearray(4 + msgdef.getsize_cdr(0, msg, self.store)))
+                buffer[0][:4] = b"\x00\x01\x00\x00"  # CDR little-endian
+            raw = buffer[0]
+            try:
+                end = msgdef.serialize_cdr_le(memoryview(raw)[4:], 0, msg, self.store)
+            except (IndexError, ValueError, struct.error):
+                end = -1
+            return bytes(raw) if end + 4 == len(raw) else self.encode(msg, type_name)
+        return encode
 
     def decode(self, data: bytes, type_name: str):
         """The message of CDR ``data``; CommandError when it is not one."""
@@ -103,13 +125,14 @@ class Ros2Types:
             position=self._t("geometry_msgs/msg/Point")(x=float(x), y=float(y), z=0.0),
             orientation=self._quaternion(float(phi)))
 
-    def odometry(self, state, odom: str, base: str):
+    def odometry(self, state, odom: str, base: str, header=None):
         """nav_msgs/Odometry of a State: the pose in ``odom``, the twist in the body frame
-        (``base``). Covariances are unknown (zero: nothing here measures them)."""
-        zeros = np.zeros(36)
+        (``base``). Covariances are unknown (zero: nothing here measures them). ``header``:
+        the State's, made once for all its messages."""
+        zeros = _ZEROS36
         v1, v2, omega = (float(v) for v in state.velocity)
         return self._t("nav_msgs/msg/Odometry")(
-            header=self.header(state.stamp, odom), child_frame_id=base,
+            header=header or self.header(state.stamp, odom), child_frame_id=base,
             pose=self._t("geometry_msgs/msg/PoseWithCovariance")(
                 pose=self.pose(*state.pose), covariance=zeros),
             twist=self._t("geometry_msgs/msg/TwistWithCovariance")(
@@ -117,11 +140,11 @@ class Ros2Types:
                                                          angular=self._vector(z=omega)),
                 covariance=zeros))
 
-    def transform(self, state, odom: str, base: str):
+    def transform(self, state, odom: str, base: str, header=None):
         """tf2_msgs/TFMessage with the one transform ``odom`` -> ``base`` of a State."""
         x, y, phi = (float(v) for v in state.pose)
         stamped = self._t("geometry_msgs/msg/TransformStamped")(
-            header=self.header(state.stamp, odom), child_frame_id=base,
+            header=header or self.header(state.stamp, odom), child_frame_id=base,
             transform=self._t("geometry_msgs/msg/Transform")(
                 translation=self._vector(x, y), rotation=self._quaternion(phi)))
         return self._t("tf2_msgs/msg/TFMessage")(transforms=[stamped])

@@ -96,6 +96,9 @@ class Ros2Node:
         self.goal_pose = Endpoint("MS", f"/{robot_id}/goal_pose", TYPES["goal_pose"],
                                   self.types.hash(TYPES["goal_pose"]), Qos(depth=1))
         self.endpoints = ours
+        # one size per message of the State's streams: encoded without rosbags' sizing pass
+        self._encoders = {name: self.types.fixed_encoder(ours[name].type)
+                          for name in ("odom", "tf", "joint_states")}
         self._tokens = [session.liveliness().declare_token(self.graph.node_token())]
         self._publishers: dict[str, tuple[Any, bytes, Endpoint]] = {}
         for k, (name, ep) in enumerate(ours.items(), start=1):
@@ -110,6 +113,7 @@ class Ros2Node:
         self.owner = self.keys.client(f"ros2-{uuid.uuid4().hex[:12]}")
         self._tokens.append(session.liveliness().declare_token(self.owner))
         self._goals: queue.Queue = queue.Queue(maxsize=1)  # the latest goal only
+        self._goal_lock = threading.Lock()
         self._run: str | None = None
         self._stop = threading.Event()
         self._goal_worker = threading.Thread(target=self._pursue_goals, name="ros2-goals",
@@ -134,7 +138,8 @@ class Ros2Node:
     def _publish(self, name: str, msg, stamp_ns: int) -> None:
         publisher, gid, ep = self._publishers[name]
         try:
-            data = self.types.encode(msg, ep.type)
+            encode = self._encoders.get(name)
+            data = encode(msg) if encode else self.types.encode(msg, ep.type)
         except Exception:  # a bug: said (a Zenoh callback would swallow it), and counted
             log.exception("cannot encode a %s", ep.type)
             self._count("dropped", f"{name}:unencodable")
@@ -161,8 +166,9 @@ class Ros2Node:
             angles = self._angles.copy()
         stamp_ns = time.time_ns()
         odom, base = self.frames
-        self._publish("odom", self.types.odometry(state, odom, base), stamp_ns)
-        self._publish("tf", self.types.transform(state, odom, base), stamp_ns)
+        header = self.types.header(state.stamp, odom)
+        self._publish("odom", self.types.odometry(state, odom, base, header), stamp_ns)
+        self._publish("tf", self.types.transform(state, odom, base, header), stamp_ns)
         self._publish("joint_states", self.types.joint_state(state, self._names, angles,
                                                              self._torque_per_amp), stamp_ns)
 
@@ -241,13 +247,18 @@ class Ros2Node:
             return
         with self._lock:
             phi = self._phi + math.remainder(yaw - self._phi, math.tau)  # the short way
-        try:
-            self._goals.get_nowait()  # the older goal, not started yet, is dropped
-        except queue.Empty:
-            pass
-        self._goals.put_nowait((x, y, phi))
+        self._offer_goal((x, y, phi))
         with self._lock:
             self.stats["goals"]["accepted"] += 1
+
+    def _offer_goal(self, goal) -> None:
+        """Give the worker ``goal`` in place of one it has not taken yet (None: stop)."""
+        with self._goal_lock:
+            try:
+                self._goals.get_nowait()
+            except queue.Empty:
+                pass
+            self._goals.put_nowait(goal)
 
     def _pursue_goals(self) -> None:
         """Plan each goal from where the robot stands and track it, as ``omniwheel track``
@@ -255,11 +266,10 @@ class Ros2Node:
         from omniwheel.bridge.client import cancel_run, start_run
         from omniwheel.plant.errors import OmniwheelError
 
-        while not self._stop.is_set():
-            try:
-                goal = self._goals.get(timeout=0.2)
-            except queue.Empty:
-                continue
+        while True:
+            goal = self._goals.get()  # blocks: no wake-ups while no goal comes
+            if goal is None or self._stop.is_set():
+                return
             try:
                 if self._run is not None:
                     cancel_run(self.session, self.keys, self._run)
@@ -290,6 +300,7 @@ class Ros2Node:
         """Stop pursuing goals (a run this node started ends with its token: client gone),
         undeclare everything."""
         self._stop.set()
+        self._offer_goal(None)  # wakes the worker, which ends
         self._goal_worker.join(timeout=2.0)
         entities: list[Any] = [*self._subs, self._stats_q, self._token, self._setpoints,
                                *(p for p, _, _ in self._publishers.values()), *self._tokens]
