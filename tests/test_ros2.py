@@ -355,3 +355,22 @@ def test_up_with_ros2_starts_a_node_per_robot_and_ros2_refuses_secure(free_endpo
     out = subprocess.run([sys.executable, "-m", "omniwheel", "ros2", "--secure", str(tmp_path)],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "secured deployment" in out.stderr, out.stderr
+
+
+def test_the_shipped_rviz_configuration_shows_r1_and_sends_goals_where_the_node_listens():
+    """omniwheel.rviz (docs/ros2.md): the fixed frame is the odometry's, the displays
+    subscribe the node's topics, the goal tool publishes where the node takes goals."""
+    from importlib.resources import files
+
+    from ruamel.yaml import YAML
+
+    doc = YAML(typ="safe").load(files("omniwheel.bridge.ros2").joinpath(
+        "omniwheel.rviz").read_text())
+    manager = doc["Visualization Manager"]
+    assert manager["Global Options"]["Fixed Frame"] == "r1/odom"
+    topics = {d["Class"]: d.get("Topic", {}).get("Value") for d in manager["Displays"]}
+    assert topics["rviz_default_plugins/Odometry"] == "/r1/odom"
+    assert topics["rviz_default_plugins/Path"] == "/r1/plan"
+    assert "rviz_default_plugins/TF" in topics
+    [goal] = [t for t in manager["Tools"] if t["Class"] == "rviz_default_plugins/SetGoal"]
+    assert goal["Topic"]["Value"] == "/r1/goal_pose"
