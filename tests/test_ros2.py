@@ -374,3 +374,48 @@ def test_the_shipped_rviz_configuration_shows_r1_and_sends_goals_where_the_node_
     assert "rviz_default_plugins/TF" in topics
     [goal] = [t for t in manager["Tools"] if t["Class"] == "rviz_default_plugins/SetGoal"]
     assert goal["Topic"]["Value"] == "/r1/goal_pose"
+
+
+@pytest.mark.slow
+def test_record_ros2_writes_a_bag_that_rosbags_and_mcap_ros2_read(one_deployment, tmp_path):
+    """``record DIR --ros2``: a rosbag2 directory (MCAP storage) whose channels are the ROS 2
+    topics with cdr messages and ros2msg schemas; rosbags reads the bag, mcap-ros2-support
+    decodes its MCAP file, and the odometry is the robot's."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from rosbags.highlevel import AnyReader
+
+    _, endpoint = one_deployment
+    bag = tmp_path / "run"
+    out = subprocess.run([sys.executable, "-m", "omniwheel", "record", str(bag), "--ros2",
+                          "--duration", "2", "--json"], capture_output=True, text=True,
+                         timeout=120, env=dict(os.environ, OMNIWHEEL_ENDPOINT=endpoint))
+    assert out.returncode == 0, out.stderr
+    counts = json.loads(out.stdout)["messages"]
+    assert counts["odom"] >= 50 and counts["odom"] == counts["tf"] == counts["joint_states"]
+    with AnyReader([bag], default_typestore=STORE) as reader:
+        topics = {c.topic: c.msgtype for c in reader.connections}
+        assert topics == {"/r1/odom": "nav_msgs/msg/Odometry", "/tf": "tf2_msgs/msg/TFMessage",
+                          "/r1/joint_states": "sensor_msgs/msg/JointState",
+                          "/r1/omniwheel/status": "diagnostic_msgs/msg/DiagnosticStatus"}
+        odom = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages()
+                if c.topic == "/r1/odom"]
+    assert len(odom) == counts["odom"] and odom[-1].child_frame_id == "r1/base_link"
+    [mcap_file] = list(bag.glob("*.mcap"))
+    with open(mcap_file, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        assert {s.encoding for s in summary.schemas.values()} == {"ros2msg"}
+        assert {c.message_encoding for c in summary.channels.values()} == {"cdr"}
+        decoded = [m for _, c, _, m in reader.iter_decoded_messages() if c.topic == "/r1/odom"]
+    assert len(decoded) == len(odom)
+    assert decoded[-1].pose.pose.position.x == pytest.approx(odom[-1].pose.pose.position.x)
+    refused = subprocess.run([sys.executable, "-m", "omniwheel", "record", str(bag), "--ros2"],
+                             capture_output=True, text=True, timeout=60,
+                             env=dict(os.environ, OMNIWHEEL_ENDPOINT=endpoint))
+    assert refused.returncode == 2 and "exists" in refused.stderr

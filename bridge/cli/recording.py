@@ -3,6 +3,7 @@ recording holds, and a plot of it): docs/recording.md."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import sys
@@ -12,10 +13,12 @@ from omniwheel.bridge.cli.common import (
     ExitCode,
     UsageError,
     add_json,
+    add_robot,
     add_wait,
     add_zenoh,
     plot_path,
     positive_float,
+    load_robot,
     record_path,
     recording_file,
     robot_id,
@@ -32,6 +35,12 @@ def cmd_record(args) -> int:
     from omniwheel.bridge.transport.net import install_shutdown
     from omniwheel.bridge.recording import Recorder, RecordingError, yield_to_control
 
+    if args.ros2:
+        return _record_ros2(args)
+    try:
+        record_path(args.file)
+    except argparse.ArgumentTypeError as exc:
+        raise UsageError(str(exc), "file") from None
     stop = install_shutdown()
     yield_to_control()
     session = client_session(args, wait=args.wait, stop=stop)
@@ -58,6 +67,49 @@ def cmd_record(args) -> int:
         print(f"{args.file}: " + ", ".join(f"{v} {k}" for k, v in counts.items() if v)
               + (f"; dropped {dropped}" if dropped else "") if any(counts.values())
               else f"{args.file}: nothing heard from robot {args.id}")
+    return ExitCode.OK
+
+
+def _record_ros2(args) -> int:
+    """``record DIR --ros2``: the robot's traffic as a ROS 2 bag (rosbag2, MCAP storage)."""
+    from pathlib import Path
+
+    from omniwheel.bridge.ros2.bag import BagError, Ros2BagRecorder
+    from omniwheel.bridge.recording import yield_to_control
+    from omniwheel.bridge.transport.net import install_shutdown
+    from omniwheel.bridge.wire.keys import Keys
+
+    bag = Path(args.file)
+    if bag.exists():
+        raise UsageError(f"{args.file}: exists (a ROS 2 bag is a new directory)", "file")
+    if not bag.parent.is_dir():
+        raise UsageError(f"{args.file}: no such directory {str(bag.parent)!r}", "file")
+    robot = load_robot(args.robot)
+    stop = install_shutdown()
+    yield_to_control()
+    session = client_session(args, wait=args.wait, stop=stop)
+    try:
+        try:
+            recorder = Ros2BagRecorder(session, Keys(args.id, args.prefix), bag, robot,
+                                       args.ros_distro)
+        except BagError as exc:
+            raise UsageError(str(exc), "file") from None
+        if not args.json:
+            print(f"recording robot {args.id} to the ROS 2 bag {args.file}"
+                  + (f" for {args.duration:g} s" if args.duration else " until Ctrl-C"),
+                  file=sys.stderr)
+        deadline = time.monotonic() + args.duration if args.duration else math.inf
+        while not stop.wait(0.1) and time.monotonic() < deadline:
+            pass
+        recorder.close()
+    finally:
+        session.close()
+    if args.json:
+        print(json.dumps({"bag": args.file, "messages": recorder.counts,
+                          "dropped": recorder.dropped}))
+    else:
+        print(f"{args.file}: " + ", ".join(f"{v} {k}" for k, v in recorder.counts.items())
+              + (f"; dropped {recorder.dropped}" if recorder.dropped else ""))
     return ExitCode.OK
 
 
@@ -116,8 +168,15 @@ def register(sub, parser_class) -> None:
                                      "Zenoh into an MCAP file (opens in Foxglove) until "
                                      "Ctrl-C, SIGTERM or --duration. A crash leaves the file "
                                      "readable up to its last second.")
-    rec.add_argument("file", metavar="FILE.mcap", type=record_path, help="the recording")
+    rec.add_argument("file", metavar="FILE.mcap", help="the recording (with --ros2: the bag "
+                                                       "directory to create)")
     rec.add_argument("--id", type=robot_id, default="r1", help="robot id (default r1)")
+    rec.add_argument("--ros2", action="store_true",
+                     help="write a ROS 2 bag (rosbag2, MCAP storage: ROS 2 topics, cdr, "
+                          "ros2msg schemas) as `ros2 bag record -s mcap` does (docs/ros2.md)")
+    rec.add_argument("--ros-distro", choices=("jazzy", "kilted", "humble"), default="jazzy",
+                     help="with --ros2: the message definitions of this distribution")
+    add_robot(rec)
     rec.add_argument("--duration", type=positive_float, metavar="S",
                      help="stop after S seconds (default: until stopped)")
     add_json(rec, "print the message counts as JSON")
