@@ -329,9 +329,11 @@ def test_a_goal_pose_is_planned_tracked_and_its_path_published(ros2):
 
 
 @pytest.mark.slow
-def test_up_with_ros2_starts_a_node_per_robot_and_ros2_refuses_secure(free_endpoint, tmp_path):
+def test_up_with_ros2_starts_a_node_per_robot_and_ros2_names_a_bad_deployment(free_endpoint,
+                                                                             tmp_path):
     """``up --ros2`` (the supervisor's ``ros2``): every robot is a node of the graph once the
-    deployment says it is ready; ``ros2 --secure`` is refused naming why."""
+    deployment says it is ready; ``ros2 --secure DIR`` of a directory that is no deployment
+    says how to make one (exit 2)."""
     import subprocess
     import sys
 
@@ -354,7 +356,7 @@ def test_up_with_ros2_starts_a_node_per_robot_and_ros2_refuses_secure(free_endpo
     assert all(c == 0 for c in codes.values()), codes
     out = subprocess.run([sys.executable, "-m", "omniwheel", "ros2", "--secure", str(tmp_path)],
                          capture_output=True, text=True, timeout=60)
-    assert out.returncode == 2 and "secured deployment" in out.stderr, out.stderr
+    assert out.returncode == 2 and "secure init" in out.stderr, out.stderr
 
 
 def test_the_shipped_rviz_configuration_shows_r1_and_sends_goals_where_the_node_listens():

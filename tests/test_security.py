@@ -49,6 +49,26 @@ def test_roles_grant_no_put_on_a_wildcard_key():
             assert "*" not in key, (ident.name, key)
 
 
+def test_the_ros2_roles_put_only_their_own_robots_ros2_topics():
+    """rmw_zenoh's keys vary in their domain, type and hash chunks, so the ROS 2 roles' put
+    grants hold wildcards there; never in the robot's name (but for /tf, which every robot
+    shares), and none on omniwheel's own keys but the ros2 process' setpoints."""
+    cmd = "0/r1/cmd_vel/geometry_msgs::msg::dds_::TwistStamped_/RIHS01_x"
+    assert may(Identity("teleop", "r1"), "put", cmd)
+    assert not may(Identity("teleop", "r2"), "put", cmd)
+    assert not may(Identity("teleop", "r1"), "put", "omniwheel/r1/setpoint")
+    assert not may(Identity("teleop", "r1"), "put", "0/r1/odom/nav_msgs::msg::dds_::Odometry_/h")
+    assert may(Identity("ros2", "r1"), "put", "omniwheel/r1/setpoint")
+    assert not may(Identity("ros2", "r1"), "put", "omniwheel/r2/setpoint")
+    assert not may(Identity("ros2", "r1"), "put", cmd)  # it takes commands, sends none
+    assert not may(Identity("ros2", "r1"), "liveliness_token",
+                   "@ros2_lv/0/z/0/0/NN/%/%r2/omniwheel")  # no node in r2's namespace
+    for role in ("ros2", "teleop"):
+        for key in grants(Identity(role, "r1"))["send"].get("put", []):
+            assert key == "*/tf/**" or "/r1/" in key, (role, key)
+            assert not key.startswith("omniwheel/") or "*" not in key, (role, key)
+
+
 def test_role_bindings_match_the_router_semantics():
     ctl = Identity("controller", "r1")
     assert may(ctl, "put", "omniwheel/r1/setpoint")
@@ -380,6 +400,48 @@ def test_the_observer_plans_on_its_own_lane_only_with_its_lower_budget(secured):
                                           timeout=90.0)]
     assert len(operator) == 1 and (operator[0].get("status") in ("optimal", "limited")
                                    or operator[0]["error"]["code"] == "timeout"), operator
+
+
+@pytest.mark.slow
+def test_the_ros2_node_takes_cmd_vel_from_its_robots_teleop_only(secured, robot):
+    """Issue 23, secured: robot r1's ROS 2 node (identity ros2-r1) takes cmd_vel from r1's
+    teleop identity, which also reads r1's odometry; r2's teleop can neither send r1 a
+    command (the router drops it: the node never sees it) nor read r1's odometry."""
+    from rmw_zenoh_client import RosPublisher, RosSubscriber, twist_stamped
+
+    from omniwheel.bridge.ros2.node import Ros2Node
+
+    root, endpoint, get, _ = secured
+    node = Ros2Node(get("ros2", "r1"), robot, "r1")
+    twist = "geometry_msgs/msg/TwistStamped"
+    foreign = RosPublisher(get("teleop", "r2"), "/r1/cmd_vel", twist)
+    own = RosPublisher(get("teleop", "r1"), "/r1/cmd_vel", twist)
+    odom_own = RosSubscriber(get("teleop", "r1"), "/r1/odom", "nav_msgs/msg/Odometry")
+    odom_foreign = RosSubscriber(get("teleop", "r2"), "/r1/odom", "nav_msgs/msg/Odometry")
+    try:
+        deadline = time.monotonic() + 20
+        while node._robot_clock() is None or not odom_own.taken():
+            assert time.monotonic() < deadline, "no State reached the ros2 node, or no odometry"
+            time.sleep(0.05)
+        before = _accepted(get, "r1")
+        for _ in range(10):
+            foreign.put(twist_stamped(0.1, 0.0, 0.0))
+            time.sleep(0.05)
+        time.sleep(1.0)
+        assert node.stats["cmd_vel"]["accepted"] == 0 and not node.stats["dropped"], node.stats
+        assert _accepted(get, "r1") == before
+        assert odom_foreign.taken() == []
+        for _ in range(10):  # the positive control: r1's teleop drives r1
+            own.put(twist_stamped(0.1, 0.0, 0.0))
+            time.sleep(0.05)
+        time.sleep(0.5)
+        assert node.stats["cmd_vel"]["accepted"] >= 5, node.stats
+        assert _accepted(get, "r1") >= before + 5
+    finally:
+        for x in (foreign, own, odom_own, odom_foreign):
+            x.close()
+        node.close()
+        time.sleep(1.5)  # the last command's ttl and the ramp to rest
 
 
 @pytest.mark.slow

@@ -30,10 +30,9 @@ __all__ = ["register"]
 
 @session_errors
 def cmd_record(args) -> int:
-    """``omniwheel record``: a robot's traffic to an MCAP file until stopped."""
-    from omniwheel.bridge.wire.keys import Keys
-    from omniwheel.bridge.transport.net import install_shutdown
-    from omniwheel.bridge.recording import Recorder, RecordingError, yield_to_control
+    """``omniwheel record``: a robot's traffic to an MCAP file (or, ``--ros2``, a ROS 2 bag)
+    until stopped."""
+    from omniwheel.bridge.recording import Recorder, RecordingError
 
     if args.ros2:
         return _record_ros2(args)
@@ -41,25 +40,14 @@ def cmd_record(args) -> int:
         record_path(args.file)
     except argparse.ArgumentTypeError as exc:
         raise UsageError(str(exc), "file") from None
-    stop = install_shutdown()
-    yield_to_control()
-    session = client_session(args, wait=args.wait, stop=stop)
-    try:
+
+    def start(session, keys):
         try:
-            recorder = Recorder(session, Keys(args.id, args.prefix), args.file,
-                                {"command": "record"})
+            return Recorder(session, keys, args.file, {"command": "record"})
         except RecordingError as exc:
             raise UsageError(str(exc), "file") from None
-        if not args.json:
-            print(f"recording robot {args.id} to {args.file}"
-                  + (f" for {args.duration:g} s" if args.duration else " until Ctrl-C"),
-                  file=sys.stderr)
-        deadline = time.monotonic() + args.duration if args.duration else math.inf
-        while not stop.wait(0.1) and time.monotonic() < deadline:
-            pass
-        recorder.close()
-    finally:
-        session.close()
+
+    recorder = _record(args, start, args.file)
     counts, dropped = recorder.writer.counts, recorder.writer.dropped
     if args.json:
         print(json.dumps({"file": args.file, "messages": counts, "dropped": dropped}))
@@ -70,32 +58,20 @@ def cmd_record(args) -> int:
     return ExitCode.OK
 
 
-def _record_ros2(args) -> int:
-    """``record DIR --ros2``: the robot's traffic as a ROS 2 bag (rosbag2, MCAP storage)."""
-    from pathlib import Path
-
-    from omniwheel.bridge.ros2.bag import BagError, Ros2BagRecorder
+def _record(args, start, target: str):
+    """Open the session, start the recorder (``start(session, keys)``), record until
+    Ctrl-C, SIGTERM or ``--duration``, close both; returns the recorder."""
     from omniwheel.bridge.recording import yield_to_control
     from omniwheel.bridge.transport.net import install_shutdown
     from omniwheel.bridge.wire.keys import Keys
 
-    bag = Path(args.file)
-    if bag.exists():
-        raise UsageError(f"{args.file}: exists (a ROS 2 bag is a new directory)", "file")
-    if not bag.parent.is_dir():
-        raise UsageError(f"{args.file}: no such directory {str(bag.parent)!r}", "file")
-    robot = load_robot(args.robot)
     stop = install_shutdown()
     yield_to_control()
     session = client_session(args, wait=args.wait, stop=stop)
     try:
-        try:
-            recorder = Ros2BagRecorder(session, Keys(args.id, args.prefix), bag, robot,
-                                       args.ros_distro)
-        except BagError as exc:
-            raise UsageError(str(exc), "file") from None
+        recorder = start(session, Keys(args.id, args.prefix))
         if not args.json:
-            print(f"recording robot {args.id} to the ROS 2 bag {args.file}"
+            print(f"recording robot {args.id} to {target}"
                   + (f" for {args.duration:g} s" if args.duration else " until Ctrl-C"),
                   file=sys.stderr)
         deadline = time.monotonic() + args.duration if args.duration else math.inf
@@ -104,6 +80,29 @@ def _record_ros2(args) -> int:
         recorder.close()
     finally:
         session.close()
+    return recorder
+
+
+def _record_ros2(args) -> int:
+    """``record DIR --ros2``: the robot's traffic as a ROS 2 bag (rosbag2, MCAP storage)."""
+    from pathlib import Path
+
+    from omniwheel.bridge.ros2.bag import BagError, Ros2BagRecorder
+
+    bag = Path(args.file)
+    if bag.exists():
+        raise UsageError(f"{args.file}: exists (a ROS 2 bag is a new directory)", "file")
+    if not bag.parent.is_dir():
+        raise UsageError(f"{args.file}: no such directory {str(bag.parent)!r}", "file")
+    robot = load_robot(args.robot)
+
+    def start(session, keys):
+        try:
+            return Ros2BagRecorder(session, keys, bag, robot, args.ros_distro)
+        except BagError as exc:
+            raise UsageError(str(exc), "file") from None
+
+    recorder = _record(args, start, f"the ROS 2 bag {args.file}")
     if args.json:
         print(json.dumps({"bag": args.file, "messages": recorder.counts,
                           "dropped": recorder.dropped}))

@@ -149,9 +149,6 @@ def cmd_ros2(args) -> int:
     from omniwheel.bridge.services.processes import run_ros2
     from omniwheel.bridge.transport.config import Ros2Config
 
-    if args.secure:
-        raise UsageError("--secure: the ROS 2 keys have no role in a secured deployment yet "
-                         "(docs/ros2.md); run ros2 on an unsecured deployment", "secure")
     return run_ros2(Ros2Config(session_config(args), args.id, args.domain, args.ros_distro,
                                args.cmd_vel == "stamped", args.cmd_vel_timeout),
                     load_robot(args.robot))
@@ -200,9 +197,6 @@ def cmd_up(args) -> int:
     from omniwheel.bridge.transport.net import install_shutdown, port_in_use
     from omniwheel.bridge.services.processes import Supervisor
 
-    if args.ros2 and args.secure:
-        raise UsageError("--ros2 and --secure exclude each other for now: the ROS 2 keys have "
-                         "no role in a secured deployment yet (docs/ros2.md)")
     if args.fleet and args.secure:
         raise UsageError("--fleet and --secure exclude each other: a secured robot process "
                          "holds one robot's credentials")
@@ -324,7 +318,7 @@ def _register_ros2(service) -> None:
     r2 = service("ros2", "one robot as a ROS 2 node (rmw_zenoh's wire format, no bridge)",
                  "Robot ID as the ROS 2 node /ID/omniwheel on the deployment's router: "
                  "odometry, TF, joint states and the run's status out; cmd_vel in "
-                 "(docs/ros2.md).", cmd_ros2, role="observer")
+                 "(docs/ros2.md).", cmd_ros2, role="ros2")
     r2.add_argument("--domain", type=ros_domain, default=0,
                     help="ROS 2 domain id (ROS_DOMAIN_ID; default 0)")
     r2.add_argument("--ros-distro", choices=("jazzy", "kilted", "humble"), default="jazzy",

@@ -20,9 +20,10 @@ Every secured session is a Zenoh *client* of the router: all traffic passes the 
 enforces the policy, and no secured process listens on a port of its own. (Peers would talk
 to each other directly, past the router's ACL.)
 
-Roles (docs/security.md has the full table): ``robot``, ``controller``, ``operator`` and
-``localizer`` are bound to one robot id (identity ``<role>-<id>``); ``planner`` and
-``observer`` serve or read every robot. No role may put on a key with a wildcard.
+Roles (docs/security.md has the full table): ``robot``, ``controller``, ``operator``,
+``ros2``, ``teleop`` and ``localizer`` are bound to one robot id (identity ``<role>-<id>``);
+``planner`` and ``observer`` serve or read every robot. No role may put on a key with a
+wildcard.
 """
 
 from __future__ import annotations
@@ -73,6 +74,12 @@ class SecurityError(OmniwheelError, ValueError):
 # ({r}: the robot id the identity is bound to; "*" for the unbound roles). Replies are
 # listed where a role answers (send) or asks (receive); a role that publishes may learn of
 # the subscribers (declare_subscriber, receive), one that asks, of the queryables.
+#: a template outside the prefix: rmw_zenoh's keys (``<domain>/<topic>/<type>/<hash>``) and
+#: its graph (``@ros2_lv/...``), any ROS 2 domain
+_ROS = "ros:"
+_ROS_OUT = ("*/{r}/odom/**", "*/tf/**", "*/{r}/joint_states/**", "*/{r}/plan/**",
+            "*/{r}/omniwheel/status/**")  # what the ros2 process publishes
+_ROS_IN = ("*/{r}/cmd_vel/**", "*/{r}/goal_pose/**")  # what it takes
 ROLES: dict[str, dict] = {
     "robot": {
         "bound": True,
@@ -167,6 +174,47 @@ ROLES: dict[str, dict] = {
             "liveliness_token": ["*/alive/**"],
         },
     },
+    "ros2": {
+        "bound": True,
+        "doc": "omniwheel ros2: the robot as a ROS 2 node; drives it by cmd_vel and goals",
+        "send": {
+            "put": ["{r}/setpoint", *(_ROS + t for t in _ROS_OUT)],
+            "declare_subscriber": ["{r}/state", "{r}/status",
+                                   *(_ROS + t for t in _ROS_IN)],
+            "query": ["{r}/plan", "{r}/track", "{r}/stats/*"],
+            "declare_queryable": ["{r}/stats/ros2"],
+            "reply": ["{r}/stats/ros2"],
+            "liveliness_token": ["{r}/alive/ros2", "{r}/alive/client/*",
+                                 _ROS + "@ros2_lv/*/*/*/*/*/*/%{r}/**"],
+            "declare_liveliness_subscriber": ["{r}/alive/**"],
+            "liveliness_query": ["{r}/alive/**"],
+        },
+        "receive": {
+            "put": ["{r}/state", "{r}/status", *(_ROS + t for t in _ROS_IN)],
+            "reply": ["{r}/plan", "{r}/track", "{r}/stats/*"],
+            "query": ["{r}/stats/ros2"],
+            "declare_subscriber": ["{r}/setpoint", *(_ROS + t for t in _ROS_OUT)],
+            "declare_queryable": ["{r}/plan", "{r}/track", "{r}/stats/*"],
+            "liveliness_token": ["{r}/alive/**"],
+        },
+    },
+    "teleop": {
+        "bound": True,
+        "doc": "a ROS 2 machine's nodes (rmw_zenoh): read the robot's ROS 2 topics, send "
+               "its cmd_vel and goals; nothing of omniwheel's own keys",
+        "send": {
+            "put": [_ROS + t for t in _ROS_IN],
+            "declare_subscriber": [_ROS + t for t in _ROS_OUT],
+            "liveliness_token": [_ROS + "@ros2_lv/**"],
+            "declare_liveliness_subscriber": [_ROS + "@ros2_lv/**"],
+            "liveliness_query": [_ROS + "@ros2_lv/**"],
+        },
+        "receive": {
+            "put": [_ROS + t for t in _ROS_OUT],
+            "declare_subscriber": [_ROS + t for t in _ROS_IN],
+            "liveliness_token": [_ROS + "@ros2_lv/**"],
+        },
+    },
     "localizer": {
         "bound": True,
         "doc": "an external pose source (motion capture) for one robot: its pose only",
@@ -203,7 +251,13 @@ def grants(identity: Identity, prefix: str = "omniwheel") -> dict[str, dict[str,
     """``{"send": {message: [key, ..]}, "receive": {..}}`` of ``identity``: its role's
     templates with its robot id and the prefix filled in."""
     robot = identity.robot or "*"
-    return {way: {msg: [f"{prefix}/" + k.format(r=robot) for k in keys]
+
+    def key(template: str) -> str:
+        if template.startswith(_ROS):  # outside the prefix
+            return template[len(_ROS):].format(r=robot)
+        return f"{prefix}/" + template.format(r=robot)
+
+    return {way: {msg: [key(k) for k in keys]
                   for msg, keys in ROLES[identity.role][way].items()}
             for way in ("send", "receive")}
 
