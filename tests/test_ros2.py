@@ -238,7 +238,8 @@ def test_cmd_vel_drives_the_robot_and_it_stops_when_the_commands_do(ros2, robot)
 
 
 @pytest.mark.slow
-def test_hostile_cmd_vel_is_dropped_and_counted_and_never_moves_a_wheel(ros2, robot):
+def test_hostile_commands_and_goals_are_dropped_and_counted_and_never_move_a_wheel(ros2,
+                                                                                 robot):
     node, session = ros2
     states, state_sub = _states(session)
     pub = session.declare_publisher(data_key("/r1/cmd_vel", "geometry_msgs/msg/TwistStamped"),
@@ -261,8 +262,18 @@ def test_hostile_cmd_vel_is_dropped_and_counted_and_never_moves_a_wheel(ros2, ro
             for _ in range(5):
                 teleop.put(**kw)
         pub.put(good, attachment=b"\x01\x02")  # an attachment that is none
+        rviz = RosPublisher(session, "/r1/goal_pose", "geometry_msgs/msg/PoseStamped", "rviz")
+        goal = bytes(STORE.serialize_cdr(_goal(0.3, 0.1, 0.0), "geometry_msgs/msg/PoseStamped"))
+        for kw in (dict(raw=b"\x00\x01\x00\x00" + b"\xab" * 13), dict(raw=goal[:30]),
+                   dict(msg=_goal(1e30, 0.0, 0.0)), dict(raw=b"\x00\x01\x00\x00" + bytes(10 << 20)),
+                   dict(raw=goal, with_attachment=False)):
+            rviz.put(**kw)
         _wait(lambda: sum(v for k, v in node.stats["dropped"].items()
-                          if k.startswith("cmd_vel")) >= 31, 20, "every hostile command counted")
+                          if k.startswith("cmd_vel")) >= 31
+              and sum(v for k, v in node.stats["dropped"].items()
+                      if k.startswith("goal_pose")) >= 5, 20, "every hostile message counted")
+        rviz.close()
+        assert node.stats["goals"] == {"accepted": 0, "started": 0, "failed": {}}, node.stats
         time.sleep(1.0)
         assert node.stats["cmd_vel"]["accepted"] == 0, node.stats
         assert _accepted_setpoints(session) == before  # nothing reached the wheels
