@@ -188,9 +188,12 @@ class Ros2Types:
             raise CommandError("a twist that is not finite")
         return v
 
-    def goal(self, data: bytes) -> tuple[float, float, float]:
-        """(x, y, phi) of a PoseStamped goal in the odom frame; CommandError otherwise."""
+    def goal(self, data: bytes, frame: str) -> tuple[float, float, float]:
+        """(x, y, phi) of a PoseStamped goal in ``frame`` (or with no frame); CommandError
+        otherwise."""
         msg = self.decode(data, TYPES["goal_pose"])
+        if msg.header.frame_id not in ("", frame):
+            raise CommandError(f"frame: a goal in {msg.header.frame_id!r}, not {frame!r}")
         p, q = msg.pose.position, msg.pose.orientation
         values = np.array([p.x, p.y, q.x, q.y, q.z, q.w], float)
         if not np.all(np.isfinite(values)) or np.abs(values[:2]).max() > 1e3:

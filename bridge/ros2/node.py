@@ -194,27 +194,41 @@ class Ros2Node:
             stamp, at = self._last_state
         return stamp + (time.monotonic() - at)
 
-    def _on_cmd_vel(self, sample) -> None:
+    def _taken(self, topic: str, sample, read):
+        """``read(payload)`` of a command from ROS 2, or None when it is refused: counted
+        (``dropped``, ``<topic>:<reason>``) and logged. A sample without an rmw_zenoh
+        attachment is refused before it is read."""
         try:
             if sample.attachment is None:
                 raise CommandError("no attachment (rmw_zenoh sends one with every sample)")
-            Attachment.decode(sample.attachment.to_bytes())
-            twist = self.types.body_twist(payload_bytes(sample), self.stamped)
-            with self._lock:
-                running = self._run_state in _ACTIVE
-            if running:
-                raise CommandError("a tracking run is active")
-            clock = self._robot_clock()
-            if clock is None:
-                raise CommandError("no State yet: the robot's clock is not known")
-            speeds = self.wheel_speeds(twist)
-        except (CommandError, ValueError) as exc:
-            tag = exc.tag if isinstance(exc, CommandError) else "not an rmw_zenoh attachment"
-            self._count("dropped", f"cmd_vel:{tag}")
-            log.info("cmd_vel refused: %s", exc)
-            return
-        self._setpoints.put(encode_setpoint(Setpoint(speeds, clock, self.cmd_vel_timeout)))
-        self._count("cmd_vel", "accepted")
+            try:
+                Attachment.decode(sample.attachment.to_bytes())
+            except ValueError as exc:
+                raise CommandError(f"not an rmw_zenoh attachment ({exc})") from None
+            return read(payload_bytes(sample))
+        except CommandError as exc:
+            self._count("dropped", f"{topic}:{exc.tag}")
+            log.info("%s refused: %s", topic, exc)
+            return None
+
+    def _on_cmd_vel(self, sample) -> None:
+        command = self._taken("cmd_vel", sample, self._command)
+        if command is not None:
+            speeds, clock = command
+            self._setpoints.put(encode_setpoint(Setpoint(speeds, clock, self.cmd_vel_timeout)))
+            self._count("cmd_vel", "accepted")
+
+    def _command(self, data: bytes) -> tuple[np.ndarray, float]:
+        """(wheel speeds, robot clock) of a cmd_vel payload; CommandError when refused."""
+        twist = self.types.body_twist(data, self.stamped)
+        with self._lock:
+            running = self._run_state in _ACTIVE
+        if running:
+            raise CommandError("a tracking run is active")
+        clock = self._robot_clock()
+        if clock is None:
+            raise CommandError("no State yet: the robot's clock is not known")
+        return self.wheel_speeds(twist), clock
 
     def wheel_speeds(self, twist: np.ndarray) -> np.ndarray:
         """Wheel speeds [rad/s] of body twist (v1, v2, omega) through the robot's kinematic
@@ -232,19 +246,11 @@ class Ros2Node:
     def _on_goal(self, sample) -> None:
         """A goal pose (RViz's 2D Goal Pose): checked here, planned and tracked by the goal
         worker; a newer goal replaces one not yet taken."""
-        try:
-            if sample.attachment is None:
-                raise CommandError("no attachment (rmw_zenoh sends one with every sample)")
-            Attachment.decode(sample.attachment.to_bytes())
-            frame = self.types.decode(payload_bytes(sample), TYPES["goal_pose"]).header.frame_id
-            if frame not in ("", self.frames[0]):
-                raise CommandError(f"frame: a goal in {frame!r}, not {self.frames[0]!r}")
-            x, y, yaw = self.types.goal(payload_bytes(sample))
-        except (CommandError, ValueError) as exc:
-            tag = exc.tag if isinstance(exc, CommandError) else "not an rmw_zenoh attachment"
-            self._count("dropped", f"goal_pose:{tag}")
-            log.info("goal_pose refused: %s", exc)
+        goal = self._taken("goal_pose", sample, lambda data: self.types.goal(data,
+                                                                          self.frames[0]))
+        if goal is None:
             return
+        x, y, yaw = goal
         with self._lock:
             phi = self._phi + math.remainder(yaw - self._phi, math.tau)  # the short way
         self._offer_goal((x, y, phi))

@@ -23,6 +23,7 @@ from omniwheel.bridge.transport.config import (MpcConfig, PlannerConfig, PlantCo
 from omniwheel.bridge.wire.keys import default_endpoint
 from omniwheel.bridge.transport.net import (
     CLIENT_LEASE_MS,
+    SERVICE_WAIT,
     Keys,
     install_shutdown,
     open_client,
@@ -174,9 +175,12 @@ def run_plant(cfg: PlantConfig, robot) -> int:
 
 
 def _run_node(cfg: SessionConfig, make, banner: str, mode: str = "peer") -> int:
-    """Open the session (``mode``), build the node, serve until a signal, close both."""
+    """Open the session (``mode``), build the node, serve until a signal, close both. A
+    client-mode service waits for its router as a peer would (``up`` starts them together):
+    ``SERVICE_WAIT`` s."""
     stop = install_shutdown()
-    with open_session(cfg, mode) as session:
+    wait = SERVICE_WAIT if mode == "client" else 0.0
+    with open_session(cfg, mode, wait, stop) as session:
         node = make(session)
         print(banner, flush=True)
         _serve(stop, node.close)
