@@ -2,9 +2,12 @@
 
 Fatrop 1.1.8 (the one CasADi ships) can loop forever: in its restoration phase, when the
 KKT matrix keeps being reported rank-deficient, its search-direction loop retries with the
-same dual regularisation and never returns (measured: a slalom planned from where a circle
-left the robot, ``tests/test_stagewise.py``; the loop is the ``while (!solved)`` of
-``IpSearchDirImpl::compute_search_dir``). A C call cannot be interrupted from Python, so a
+same dual regularisation and never returns (the loop is the ``while (!solved)`` of
+``IpSearchDirImpl::compute_search_dir``). It gets there when a constraint cannot reach its
+tolerance: a row of 2e12 (an obstacle 1e6 m away, ``tests/fatrop_hang_request.json``),
+whose slack's rounding alone (2.4e-4) exceeds the 1e-9 asked. The planner's own unused
+obstacle slots were such a row until they moved within reach (``planner.tasks``): one demo
+slalom in five hung on them. A C call cannot be interrupted from Python, so a
 service that must always answer runs its Fatrop solves here: a child process builds the
 same stage-wise problems (from the disk cache of compiled NLPs) and solves what the parent
 sends; a solve that outlasts its deadline kills the child, and the parent's planner falls
@@ -28,8 +31,8 @@ __all__ = ["IsolatedFatrop"]
 
 
 def _serve(conn) -> None:
-    """The child: build stage-wise problems on demand, solve, answer; until the pipe
-    closes."""
+    """The child: build stage-wise problems on demand, say ``built``, solve, answer; until
+    the pipe closes."""
     from omniwheel.planner.stagewise import StageProblem
     from omniwheel.plant.model import model_for
 
@@ -46,6 +49,7 @@ def _serve(conn) -> None:
             if problem is None:
                 problem = problems[key] = StageProblem(shape, model_for(robot), options)
             solver = problem.nlp.solver(variant)
+            conn.send(("built", None, None))
             t0 = time.perf_counter()
             res = solver(**arrays)
             elapsed = time.perf_counter() - t0
@@ -62,7 +66,8 @@ def _serve(conn) -> None:
 
 class IsolatedFatrop:
     """Runs stage-wise Fatrop solves in a child process, each within ``deadline`` seconds
-    (plus the time the child needs to build a shape it has not seen: ``build_allowance``).
+    from the moment the child has its solver (built within ``build_allowance`` seconds: a
+    shape it has not seen is built first; a child started after a kill builds again).
     Thread-safe: one solve at a time per instance."""
 
     def __init__(self, deadline: float = 5.0, build_allowance: float = 10.0):
@@ -81,27 +86,25 @@ class IsolatedFatrop:
         """``(x, stats)`` of ``problem`` (a StageProblem of this process: its shape, model
         and options are rebuilt in the child) from ``arrays``. Raises PlanError
         (``solver_failed``) when the child fails or misses the deadline."""
-        key = (problem.model.robot, problem.shape)
         job = (problem.model.robot, problem.shape, problem.nlp.options, variant, arrays)
         with self._lock:
-            if not self._child.running:
-                self._known = set()
             conn = self._child.start()
-            allowed = self.deadline + (0.0 if key in self._known else self.build_allowance)
+            phase, allowed = "build its solver", self.build_allowance
             try:
                 conn.send(job)
-                ready = conn.poll(allowed)
-                reply = conn.recv() if ready else None
+                reply = conn.recv() if conn.poll(allowed) else None
+                if reply is not None and reply[0] == "built":
+                    phase, allowed = "finish", self.deadline
+                    reply = conn.recv() if conn.poll(allowed) else None
+                timed_out = reply is None
             except (EOFError, OSError):
-                reply = None
-                ready = True  # the child died: not a timeout
+                reply, timed_out = None, False  # the child died: not a timeout
             if reply is None:
                 self._child.kill()
-                if not ready:
-                    raise PlanError("solver_failed", f"Fatrop did not finish in {allowed:.0f} s "
-                                                     "(stopped; a known Fatrop hang)")
+                if timed_out:
+                    raise PlanError("solver_failed", f"Fatrop did not {phase} in "
+                                                     f"{allowed:.0f} s (stopped)")
                 raise PlanError("solver_failed", "the Fatrop process ended unexpectedly")
-            self._known.add(key)
         kind, x, stats = reply
         if kind != "ok":
             raise PlanError("solver_failed", f"Fatrop stopped: {x}")

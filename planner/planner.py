@@ -97,12 +97,14 @@ class Planner:
         iterations, solve_time, build_time = 0, 0.0, 0.0
         budget = min((b for b in (self.options.budget if budget is None else budget,
                                   request.budget) if b is not None), default=None)
+        fatrop = True  # once IPOPT answered, the tightenings stay with it
         with self._shape_lock(setup.shape):
             for attempt in range(TIGHTENINGS + 1):
                 self._within_budget(t_wall, budget, attempt, iterations)
                 problem, solution, stats, built = self._solve(setup, limits,
                                                               warm or attempt > 0, backoff,
-                                                              say, attempt + 1)
+                                                              say, attempt + 1, fatrop)
+                fatrop = isinstance(problem, StageProblem)
                 build_time += built
                 iterations += stats.iterations
                 solve_time += stats.solve_time
@@ -149,11 +151,14 @@ class Planner:
         with self._lock:
             return self._shape_locks.setdefault(shape, threading.Lock())
 
-    def _solve(self, setup, limits, warm: bool, backoff: dict, say, attempt: int):
+    def _solve(self, setup, limits, warm: bool, backoff: dict, say, attempt: int,
+               fatrop: bool = True):
         """One solve: Fatrop on the stage-wise form where the options and the shape allow
-        it, IPOPT on the general form otherwise and when Fatrop fails. Returns the problem
-        solved, the solution, its stats and the time spent building structures. ``say``:
-        told each phase (``plan``'s ``progress``)."""
+        it (and ``fatrop``: false once IPOPT answered an earlier attempt of the plan, which
+        its tightening then warm-starts, where Fatrop would fail or hang again), IPOPT on the
+        general form otherwise and when Fatrop fails. Returns the problem solved, the
+        solution, its stats and the time spent building structures. ``say``: told each
+        phase (``plan``'s ``progress``)."""
         shape = setup.shape
         choice = self.options.solver
         if choice == "fatrop" and shape.transcription != "multiple_shooting":
@@ -161,7 +166,7 @@ class Planner:
                                                "problem (use the IPOPT planner)",
                             "transcription")
         built = 0.0
-        if choice == "fatrop" or (choice == "auto" and takes(shape)):
+        if choice == "fatrop" or (choice == "auto" and fatrop and takes(shape)):
             stage, t = self._problem("fatrop", shape, say)
             built += t
             assert isinstance(stage, StageProblem)

@@ -69,9 +69,17 @@ class TaskSetup:
             return self._setup_points(request, limits, start)
         return self._setup_path(request, limits, start)
 
-    def _obstacle_slots(self, request: PlanRequest, goals: list[np.ndarray]):
+    def _obstacle_slots(self, request: PlanRequest, goals: list[np.ndarray],
+                        extent: float = 0.0):
         """Obstacles as (center, clearance) with the margin reduced where the start or a
-        goal lies inside it; an unused slot is a zero disc far away."""
+        goal lies inside it; an unused slot is a zero disc out of the task's reach (its
+        goals, ``goals[0]`` the start, and ``extent`` m around the start: a path's).
+
+        Out of reach, not at infinity: its row ``|p - c|^2`` is a number the solver carries
+        in a slack, and at 1e6 m (2e12) the slack's rounding alone (2.4e-4) exceeds the
+        constraint tolerance (1e-9). Fatrop then never converges and loops in restoration
+        (the demo's slalom from a circle's end, one start in five). Beyond the farthest
+        point of the task by 10 m, its row stays near (10 + span)^2."""
         reach = self.robot.body.footprint_radius
         out = []
         for i, o in enumerate(request.obstacles):
@@ -88,8 +96,13 @@ class TaskSetup:
                 margin = min(margin, 0.999 * gap)
             out.append((c, hard + margin))
         slots = 0 if not out else 1 << (len(out) - 1).bit_length()
+        points = np.array([*goals, *(c for c, _ in out)])
+        origin = points[0]
+        span = max(float(np.max(np.linalg.norm(points - origin, axis=1))), extent) \
+            + max((r for _, r in out), default=0.0)
+        far = origin + (span + 10.0) / math.sqrt(2.0)
         while len(out) < slots:
-            out.append((np.array([1e6, 1e6]), 0.0))
+            out.append((far, 0.0))
         return out, slots
 
     def _setup_points(self, request: PlanRequest, limits: EffectiveLimits, start) -> Setup:
@@ -224,7 +237,9 @@ class TaskSetup:
         N = request.intervals
         # obstacles on a fixed path: the plan keeps clear of them where it may leave the path
         # (the track objective); on the path (time, energy) one in the way is infeasible
-        obstacles, slots = self._obstacle_slots(request, [start[:2]])
+        obstacles, slots = self._obstacle_slots(
+            request, [start[:2]], extent=2.0 * task.radius if isinstance(task, CircleTask)
+            else float(np.linalg.norm(np.asarray(end_xy, float) - start[:2])))
         shape = Shape(kind="line" if isinstance(task, LineTask) else "circle",
                       objective=request.objective, transcription=request.transcription,
                       intervals=(N,), body_speed=limits.body_speed is not None,

@@ -7,6 +7,8 @@ back to IPOPT when Fatrop fails.
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import pytest
 from omniwheel.planner import (
@@ -185,10 +187,13 @@ def test_a_replan_from_the_middle_of_a_plan(planner, ipopt_planner, plan_limits)
 
 
 @pytest.mark.slow
-def test_a_request_fatrop_never_returns_from_is_answered(robot):
+def test_a_request_fatrop_never_returns_from_is_answered(robot, caplog):
     """Fatrop 1.1.8 loops forever on this request (a slalom from where the demo's circle left
-    the robot; its restoration phase). With a deadline, as the planner service runs it, the
-    solve is stopped and IPOPT answers; the next request gets a fresh Fatrop process."""
+    the robot, with an obstacle 1e6 m away: its row's slack cannot meet the tolerance; its
+    restoration phase). With a deadline, as the planner service runs it, the solve is
+    stopped and IPOPT answers, the plan's tightenings too; the next hang, on a fresh Fatrop
+    process that builds the shape again, is stopped as soon (the deadline counts from the
+    solver built)."""
     import json
     from pathlib import Path
 
@@ -203,13 +208,48 @@ def test_a_request_fatrop_never_returns_from_is_answered(robot):
     moved = {**request, "start": {"pose": [0.0, 0.0, 0.0]}}
     planner = Planner(robot, PlannerOptions(fatrop_deadline=2.0))
     try:
-        # the child builds the shape on a request it solves (so that the hanging one gets
-        # the 2 s deadline alone, not the first build's allowance as well)
         assert planner.plan(moved).solver.name == "fatrop"
-        traj = planner.plan(request)  # without the deadline, this never returns
-        assert traj.solver.name == "ipopt" and planner.solver.isolated.kills == 1
-        assert not check_trajectory(robot, traj, parse_request(request))
+        with caplog.at_level(logging.INFO, logger="omniwheel.planner.planner"):
+            traj = planner.plan(request)  # without the deadline, this never returns
+            assert traj.solver.name == "ipopt" and planner.solver.isolated.kills == 1
+            assert not check_trajectory(robot, traj, parse_request(request))
+            # a fresh child builds the shape again, then has the deadline alone
+            assert planner.plan(request).solver.name == "ipopt"
+            assert planner.solver.isolated.kills == 2
+        failed = [r.getMessage() for r in caplog.records if "Fatrop failed" in r.getMessage()]
+        assert failed == ["Fatrop failed (Fatrop did not finish in 2 s (stopped)); solving "
+                          "with IPOPT"] * 2, failed
         again = planner.plan(moved)
-        assert again.solver.name == "fatrop" and planner.solver.isolated.kills == 1
+        assert again.solver.name == "fatrop" and planner.solver.isolated.kills == 2
+    finally:
+        planner.solver.isolated.close()
+
+
+@pytest.mark.slow
+def test_unused_obstacle_slots_do_not_hang_fatrop(robot):
+    """Three obstacles take four slots; the fourth, unused, was a zero disc 1e6 m away whose
+    row (2e12) Fatrop could never meet to 1e-9: these slaloms, from where the demo's circle
+    left the robot, hung it (6 of 30 such starts). Padded within reach, Fatrop answers each,
+    and the padding's rows stay small beside the task's."""
+    import json
+    from pathlib import Path
+
+    from omniwheel.planner import Planner, PlannerOptions, parse_request
+
+    request = json.loads((Path(__file__).parent / "fatrop_hang_request.json").read_text())
+    request["obstacles"] = request["obstacles"][:3]  # without the far one the file adds
+    starts = [[0.17191603097596653, 0.030495997188253736, 6.730860963524399],
+              [0.17923314387327574, 0.03449579881547067, 6.719069908220436],
+              [0.1718588203620857, 0.025201948954744466, 6.7847739346269105]]
+    planner = Planner(robot, PlannerOptions(fatrop_deadline=5.0))
+    try:
+        setup = planner.tasks.setup(parse_request(request), planner.limits())
+        assert len(setup.obstacles) == 4 and setup.obstacles[3][1] == 0.0
+        far = np.linalg.norm(setup.guess_X[:2].T - setup.obstacles[3][0], axis=1)
+        assert far.min() > 10.0 and far.max() ** 2 < 1e3
+        for pose in starts:
+            traj = planner.plan({**request, "start": {"pose": pose}})
+            assert traj.solver.name == "fatrop", (pose, traj.solver)
+        assert planner.solver.isolated.kills == 0
     finally:
         planner.solver.isolated.close()
