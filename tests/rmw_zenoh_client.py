@@ -162,3 +162,36 @@ def twist_stamped(vx: float, vy: float, wz: float, frame: str = "r1/base_link"):
         twist=T["geometry_msgs/msg/Twist"](
             linear=T["geometry_msgs/msg/Vector3"](x=vx, y=vy, z=0.0),
             angular=T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=wz)))
+
+
+def late_history(session, topic: str, type_name: str, timeout: float = 5.0) -> list:
+    """What a TRANSIENT_LOCAL subscription that joins late gets, both ways rmw_zenoh has
+    asked (docs/design.md, rmw_subscription_data.cpp): the publication-cache query of its
+    first Jazzy releases, ``*/<topic keyexpr>`` accepting replies on any key; and the
+    AdvancedSubscriber with history of the later ones. Returns
+    ``[(form, attachment, message)]``."""
+    import zenoh
+    from zenoh.ext import HistoryConfig, declare_advanced_subscriber
+
+    key = data_key(topic, type_name)
+    out = []
+    for reply in session.get(f"*/{key}", accept_replies=zenoh.ReplyKeyExpr.ANY,
+                             consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout):
+        if reply.ok is not None and str(reply.ok.key_expr) == key:
+            att = reply.ok.attachment
+            out.append(("publication cache", None if att is None else
+                        read_attachment(att.to_bytes()),
+                        STORE.deserialize_cdr(reply.ok.payload.to_bytes(), type_name)))
+    got = threading.Event()
+    samples = []
+
+    def on(sample):
+        att = sample.attachment
+        samples.append(("advanced", None if att is None else read_attachment(att.to_bytes()),
+                        STORE.deserialize_cdr(sample.payload.to_bytes(), type_name)))
+        got.set()
+    sub = declare_advanced_subscriber(session, key, on,
+                                      history=HistoryConfig(detect_late_publishers=True))
+    got.wait(timeout)
+    sub.undeclare()
+    return out + samples

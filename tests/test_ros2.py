@@ -13,10 +13,10 @@ import zenoh
 
 from conftest import assert_honest
 from rmw_zenoh_client import (STORE, RosGraph, RosPublisher, RosSubscriber, data_key,
-                              parse_token, twist_stamped)
+                              late_history, parse_token, twist_stamped)
 
 from omniwheel.bridge.ros2.graph import Attachment, Endpoint, Graph, Qos
-from omniwheel.bridge.ros2.messages import Ros2Types
+from omniwheel.bridge.ros2.messages import TYPES, Ros2Types
 from omniwheel.bridge.ros2.node import CMD_VEL_TIMEOUT, Ros2Node
 from omniwheel.bridge.transport.net import zenoh_config
 from omniwheel.bridge.wire.codec import decode_state
@@ -119,6 +119,51 @@ def test_every_message_the_node_publishes_encodes_and_reads_back(robot):
                                     "diagnostic_msgs/msg/DiagnosticStatus").level
               for s in ("tracking", "done", "degraded", "aborted")]
     assert levels == [0, 0, 1, 2]
+
+
+def test_a_state_streams_bytes_are_rosbags_own(robot):
+    """The ros2 process writes a State's numbers into rosbags' CDR of its messages (a
+    template): for random States (NaN currents, headings past 2 pi, stamps large and
+    small) the bytes are exactly what rosbags serialises for the same messages, wheel
+    angles integrated alike; the attachment packer is zenoh-ext's encoding; the numbers
+    read without numpy are decode_state's."""
+    from omniwheel.bridge.ros2.messages import StateStreams
+    from omniwheel.bridge.wire.codec import State, decode_state, encode_state, state_numbers
+
+    t = Ros2Types()
+    streams = StateStreams(t, robot, "r7")
+    rng = np.random.default_rng(3)
+    angles = np.zeros(robot.n_wheels)
+    stamp, previous = 0.0, None
+    for k in range(300):
+        stamp += float(rng.choice([0.01, 0.005, 2.0, -0.01]))  # gaps, and a clock gone back
+        currents = np.where(rng.random(4) < 0.3, np.nan, rng.normal(size=4))
+        st = State(rng.normal(size=3) * [1, 1, 20], rng.normal(size=3), rng.normal(size=4) * 30,
+                   currents, abs(stamp) * float(rng.choice([1.0, 1e6])), k)
+        st = decode_state(encode_state(st), 4)  # what arrives: speeds and currents as f4
+        numbers = state_numbers(encode_state(st), 4)
+        assert numbers[0] == st.stamp and numbers[5:] == (st.seq, st.flags)
+        for read, decoded in zip(numbers[1:5], (st.pose, st.velocity, st.wheel_speed,
+                                                 st.wheel_current)):
+            assert np.array_equal(read, decoded, equal_nan=True)
+        got = streams.encode_numbers(*numbers[:5])
+        if previous is not None and 0 < st.stamp - previous < 1.0:
+            angles = angles + (st.stamp - previous) * st.wheel_speed
+        previous = st.stamp
+        frames = ("r7/odom", "r7/base_link")
+        want = {"odom": t.encode(t.odometry(st, *frames), TYPES["odom"]),
+                "tf": t.encode(t.transform(st, *frames), TYPES["tf"]),
+                "joint_states": t.encode(t.joint_state(st, [w.name for w in robot.wheels],
+                                                       angles, streams.torque_per_amp),
+                                         TYPES["joint_states"])}
+        for name in want:
+            assert got[name] == want[name], (k, name)
+    # nanoseconds that round up to a second carry into it (a stamp 1 s early, before)
+    assert t.odometry_values(6.9999999999, (0, 0, 0), (0, 0, 0))[:2] == (7, 0)
+    assert t.odometry_values(-0.25, (0, 0, 0), (0, 0, 0))[:2] == (-1, 750_000_000)
+    pack = Attachment.packer(bytes(range(16)))
+    for seq, ns in ((1, 0), (2**62, -5), (-1, 1_700_000_000_123_456_789)):
+        assert pack(seq, ns) == Attachment(seq, ns, bytes(range(16))).encode()
 
 
 # ----------------------------------------------------------------------------- live
@@ -342,6 +387,30 @@ def test_a_goal_pose_is_planned_tracked_and_its_path_published(ros2):
             assert st.pose[:2] == pytest.approx([0.4, 0.2], abs=0.01)
             assert math.remainder(st.pose[2] - 0.5, math.tau) == pytest.approx(0.0, abs=0.01)
         assert node.stats["goals"]["started"] == 1
+        # a late RViz (transient local) gets the path still, both ways rmw_zenoh asks
+        late = late_history(session, "/r1/plan", "nav_msgs/msg/Path")
+        assert sorted(form for form, _, _ in late) == ["advanced", "publication cache"], late
+        for _, att, msg in late:
+            assert att is not None and len(msg.poses) == len(path.poses)
+            assert msg.poses[-1].pose.position.x == end.position.x
+        # a run another client starts has its path published too, once
+        from omniwheel.bridge.client import cancel_run, start_run
+
+        reply, traj = start_run(session, KEYS, {"task": {"type": "pose",
+                                                         "goal": [0.1, -0.1, 0.0]}},
+                                node.robot.n_wheels, None)
+        try:
+            _wait(lambda: len(plan.taken()) == 2, 30, "the other client's run's Path")
+        finally:
+            cancel_run(session, KEYS, reply["run"])
+        other = plan.taken()[1][1]
+        assert len(other.poses) == len(traj.pose)
+        assert other.poses[-1].pose.position.x == pytest.approx(traj.pose[-1, 0], abs=1e-12)
+        t0 = float(reply["t0"])
+        stamps = [p.header.stamp.sec + 1e-9 * p.header.stamp.nanosec for p in other.poses]
+        assert stamps == pytest.approx(list(t0 + traj.t), abs=2e-9)
+        time.sleep(1.0)
+        assert len(plan.taken()) == 2  # once per run
     finally:
         for x in (plan, status, rviz):
             x.close()

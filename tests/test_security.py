@@ -605,3 +605,46 @@ def test_denials_cost_bounded_memory_and_log_whatever_a_peer_sends(tmp_path):
     assert snap["by"][f"{zid} put on omniwheel/r1/**"] == 20000
     assert len(json.dumps(snap)) < 64_000
     assert len(printed) <= DenialLog.LINES + 1, len(printed)
+
+
+@pytest.mark.slow
+def test_every_runs_path_reaches_its_robots_teleop_and_a_late_one(secured, robot):
+    """Issue 23, secured: a run the operator starts has its Path published by r1's ROS 2
+    node (it asks r1's MPC for the run's poses: ros2-r1 may, the controller answers); r1's
+    teleop gets it live and, joining late, from the plan's history both ways rmw_zenoh asks;
+    r2's teleop gets neither."""
+    from rmw_zenoh_client import RosSubscriber, late_history
+
+    from omniwheel.bridge.client import cancel_run, start_run
+    from omniwheel.bridge.ros2.node import Ros2Node
+
+    _, _, get, _ = secured
+    node = Ros2Node(get("ros2", "r1"), robot, "r1")
+    path = "nav_msgs/msg/Path"
+    own = RosSubscriber(get("teleop", "r1"), "/r1/plan", path)
+    foreign = RosSubscriber(get("teleop", "r2"), "/r1/plan", path)
+    operator = get("operator", "r1")
+    try:
+        deadline = time.monotonic() + 20
+        while node._robot_clock() is None:
+            assert time.monotonic() < deadline, "no State reached the ros2 node"
+            time.sleep(0.05)
+        reply, traj = start_run(operator, Keys("r1"), {"task": {"type": "pose",
+                                                                "goal": [0.1, 0.05, 0.0]}},
+                                WHEELS, None)
+        try:
+            deadline = time.monotonic() + 30
+            while not own.taken():
+                assert time.monotonic() < deadline, f"no Path reached r1's teleop: {node.stats}"
+                time.sleep(0.05)
+        finally:
+            cancel_run(operator, Keys("r1"), reply["run"])
+        assert len(own.taken()[0][1].poses) == len(traj.pose)
+        late = late_history(get("teleop", "r1"), "/r1/plan", path)
+        assert sorted(form for form, _, _ in late) == ["advanced", "publication cache"], late
+        assert late_history(get("teleop", "r2"), "/r1/plan", path, timeout=2.0) == []
+        assert foreign.taken() == []
+    finally:
+        for x in (own, foreign):
+            x.close()
+        node.close()

@@ -80,6 +80,10 @@ _ROS = "ros:"
 _ROS_OUT = ("*/{r}/odom/**", "*/tf/**", "*/{r}/joint_states/**", "*/{r}/plan/**",
             "*/{r}/omniwheel/status/**")  # what the ros2 process publishes
 _ROS_IN = ("*/{r}/cmd_vel/**", "*/{r}/goal_pose/**")  # what it takes
+#: the plan's history (transient local): the advanced publisher's cache and detection token
+#: under ``<key>/@adv/`` (a verbatim chunk: ``**`` does not reach it), the publication-cache
+#: form ``<zid>/<key>`` of rmw_zenoh's first releases, and their replies on the key itself
+_ROS_PLAN = ("*/{r}/plan/*/*/@adv/**", "*/*/{r}/plan/**", "*/{r}/plan/**")
 ROLES: dict[str, dict] = {
     "robot": {
         "bound": True,
@@ -103,8 +107,8 @@ ROLES: dict[str, dict] = {
         "send": {
             "put": ["{r}/setpoint", "{r}/status"],
             "declare_subscriber": ["{r}/state"],
-            "declare_queryable": ["{r}/track", "{r}/stats/mpc"],
-            "reply": ["{r}/track", "{r}/stats/mpc"],
+            "declare_queryable": ["{r}/track", "{r}/stats/mpc", "{r}/run/plan"],
+            "reply": ["{r}/track", "{r}/stats/mpc", "{r}/run/plan"],
             "query": ["{r}/plan", "{r}/plan/mpc"],
             "liveliness_token": ["{r}/alive/mpc"],
             "declare_liveliness_subscriber": ["{r}/alive/**"],
@@ -112,7 +116,7 @@ ROLES: dict[str, dict] = {
         },
         "receive": {
             "put": ["{r}/state"],
-            "query": ["{r}/track", "{r}/stats/mpc"],
+            "query": ["{r}/track", "{r}/stats/mpc", "{r}/run/plan"],
             "reply": ["{r}/plan", "{r}/plan/mpc"],
             "declare_subscriber": ["{r}/setpoint", "{r}/status"],
             "declare_queryable": ["{r}/plan", "{r}/plan/mpc"],
@@ -181,20 +185,20 @@ ROLES: dict[str, dict] = {
             "put": ["{r}/setpoint", *(_ROS + t for t in _ROS_OUT)],
             "declare_subscriber": ["{r}/state", "{r}/status",
                                    *(_ROS + t for t in _ROS_IN)],
-            "query": ["{r}/plan", "{r}/track", "{r}/stats/*"],
-            "declare_queryable": ["{r}/stats/ros2"],
-            "reply": ["{r}/stats/ros2"],
+            "query": ["{r}/plan", "{r}/track", "{r}/stats/*", "{r}/run/plan"],
+            "declare_queryable": ["{r}/stats/ros2", *(_ROS + t for t in _ROS_PLAN)],
+            "reply": ["{r}/stats/ros2", *(_ROS + t for t in _ROS_PLAN)],
             "liveliness_token": ["{r}/alive/ros2", "{r}/alive/client/*",
-                                 _ROS + "@ros2_lv/*/*/*/*/*/*/%{r}/**"],
+                                 _ROS + "@ros2_lv/*/*/*/*/*/*/%{r}/**", _ROS + _ROS_PLAN[0]],
             "declare_liveliness_subscriber": ["{r}/alive/**"],
             "liveliness_query": ["{r}/alive/**"],
         },
         "receive": {
             "put": ["{r}/state", "{r}/status", *(_ROS + t for t in _ROS_IN)],
-            "reply": ["{r}/plan", "{r}/track", "{r}/stats/*"],
-            "query": ["{r}/stats/ros2"],
+            "reply": ["{r}/plan", "{r}/track", "{r}/stats/*", "{r}/run/plan"],
+            "query": ["{r}/stats/ros2", *(_ROS + t for t in _ROS_PLAN)],
             "declare_subscriber": ["{r}/setpoint", *(_ROS + t for t in _ROS_OUT)],
-            "declare_queryable": ["{r}/plan", "{r}/track", "{r}/stats/*"],
+            "declare_queryable": ["{r}/plan", "{r}/track", "{r}/stats/*", "{r}/run/plan"],
             "liveliness_token": ["{r}/alive/**"],
         },
     },
@@ -205,14 +209,17 @@ ROLES: dict[str, dict] = {
         "send": {
             "put": [_ROS + t for t in _ROS_IN],
             "declare_subscriber": [_ROS + t for t in _ROS_OUT],
+            "query": [_ROS + t for t in _ROS_PLAN],
             "liveliness_token": [_ROS + "@ros2_lv/**"],
-            "declare_liveliness_subscriber": [_ROS + "@ros2_lv/**"],
-            "liveliness_query": [_ROS + "@ros2_lv/**"],
+            "declare_liveliness_subscriber": [_ROS + "@ros2_lv/**", _ROS + _ROS_PLAN[0]],
+            "liveliness_query": [_ROS + "@ros2_lv/**", _ROS + _ROS_PLAN[0]],
         },
         "receive": {
             "put": [_ROS + t for t in _ROS_OUT],
+            "reply": [_ROS + t for t in _ROS_PLAN],
+            "declare_queryable": [_ROS + t for t in _ROS_PLAN],
             "declare_subscriber": [_ROS + t for t in _ROS_IN],
-            "liveliness_token": [_ROS + "@ros2_lv/**"],
+            "liveliness_token": [_ROS + "@ros2_lv/**", _ROS + _ROS_PLAN[0]],
         },
     },
     "localizer": {

@@ -17,12 +17,10 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
-from omniwheel.bridge.ros2.messages import TYPES, Ros2Types
+from omniwheel.bridge.ros2.messages import TYPES, Ros2Types, StateStreams
 from omniwheel.bridge.wire.codec import CodecError, decode_state
 from omniwheel.bridge.wire.keys import Keys
 from omniwheel.plant.errors import OmniwheelError
-from omniwheel.plant.motor import MotorParameters, torque_per_amp
 
 __all__ = ["BagError", "Ros2BagRecorder"]
 
@@ -49,18 +47,14 @@ class Ros2BagRecorder:
         except Exception as exc:  # noqa: BLE001 (rosbags: exists, not writable, ...)
             raise BagError(f"cannot write the bag {self.path}: {exc}") from None
         rid = keys.robot_id
-        self.frames = (f"{rid}/odom", f"{rid}/base_link")
+        self.streams = StateStreams(self.types, robot, rid)
+        self.frames = self.streams.frames
         topics = {"odom": f"/{rid}/odom", "tf": "/tf", "joint_states": f"/{rid}/joint_states",
                   "status": f"/{rid}/omniwheel/status"}
         self._connections = {name: self._writer.add_connection(
             topic, TYPES[name], typestore=self.types.store) for name, topic in topics.items()}
         self.counts = {name: 0 for name in topics}
         self.dropped: dict[str, int] = {}
-        self._names = [w.name for w in robot.wheels]
-        self._torque_per_amp = float(np.mean(torque_per_amp(MotorParameters.from_motor(
-            robot.motor))))
-        self._angles = np.zeros(robot.n_wheels)
-        self._last_stamp: float | None = None
         self._queue: queue.Queue = queue.Queue(maxsize=MAX_QUEUED)
         self._thread = threading.Thread(target=self._run, name="ros2-bag", daemon=True)
         self._thread.start()
@@ -92,29 +86,20 @@ class Ros2BagRecorder:
             except (CodecError, ValueError, TypeError) as exc:
                 self._drop(f"{channel}:{getattr(exc, 'reason', 'malformed')}")
 
-    def _write(self, name: str, msg, t_ns: int) -> None:
-        conn = self._connections[name]
-        self._writer.write(conn, t_ns, self.types.encode(msg, conn.msgtype))
+    def _write(self, name: str, data: bytes, t_ns: int) -> None:
+        self._writer.write(self._connections[name], t_ns, data)
         self.counts[name] += 1
 
     def _state(self, data: bytes, t_ns: int) -> None:
-        state = decode_state(data, self.robot.n_wheels)
-        if self._last_stamp is not None and 0 < state.stamp - self._last_stamp < 1.0:
-            self._angles = self._angles + (state.stamp - self._last_stamp) * np.asarray(
-                state.wheel_speed, float)
-        self._last_stamp = state.stamp
-        odom, base = self.frames
-        header = self.types.header(state.stamp, odom)
-        self._write("odom", self.types.odometry(state, odom, base, header), t_ns)
-        self._write("tf", self.types.transform(state, odom, base, header), t_ns)
-        self._write("joint_states", self.types.joint_state(
-            state, self._names, self._angles, self._torque_per_amp), t_ns)
+        for name, message in self.streams.encode(decode_state(data, self.robot.n_wheels)).items():
+            self._write(name, message, t_ns)
 
     def _status(self, data: bytes, t_ns: int) -> None:
         doc = json.loads(data)
         if not isinstance(doc, dict):
             raise ValueError("not a TrackStatus")
-        self._write("status", self.types.status(doc, self.keys.robot_id), t_ns)
+        self._write("status", self.types.encode(self.types.status(doc, self.keys.robot_id),
+                                                TYPES["status"]), t_ns)
 
     def close(self) -> None:
         """Stop recording: what is queued is written, then the bag's index and metadata."""

@@ -22,7 +22,9 @@ its backport) talks Zenoh with this layout (ros2/rmw_zenoh, ``docs/design.md`` a
 from __future__ import annotations
 
 import hashlib
+import struct
 from dataclasses import dataclass
+from typing import Callable
 
 __all__ = ["ADMIN_SPACE", "Attachment", "Endpoint", "Graph", "Qos", "mangle", "ros_type"]
 
@@ -131,6 +133,18 @@ class Attachment:
         from zenoh.ext import Int64, z_serialize
 
         return z_serialize((Int64(self.seq), Int64(self.stamp_ns), bytes(self.gid))).to_bytes()
+
+    @staticmethod
+    def packer(gid: bytes) -> Callable[[int, int], bytes]:
+        """``pack(seq, stamp_ns)``: :meth:`encode`'s bytes for a publisher of ``gid``, a
+        tenth of its cost (a State is three samples): zenoh-ext's layout of the tuple (two
+        little-endian int64, the gid's length as one LEB128 byte, the gid), checked here
+        against zenoh-ext itself."""
+        head, tail = struct.Struct("<qq"), bytes([len(gid)]) + bytes(gid)
+        if len(gid) >= 128 or head.pack(-2, 1 << 40) + tail != Attachment(
+                -2, 1 << 40, gid).encode():
+            raise ValueError("zenoh-ext's serialization is not the layout packed here")
+        return lambda seq, stamp_ns: head.pack(seq, stamp_ns) + tail
 
     @classmethod
     def decode(cls, data: bytes) -> "Attachment":

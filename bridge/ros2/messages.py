@@ -9,14 +9,16 @@ own wire.
 from __future__ import annotations
 
 import math
+import operator
 import struct
+import threading
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, partial
 
 import numpy as np
 from omniwheel.plant.errors import OmniwheelError
 
-__all__ = ["CommandError", "Ros2Types", "TYPES"]
+__all__ = ["CommandError", "Ros2Types", "StateStreams", "Template", "TYPES"]
 
 #: the message types the ros2 process speaks, by role
 TYPES = {"odom": "nav_msgs/msg/Odometry", "tf": "tf2_msgs/msg/TFMessage",
@@ -40,8 +42,9 @@ class CommandError(OmniwheelError, ValueError):
 
 
 def _stamp(t: float) -> tuple[int, int]:
-    sec = math.floor(t)
-    return int(sec), int(round((t - sec) * 1e9)) % 1_000_000_000
+    """(sec, nanosec) of ``t`` [s], nanoseconds rounded (6.9999999999 is 7 s, 0 ns)."""
+    sec, nsec = divmod(round(t * 1e9), 1_000_000_000)
+    return int(sec), int(nsec)
 
 
 @dataclass(frozen=True)
@@ -72,26 +75,6 @@ class Ros2Types:
         """CDR (little-endian, with its encapsulation header)."""
         return bytes(self.store.serialize_cdr(msg, type_name, little_endian=True))
 
-    def fixed_encoder(self, type_name: str):
-        """A faster :meth:`encode` for a stream whose messages keep one size (the odometry,
-        TF and joint states of one robot: fixed frame names, wheel count): rosbags' own
-        serializer into a buffer sized on the first message, without its sizing pass each
-        time; a message of another size is encoded by :meth:`encode`."""
-        msgdef = self.store.get_msgdef(type_name)
-        buffer: list[bytearray] = []
-
-        def encode(msg) -> bytes:
-            if not buffer:
-                buffer.append(bytearray(4 + msgdef.getsize_cdr(0, msg, self.store)))
-                buffer[0][:4] = b"\x00\x01\x00\x00"  # CDR little-endian
-            raw = buffer[0]
-            try:
-                end = msgdef.serialize_cdr_le(memoryview(raw)[4:], 0, msg, self.store)
-            except (IndexError, ValueError, struct.error):
-                end = -1
-            return bytes(raw) if end + 4 == len(raw) else self.encode(msg, type_name)
-        return encode
-
     def decode(self, data: bytes, type_name: str):
         """The message of CDR ``data``; CommandError when it is not one."""
         if len(data) > MAX_COMMAND_BYTES:
@@ -108,7 +91,9 @@ class Ros2Types:
 
     def header(self, t: float, frame: str):
         """A std_msgs/Header at robot time ``t`` [s] in ``frame``."""
-        sec, nsec = _stamp(t)
+        return self._header(*_stamp(t), frame)
+
+    def _header(self, sec: int, nsec: int, frame: str):
         return self._t("std_msgs/msg/Header")(
             stamp=self._t("builtin_interfaces/msg/Time")(sec=sec, nanosec=nsec), frame_id=frame)
 
@@ -125,45 +110,87 @@ class Ros2Types:
             position=self._t("geometry_msgs/msg/Point")(x=float(x), y=float(y), z=0.0),
             orientation=self._quaternion(float(phi)))
 
-    def odometry(self, state, odom: str, base: str, header=None):
-        """nav_msgs/Odometry of a State: the pose in ``odom``, the twist in the body frame
-        (``base``). Covariances are unknown (zero: nothing here measures them). ``header``:
-        the State's, made once for all its messages."""
-        zeros = _ZEROS36
-        v1, v2, omega = (float(v) for v in state.velocity)
-        return self._t("nav_msgs/msg/Odometry")(
-            header=header or self.header(state.stamp, odom), child_frame_id=base,
-            pose=self._t("geometry_msgs/msg/PoseWithCovariance")(
-                pose=self.pose(*state.pose), covariance=zeros),
-            twist=self._t("geometry_msgs/msg/TwistWithCovariance")(
-                twist=self._t("geometry_msgs/msg/Twist")(linear=self._vector(v1, v2),
-                                                         angular=self._vector(z=omega)),
-                covariance=zeros))
+    # The State's three messages, each from its numbers: ``*_values(state)`` gives them in
+    # the order the builder takes them, so that a Template (below) encodes the same message
 
-    def transform(self, state, odom: str, base: str, header=None):
-        """tf2_msgs/TFMessage with the one transform ``odom`` -> ``base`` of a State."""
-        x, y, phi = (float(v) for v in state.pose)
-        stamped = self._t("geometry_msgs/msg/TransformStamped")(
-            header=header or self.header(state.stamp, odom), child_frame_id=base,
-            transform=self._t("geometry_msgs/msg/Transform")(
-                translation=self._vector(x, y), rotation=self._quaternion(phi)))
-        return self._t("tf2_msgs/msg/TFMessage")(transforms=[stamped])
+    @staticmethod
+    def odometry_values(stamp: float, pose, velocity) -> tuple:
+        """(sec, nanosec, x, y, qz, qw, v1, v2, omega) of a State's odometry."""
+        x, y, phi = map(float, pose)
+        v1, v2, omega = map(float, velocity)
+        return (*_stamp(stamp), x, y, math.sin(phi / 2), math.cos(phi / 2), v1, v2, omega)
+
+    def odometry_of(self, odom: str, base: str, sec, nsec, x, y, qz, qw, v1, v2, omega):
+        """nav_msgs/Odometry: the pose in ``odom``, the twist in the body frame (``base``).
+        Covariances are unknown (zero: nothing here measures them)."""
+        t = self._t
+        return t("nav_msgs/msg/Odometry")(
+            header=self._header(sec, nsec, odom), child_frame_id=base,
+            pose=t("geometry_msgs/msg/PoseWithCovariance")(
+                pose=t("geometry_msgs/msg/Pose")(
+                    position=t("geometry_msgs/msg/Point")(x=x, y=y, z=0.0),
+                    orientation=t("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=qz, w=qw)),
+                covariance=_ZEROS36),
+            twist=t("geometry_msgs/msg/TwistWithCovariance")(
+                twist=t("geometry_msgs/msg/Twist")(linear=self._vector(v1, v2),
+                                                   angular=self._vector(z=omega)),
+                covariance=_ZEROS36))
+
+    def odometry(self, state, odom: str, base: str):
+        """nav_msgs/Odometry of a State (:meth:`odometry_of`)."""
+        return self.odometry_of(odom, base, *self.odometry_values(state.stamp, state.pose,
+                                                                  state.velocity))
+
+    @staticmethod
+    def transform_values(stamp: float, pose) -> tuple:
+        """(sec, nanosec, x, y, qz, qw) of a State's transform: its odometry's first six."""
+        return Ros2Types.odometry_values(stamp, pose, (0.0, 0.0, 0.0))[:6]
+
+    def transform_of(self, odom: str, base: str, sec, nsec, x, y, qz, qw):
+        """tf2_msgs/TFMessage with the one transform ``odom`` -> ``base``."""
+        t = self._t
+        stamped = t("geometry_msgs/msg/TransformStamped")(
+            header=self._header(sec, nsec, odom), child_frame_id=base,
+            transform=t("geometry_msgs/msg/Transform")(
+                translation=self._vector(x, y),
+                rotation=t("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=qz, w=qw)))
+        return t("tf2_msgs/msg/TFMessage")(transforms=[stamped])
+
+    def transform(self, state, odom: str, base: str):
+        """tf2_msgs/TFMessage of a State (:meth:`transform_of`)."""
+        return self.transform_of(odom, base, *self.transform_values(state.stamp, state.pose))
+
+    @staticmethod
+    def joint_values(stamp: float, angles, speeds, currents, torque_per_amp: float) -> tuple:
+        """(sec, nanosec, angles..., speeds..., torques...) of a State's joint states: angle
+        [rad] (``angles``, integrated from the speeds), speed [rad/s], torque [N m] from the
+        measured current (NaN where none is)."""
+        return (*_stamp(stamp), *map(float, angles), *map(float, speeds),
+                *(torque_per_amp * float(c) for c in currents))
+
+    def joint_state_of(self, names, sec, nsec, *values):
+        """sensor_msgs/JointState of the wheels ``names``: ``values`` their angles, speeds,
+        torques."""
+        n = len(names)
+        v = np.array(values, float)
+        return self._t("sensor_msgs/msg/JointState")(
+            header=self._header(sec, nsec, ""), name=list(names), position=v[:n],
+            velocity=v[n:2 * n], effort=v[2 * n:3 * n])
 
     def joint_state(self, state, names, angles, torque_per_amp: float):
-        """sensor_msgs/JointState of the wheels: angle [rad] (integrated from their speeds),
-        speed [rad/s], torque [N m] from the measured current (NaN where none is)."""
-        current = np.asarray(state.wheel_current, float)
-        return self._t("sensor_msgs/msg/JointState")(
-            header=self.header(state.stamp, ""), name=list(names),
-            position=np.asarray(angles, float), velocity=np.asarray(state.wheel_speed, float),
-            effort=torque_per_amp * current)
+        """sensor_msgs/JointState of a State (:meth:`joint_state_of`)."""
+        return self.joint_state_of(names, *self.joint_values(
+            state.stamp, angles, state.wheel_speed, state.wheel_current, torque_per_amp))
 
-    def path(self, t0: float, poses, odom: str):
-        """nav_msgs/Path of a plan's poses (k, 3) starting at robot time ``t0``."""
+    def path(self, times, poses, odom: str):
+        """nav_msgs/Path of a plan's poses (k, 3), each stamped with its robot time
+        (``times``: k of them, or one for all); the header has the first."""
         stamped = self._t("geometry_msgs/msg/PoseStamped")
+        times = np.broadcast_to(np.asarray(times, float), (len(poses),))
         return self._t("nav_msgs/msg/Path")(
-            header=self.header(t0, odom),
-            poses=[stamped(header=self.header(t0, odom), pose=self.pose(*p)) for p in poses])
+            header=self.header(float(times[0]) if len(times) else 0.0, odom),
+            poses=[stamped(header=self.header(float(t), odom), pose=self.pose(*p))
+                   for t, p in zip(times, poses)])
 
     def status(self, doc: dict, robot: str):
         """diagnostic_msgs/DiagnosticStatus of a TrackStatus: level OK while tracking and
@@ -200,3 +227,109 @@ class Ros2Types:
             raise CommandError("a goal that is not a finite pose within 1 km")
         phi = math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y ** 2 + q.z ** 2))
         return float(p.x), float(p.y), phi
+
+
+# ---------------------------------------------------------------------- encoding fast
+
+
+def _sentinel(kind: str, i: int):
+    """The ``i``-th placeholder of a number of struct ``kind``: bit patterns a message's
+    own bytes do not hold (checked)."""
+    if kind == "d":
+        return struct.unpack("<d", struct.pack("<Q", 0x7A3C_5E00_0000_005A + (i << 12)))[0]
+    return 0x5EED_0000 + i
+
+
+class Template:
+    """rosbags' CDR of one message, its numbers left as holes: for a stream whose messages
+    differ in numbers only (one robot's odometry: its frames and wheel count fixed), a
+    message is a copy of the bytes with its numbers written in: 3 us, where rosbags'
+    serializer takes 10 to 20 (BENCHMARKS.md). ``build(*values)`` makes the message from its
+    numbers, ``kinds`` their struct codes (``d`` float64, ``i`` int32, ``I`` uint32). Where
+    each number lies is found by encoding placeholders, so the layout is rosbags' alone."""
+
+    def __init__(self, types: "Ros2Types", type_name: str, build, kinds: str):
+        self.type_name, self.kinds = type_name, kinds
+        placeholders = [_sentinel(k, i) for i, k in enumerate(kinds)]
+        raw = types.encode(build(*placeholders), type_name)
+        holes = []
+        for i, (kind, value) in enumerate(zip(kinds, placeholders)):
+            mark = struct.pack("<" + kind, value)
+            at = raw.find(mark)
+            if at < 0 or raw.find(mark, at + 1) >= 0:
+                raise ValueError(f"{type_name}: number {i} is not in its CDR once")
+            holes.append((at, kind, i))
+        holes.sort()
+        self._in_order = operator.itemgetter(*[i for _, _, i in holes])
+        # runs of adjacent holes: one pack_into each, on a slice of the numbers in order
+        runs: list[list] = []
+        for k, (at, kind, _) in enumerate(holes):
+            if runs and runs[-1][0] + struct.calcsize("<" + runs[-1][1]) == at:
+                runs[-1][1] += kind
+            else:
+                runs.append([at, kind, k])
+        self._runs = [(at, struct.Struct("<" + kinds).pack_into, k, k + len(kinds))
+                      for at, kinds, k in runs]
+        self._raw = raw
+
+    def encode(self, *values) -> bytes:
+        """The message of these numbers, in ``build``'s order."""
+        buf = bytearray(self._raw)
+        ordered = self._in_order(values)
+        for at, pack_into, first, end in self._runs:
+            pack_into(buf, at, *ordered[first:end])
+        return bytes(buf)
+
+
+class StateStreams:
+    """A robot's States as its three ROS 2 streams, CDR-encoded: ``/<id>/odom``, ``/tf``
+    (``<id>/odom`` -> ``<id>/base_link``) and ``/<id>/joint_states`` (the robot file's wheel
+    names; angles integrated from consecutive States' speeds). Shared by the ros2 process
+    and ``record --ros2``. Thread-safe."""
+
+    NAMES = ("odom", "tf", "joint_states")
+
+    def __init__(self, types: Ros2Types, robot, robot_id: str):
+        from omniwheel.plant.motor import MotorParameters, torque_per_amp
+
+        self.types = types
+        self.frames = odom, base = (f"{robot_id}/odom", f"{robot_id}/base_link")
+        self.names = [w.name for w in robot.wheels]
+        self.torque_per_amp = float(np.mean(torque_per_amp(MotorParameters.from_motor(
+            robot.motor))))
+        n = len(self.names)
+        self._templates = {
+            "odom": Template(types, TYPES["odom"], partial(types.odometry_of, odom, base),
+                             "iI" + "d" * 7),
+            "tf": Template(types, TYPES["tf"], partial(types.transform_of, odom, base),
+                           "iI" + "d" * 4),
+            "joint_states": Template(types, TYPES["joint_states"],
+                                     partial(types.joint_state_of, self.names),
+                                     "iI" + "d" * 3 * n)}
+        self._lock = threading.Lock()
+        self._angles = [0.0] * n
+        self._last_stamp: float | None = None
+
+    def angles(self, stamp: float, speeds) -> list[float]:
+        """The wheel angles [rad] at ``stamp``: the State's ``speeds`` integrated since the
+        previous State (a gap of a second or more, or a stamp not after it, adds nothing)."""
+        with self._lock:
+            last, self._last_stamp = self._last_stamp, stamp
+            if last is not None and 0 < stamp - last < 1.0:
+                dt = stamp - last
+                self._angles = [a + dt * float(w) for a, w in zip(self._angles, speeds)]
+            return self._angles
+
+    def encode(self, state) -> dict[str, bytes]:
+        """The three messages of a State, by stream name."""
+        return self.encode_numbers(state.stamp, state.pose, state.velocity, state.wheel_speed,
+                                   state.wheel_current)
+
+    def encode_numbers(self, stamp: float, pose, velocity, speeds, currents) -> dict[str, bytes]:
+        """The three messages of a State given as its numbers (``codec.state_numbers``)."""
+        t = self._templates
+        odometry = self.types.odometry_values(stamp, pose, velocity)
+        return {"odom": t["odom"].encode(*odometry),
+                "tf": t["tf"].encode(*odometry[:6]),
+                "joint_states": t["joint_states"].encode(*self.types.joint_values(
+                    stamp, self.angles(stamp, speeds), speeds, currents, self.torque_per_amp))}

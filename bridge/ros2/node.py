@@ -7,7 +7,8 @@ bridge in between (docs/ros2.md):
 * publishes ``/r1/odom`` (nav_msgs/Odometry) and ``/tf`` (tf2_msgs/TFMessage, ``r1/odom`` ->
   ``r1/base_link``) and ``/r1/joint_states`` (sensor_msgs/JointState) for every State, and
   ``/r1/omniwheel/status`` (diagnostic_msgs/DiagnosticStatus) for every TrackStatus;
-* publishes ``/r1/plan`` (nav_msgs/Path) of each run it starts;
+* publishes ``/r1/plan`` (nav_msgs/Path) of every run, whoever started it (asked of the MPC
+  when a status names a new run; transient local: a late subscriber gets the last one);
 * subscribes ``/r1/goal_pose`` (geometry_msgs/PoseStamped, RViz's 2D Goal Pose): plans a
   pose task from where the robot stands and tracks it, as ``omniwheel track`` would (the
   run is this node's: it ends if the node goes); a new goal cancels the previous run first;
@@ -31,15 +32,22 @@ import queue
 import threading
 import time
 import uuid
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import zenoh
-from omniwheel.bridge.ros2.graph import BEST_EFFORT, Attachment, Endpoint, Graph, Qos
-from omniwheel.bridge.ros2.messages import TYPES, CommandError, Ros2Types
+from zenoh.ext import CacheConfig, MissDetectionConfig, declare_advanced_publisher
+from omniwheel.bridge.ros2.graph import (
+    BEST_EFFORT,
+    TRANSIENT_LOCAL,
+    Attachment,
+    Endpoint,
+    Graph,
+    Qos,
+)
+from omniwheel.bridge.ros2.messages import TYPES, CommandError, Ros2Types, StateStreams
 from omniwheel.bridge.transport.net import Keys, payload_bytes, reply_json
-from omniwheel.bridge.wire.codec import CodecError, decode_state, encode_setpoint
-from omniwheel.plant.motor import MotorParameters, torque_per_amp
+from omniwheel.bridge.wire.codec import CodecError, encode_setpoint, state_numbers
 from omniwheel.plant.robot import Robot
 from omniwheel.plant.watchdog import Setpoint
 
@@ -52,6 +60,7 @@ log = logging.getLogger(__name__)
 CMD_VEL_TIMEOUT = 0.5
 _ACTIVE = ("tracking",)  # run states during which cmd_vel is refused
 ABSURD = 10.0  # a twist asking more than this many times the wheel speed limit is refused
+PLAN_WAIT = 5.0  # s to wait for the MPC's answer with a run's path
 
 
 class Ros2Node:
@@ -65,12 +74,9 @@ class Ros2Node:
         self.types = Ros2Types(distro)
         self.graph = Graph(str(session.zid()), f"/{robot_id}", "omniwheel", domain)
         self.stamped, self.cmd_vel_timeout = stamped, cmd_vel_timeout
-        self.frames = (f"{robot_id}/odom", f"{robot_id}/base_link")
-        self._names = [w.name for w in robot.wheels]
-        self._torque_per_amp = float(np.mean(torque_per_amp(MotorParameters.from_motor(
-            robot.motor))))
+        self.streams = StateStreams(self.types, robot, robot_id)
+        self.frames = self.streams.frames
         self._lock = threading.Lock()
-        self._angles = np.zeros(robot.n_wheels)
         self._last_state: tuple[float, float] | None = None  # (robot stamp, monotonic)
         self._phi = 0.0  # the robot's heading in the latest State (goals turn the short way)
         self._run_state: str | None = None
@@ -87,8 +93,10 @@ class Ros2Node:
                                      self.types.hash(TYPES["joint_states"])),
             "status": Endpoint("MP", f"/{robot_id}/omniwheel/status", TYPES["status"],
                                self.types.hash(TYPES["status"])),
+            # transient local: a late RViz still gets the run's path
             "plan": Endpoint("MP", f"/{robot_id}/plan", TYPES["plan"],
-                             self.types.hash(TYPES["plan"]), Qos(depth=1)),
+                             self.types.hash(TYPES["plan"]),
+                             Qos(durability=TRANSIENT_LOCAL, depth=1)),
         }
         command = TYPES["cmd_vel" if stamped else "cmd_vel_twist"]
         self.cmd_vel = Endpoint("MS", f"/{robot_id}/cmd_vel", command,
@@ -96,19 +104,7 @@ class Ros2Node:
         self.goal_pose = Endpoint("MS", f"/{robot_id}/goal_pose", TYPES["goal_pose"],
                                   self.types.hash(TYPES["goal_pose"]), Qos(depth=1))
         self.endpoints = ours
-        # one size per message of the State's streams: encoded without rosbags' sizing pass
-        self._encoders = {name: self.types.fixed_encoder(ours[name].type)
-                          for name in ("odom", "tf", "joint_states")}
-        self._tokens = [session.liveliness().declare_token(self.graph.node_token())]
-        self._publishers: dict[str, tuple[Any, bytes, Endpoint]] = {}
-        for k, (name, ep) in enumerate(ours.items(), start=1):
-            token = self.graph.endpoint_token(k, ep)
-            self._tokens.append(session.liveliness().declare_token(token))
-            self._publishers[name] = (session.declare_publisher(self.graph.data_key(ep)),
-                                      Graph.gid(token), ep)
-        for k, ep in enumerate((self.cmd_vel, self.goal_pose), start=len(ours) + 1):
-            self._tokens.append(session.liveliness().declare_token(
-                self.graph.endpoint_token(k, ep)))
+        self._declare_graph(session, ours)
         # the runs this node starts belong to it: the MPC ends them when this token goes
         self.owner = self.keys.client(f"ros2-{uuid.uuid4().hex[:12]}")
         self._tokens.append(session.liveliness().declare_token(self.owner))
@@ -119,6 +115,11 @@ class Ros2Node:
         self._goal_worker = threading.Thread(target=self._pursue_goals, name="ros2-goals",
                                              daemon=True)
         self._goal_worker.start()
+        self._plan_runs: queue.Queue = queue.Queue(maxsize=4)  # runs whose path to publish
+        self._asked_run: str | None = None
+        self._plan_worker = threading.Thread(target=self._publish_plans, name="ros2-plans",
+                                             daemon=True)
+        self._plan_worker.start()
         self._setpoints = session.declare_publisher(self.keys.setpoint)
         self._subs = [
             session.declare_subscriber(self.keys.state, self._on_state),
@@ -129,6 +130,31 @@ class Ros2Node:
         self._stats_q = session.declare_queryable(self.keys.stats("ros2"), self._on_stats)
         self._token = session.liveliness().declare_token(self.keys.alive("ros2"))
 
+    def _declare_graph(self, session, ours: dict[str, Endpoint]) -> None:
+        """The node's token, a publisher and a token per published topic (the plan's an
+        advanced publisher, with its history queryable), the subscriptions' tokens."""
+        self._tokens = [session.liveliness().declare_token(self.graph.node_token())]
+        self._publishers: dict[str, tuple[Any, Callable[[int, int], bytes], Endpoint]] = {}
+        for k, (name, ep) in enumerate(ours.items(), start=1):
+            token = self.graph.endpoint_token(k, ep)
+            self._tokens.append(session.liveliness().declare_token(token))
+            key = self.graph.data_key(ep)
+            publisher = session.declare_publisher(key) if name != "plan" else \
+                declare_advanced_publisher(  # sequence numbers: no timestamping needed
+                    session, key, cache=CacheConfig(max_samples=1), publisher_detection=True,
+                    sample_miss_detection=MissDetectionConfig(heartbeat=None,
+                                                              sporadic_heartbeat=None))
+            self._publishers[name] = (publisher, Attachment.packer(Graph.gid(token)), ep)
+        # the plan's last sample for a late transient-local subscription: rmw_zenoh's
+        # AdvancedSubscriber asks the advanced publisher's cache; the publication-cache form
+        # (rmw_zenoh's first Jazzy releases) asks ``<zid>/<data key>``, answered here
+        self._last_plan: tuple[bytes, bytes] | None = None  # (payload, attachment)
+        self._plan_history = session.declare_queryable(
+            f"{session.zid()}/{self.graph.data_key(ours['plan'])}", self._on_plan_history)
+        for k, ep in enumerate((self.cmd_vel, self.goal_pose), start=len(ours) + 1):
+            self._tokens.append(session.liveliness().declare_token(
+                self.graph.endpoint_token(k, ep)))
+
     # ------------------------------------------------------------------ out
 
     def _count(self, group: str, key: str) -> None:
@@ -136,41 +162,56 @@ class Ros2Node:
             self.stats[group][key] = self.stats[group].get(key, 0) + 1
 
     def _publish(self, name: str, msg, stamp_ns: int) -> None:
-        publisher, gid, ep = self._publishers[name]
+        """``msg`` (a rosbags message) on stream ``name``."""
         try:
-            encode = self._encoders.get(name)
-            data = encode(msg) if encode else self.types.encode(msg, ep.type)
+            data = self.types.encode(msg, self._publishers[name][2].type)
         except Exception:  # a bug: said (a Zenoh callback would swallow it), and counted
-            log.exception("cannot encode a %s", ep.type)
+            log.exception("cannot encode a %s", self._publishers[name][2].type)
             self._count("dropped", f"{name}:unencodable")
             return
+        self._put(name, data, stamp_ns)
+
+    def _put(self, name: str, data: bytes, stamp_ns: int) -> None:
+        publisher, attachment, _ = self._publishers[name]
         with self._lock:  # 1, 2, 3... per publisher: a subscriber counts a gap as lost
             seq = self._seq[name] = self._seq.get(name, 0) + 1
-        publisher.put(data, attachment=Attachment(seq, stamp_ns, gid).encode())
-        self._count("published", name)
+            published = self.stats["published"]
+            published[name] = published.get(name, 0) + 1
+            extra = attachment(seq, stamp_ns)
+            if name == "plan":
+                self._last_plan = (data, extra)
+        publisher.put(data, attachment=extra)
+
+    def _on_plan_history(self, query) -> None:
+        with self._lock:
+            last = self._last_plan
+        if last is not None:
+            try:
+                query.reply(self.graph.data_key(self.endpoints["plan"]), last[0],
+                            attachment=last[1])
+            except Exception as exc:  # a query that takes no reply on the data key
+                log.info("plan history not sent: %s", exc)
+        query.drop()
 
     def _on_state(self, sample) -> None:
         try:
-            state = decode_state(payload_bytes(sample), self.robot.n_wheels)
+            stamp, pose, velocity, speeds, currents, _, _ = state_numbers(
+                payload_bytes(sample), self.robot.n_wheels)
         except CodecError as exc:
             self._count("dropped", f"state:{exc.reason}")
             return
-        now = time.monotonic()
         with self._lock:
-            if self._last_state is not None:
-                dt = state.stamp - self._last_state[0]
-                if 0 < dt < 1.0:  # the wheel angles, integrated from consecutive States
-                    self._angles = self._angles + dt * np.asarray(state.wheel_speed, float)
-            self._last_state = (state.stamp, now)
-            self._phi = float(state.pose[2])
-            angles = self._angles.copy()
+            self._last_state = (stamp, time.monotonic())
+            self._phi = pose[2]
+        try:
+            messages = self.streams.encode_numbers(stamp, pose, velocity, speeds, currents)
+        except Exception:  # a bug: said (a Zenoh callback would swallow it), and counted
+            log.exception("cannot encode a State's ROS 2 messages")
+            self._count("dropped", "state:unencodable")
+            return
         stamp_ns = time.time_ns()
-        odom, base = self.frames
-        header = self.types.header(state.stamp, odom)
-        self._publish("odom", self.types.odometry(state, odom, base, header), stamp_ns)
-        self._publish("tf", self.types.transform(state, odom, base, header), stamp_ns)
-        self._publish("joint_states", self.types.joint_state(state, self._names, angles,
-                                                             self._torque_per_amp), stamp_ns)
+        for name, data in messages.items():
+            self._put(name, data, stamp_ns)
 
     def _on_status(self, sample) -> None:
         try:
@@ -183,6 +224,13 @@ class Ros2Node:
         with self._lock:
             self._run_state = str(doc.get("state"))
         self._publish("status", self.types.status(doc, self.keys.robot_id), time.time_ns())
+        run = doc.get("run")
+        if doc.get("state") == "tracking" and isinstance(run, str) and run != self._asked_run:
+            self._asked_run = run  # the path of a run, once: asked of the MPC
+            try:
+                self._plan_runs.put_nowait(run)
+            except queue.Full:
+                self._count("dropped", "plan:queue_full")
 
     # ------------------------------------------------------------------ in
 
@@ -293,8 +341,32 @@ class Ros2Node:
             self._run = reply["run"]
             with self._lock:
                 self.stats["goals"]["started"] += 1
-            t0 = float(reply.get("t0") or 0.0)
-            self._publish("plan", self.types.path(t0, traj.pose, self.frames[0]),
+
+    def _publish_plans(self) -> None:
+        """The path of each run the statuses name, asked of the MPC (whoever started the
+        run) and published once on /<id>/plan, each pose stamped with its robot time."""
+        from omniwheel.bridge.transport.net import first_reply
+
+        while True:
+            run = self._plan_runs.get()
+            if run is None or self._stop.is_set():
+                return
+            try:
+                reply = first_reply(self.session, self.keys.run_plan, None, PLAN_WAIT)
+                doc = json.loads(payload_bytes(reply.ok)) if reply is not None and reply.ok \
+                    else None
+                if not isinstance(doc, dict) or doc.get("run") != run:
+                    self._count("dropped", "plan:not_answered")
+                    continue
+                t0 = float(doc["t0"])
+                t = np.asarray(doc["t"], float)
+                poses = np.asarray(doc["pose"], float).reshape(len(t), 3)
+                if not (np.all(np.isfinite(poses)) and np.all(np.isfinite(t))):
+                    raise ValueError("not finite")
+            except (ValueError, TypeError, KeyError):
+                self._count("dropped", "plan:malformed")
+                continue
+            self._publish("plan", self.types.path(t0 + t, poses, self.frames[0]),
                           time.time_ns())
 
     def _on_stats(self, query) -> None:
@@ -307,8 +379,14 @@ class Ros2Node:
         undeclare everything."""
         self._stop.set()
         self._offer_goal(None)  # wakes the worker, which ends
+        try:
+            self._plan_runs.put_nowait(None)
+        except queue.Full:
+            pass
         self._goal_worker.join(timeout=2.0)
+        self._plan_worker.join(timeout=PLAN_WAIT + 1.0)
         entities: list[Any] = [*self._subs, self._stats_q, self._token, self._setpoints,
+                               self._plan_history,
                                *(p for p, _, _ in self._publishers.values()), *self._tokens]
         for entity in entities:
             try:

@@ -140,6 +140,8 @@ class MpcNode:
             f"{self.keys.prefix}/{self.keys.robot_id}/alive/*", self._on_liveliness, history=True)
         self._track_q = session.declare_queryable(self.keys.track, self._on_track)
         self._stats_q = session.declare_queryable(self.keys.stats("mpc"), self._on_stats)
+        self._run_plan: tuple[str, float, Trajectory] | None = None  # (run, t0, plan)
+        self._plan_q = session.declare_queryable(self.keys.run_plan, self._on_run_plan)
         self._token = session.liveliness().declare_token(self.keys.alive("mpc"))
         self._control = threading.Thread(target=self._control_loop, name="mpc-control",
                                          daemon=True)
@@ -195,6 +197,18 @@ class MpcNode:
             "tick_wall_p99": float(np.percentile(walls, 99)), "tick_wall_max": float(np.max(walls)),
             "gc": self.gc_pauses.snapshot(),
             **self.counter.snapshot()})
+
+    def _on_run_plan(self, query) -> None:
+        """Extension (docs/protocol.md): the active run's id, start (robot time) and planned
+        poses; ``"run": null`` when none is active."""
+        with self._lock:
+            active = self._run_plan if self._run is not None else None
+        doc: dict = {"version": 1, "run": None}
+        if active is not None:
+            run, t0, traj = active
+            doc = {"version": 1, "run": run, "t0": t0, "t": traj.t.tolist(),
+                   "pose": traj.pose.tolist()}
+        reply_json(query, self.keys.run_plan, doc)
 
     def _on_track(self, query) -> None:
         """Answer at once what needs no work (malformed, cancel, busy); hand the rest to the
@@ -381,6 +395,7 @@ class MpcNode:
             self.mpc.install(prepared, t0)
             self.mpc.reset(last_sent=np.clip(latest.wheel_speed, -lim, lim))
             self._run = TrackRun(run_id, traj.duration, t0, tolerances)
+            self._run_plan = (run_id, t0, traj)
             self._owner = owner
             self._last_send = None
             self._loop_wall = time.monotonic()
@@ -565,7 +580,7 @@ class MpcNode:
         self._control.join(timeout=0.5)
         self.gc_pauses.close()
         self.trace.write()
-        for entity in (self._token, self._track_q, self._stats_q, self._live_sub,
+        for entity in (self._token, self._track_q, self._stats_q, self._plan_q, self._live_sub,
                        self._state_sub, self._status_pub, self._sp_pub):
             try:
                 entity.undeclare()

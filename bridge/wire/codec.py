@@ -39,6 +39,7 @@ __all__ = [
     "VERSION", "SETPOINT_SEQUENCE_VERSION", "SETPOINT_STOP", "STATE_EXPIRED", "STATE_SATURATED",
     "CodecError", "DropCounter", "Setpoint", "State",
     "decode_setpoint", "decode_state", "encode_setpoint", "encode_state", "peek_wheels",
+    "state_numbers",
 ]
 
 VERSION = 1
@@ -190,17 +191,25 @@ def peek_wheels(data: bytes) -> int | None:
     return None
 
 
+def state_numbers(data: bytes, wheels: int | None = None) -> tuple:
+    """A binary State's numbers as Python values, with :func:`decode_state`'s checks and
+    without numpy: ``(stamp, pose, velocity, wheel_speed, wheel_current, seq, flags)``, the
+    vectors as tuples. For a process that only passes the numbers on (the ros2 process, at
+    every State: numpy's small-array calls cost it 1.5 % of a core, BENCHMARKS.md)."""
+    data = bytes(data)
+    _, n, flags, seq, *numbers = _unpack_head(data, _STATE_HEAD, 8, wheels)
+    tail = struct.unpack_from(f"<{2 * n}f", data, _STATE_HEAD.size)
+    if not all(map(math.isfinite, numbers)) or not all(map(math.isfinite, tail[:n])):
+        raise CodecError("non_finite", "stamp, pose, velocity or a wheel speed is not finite")
+    return (numbers[0], tuple(numbers[1:4]), tuple(numbers[4:7]), tail[:n], tail[n:], seq,
+            flags)
+
+
 def decode_state(data: bytes, wheels: int | None = None) -> State:
     """A binary State; :class:`CodecError` (with a reason for counters) when malformed."""
-    data = bytes(data)
-    _, n, flags, seq, stamp, *rest = _unpack_head(data, _STATE_HEAD, 8, wheels)
-    pose, vel = np.array(rest[:3]), np.array(rest[3:])
-    tail = np.frombuffer(data, dtype="<f4", count=2 * n, offset=_STATE_HEAD.size).astype(float)
-    speeds, currents = tail[:n], tail[n:]
-    if not (math.isfinite(stamp) and np.all(np.isfinite(pose)) and np.all(np.isfinite(vel))
-            and np.all(np.isfinite(speeds))):
-        raise CodecError("non_finite", "stamp, pose, velocity or a wheel speed is not finite")
-    return State(pose, vel, speeds, currents, stamp, seq, flags)
+    stamp, pose, vel, speeds, currents, seq, flags = state_numbers(data, wheels)
+    return State(np.array(pose), np.array(vel), np.array(speeds), np.array(currents), stamp,
+                 seq, flags)
 
 
 class DropCounter:

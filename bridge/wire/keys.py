@@ -48,6 +48,9 @@ class Keys:
     #: extension: the MPCs' own plan requests, served before one-off ones (only the
     #: controller role may ask there in a secured deployment)
     plan_mpc = property(lambda self: self._k("plan/mpc"))
+    #: extension: the active run's planned poses, asked of the MPC (the ros2 process'
+    #: /<id>/plan of every run, whoever started it)
+    run_plan = property(lambda self: self._k("run/plan"))
 
     def plan_as(self, name: str) -> str:
         """Extension: the plan lane of identity ``name`` (a secured router lets only that
