@@ -104,6 +104,10 @@ class Ros2Node:
         self.goal_pose = Endpoint("MS", f"/{robot_id}/goal_pose", TYPES["goal_pose"],
                                   self.types.hash(TYPES["goal_pose"]), Qos(depth=1))
         self.endpoints = ours
+        # rosbags builds a type's serializer at its first message: here, not in a run
+        self.types.encode(self.types.status({"state": "tracking"}, robot_id), TYPES["status"])
+        self.types.encode(self.types.path([0.0, 0.1], np.zeros((2, 3)), self.frames[0]),
+                          TYPES["plan"])
         self._declare_graph(session, ours)
         # the runs this node starts belong to it: the MPC ends them when this token goes
         self.owner = self.keys.client(f"ros2-{uuid.uuid4().hex[:12]}")

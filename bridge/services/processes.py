@@ -210,8 +210,10 @@ def run_mpc(cfg: MpcConfig, robot) -> int:
 def run_ros2(cfg: Ros2Config, robot) -> int:
     """Robot ``cfg.id`` as a ROS 2 node: a client of the router, as rmw_zenoh's sessions are
     (its routers do not broker between peers)."""
+    from omniwheel.bridge.recording import yield_to_control
     from omniwheel.bridge.ros2.node import Ros2Node
 
+    yield_to_control()  # a teleop's command waits a little; the control loop never does
     return _run_node(cfg.session, lambda s: Ros2Node(
         s, robot, cfg.id, cfg.session.prefix, cfg.domain, cfg.distro, cfg.stamped,
         cfg.cmd_vel_timeout), f"omniwheel ros2 {cfg.id}: node /{cfg.id}/omniwheel on ROS 2 "
