@@ -24,7 +24,7 @@ from enum import Enum
 import numpy as np
 from omniwheel.plant.angles import wrap_angle
 
-__all__ = ["RunState", "StateGate", "Tolerances", "TrackRun"]
+__all__ = ["TICK_STAGES", "RunState", "StateGate", "Tolerances", "TrackRun"]
 
 
 class RunState(str, Enum):
@@ -55,6 +55,9 @@ class Tolerances:
                 raise ValueError(f"tolerances.{name} must be a positive number, got {value!r}")
 
 
+TICK_STAGES = ("receive", "wake", "solve", "send")
+
+
 @dataclass
 class TrackRun:
     """One run of a trajectory of ``duration`` s, started at robot time ``t0``."""
@@ -67,6 +70,10 @@ class TrackRun:
     errors: list = field(default_factory=list)  # m, per tick
     heading: list = field(default_factory=list)  # rad, per tick
     tick_walls: list = field(default_factory=list)  # s of wall time per tick (the node's)
+    #: s per tick by stage (the node's): ``receive`` (the State's delivery beyond the fastest
+    #: seen), ``wake`` (from its arrival to the tick's start), ``solve``, ``send``
+    stages: dict = field(default_factory=lambda: {k: [] for k in TICK_STAGES})
+    late_ticks: int = 0  # control periods whose State came after the tick was due
     next_status: float = 0.0
     next_tick: float = 0.0  # robot time the next control tick is due
 

@@ -272,3 +272,31 @@ def test_a_cancel_names_its_run_and_cancels_no_other(deployment, client_session,
     assert seen["other"] == {"version": 1, "run": None, "accepted": True, "cancelled": False}
     assert seen["own"]["run"] == report.run and seen["own"]["cancelled"] is True
     assert report.final["state"] == "aborted" and report.final["reason"] == "cancelled"
+
+
+def test_the_mpc_keeps_each_runs_tick_times_by_stage(deployment, client_session, robot):
+    """Issue 24's measurement: a finished run's record in the MPC's stats has its ticks'
+    times by stage, one of each per tick it ran (receive may lack the first: no delivery
+    seen before it), none negative, the solve stage being the tick's own wall time."""
+    from omniwheel.bridge.client import track
+    from omniwheel.mpc.tracking import TICK_STAGES
+
+    report = track(client_session, Keys("r1"), {"task": {"type": "pose",
+                                                         "goal": [0.2, 0.0, 0.0]}},
+                   robot.n_wheels)
+    doc = None
+    for _ in range(50):  # kept just after the final status went out
+        doc = stats(client_session, Keys("r1"), "mpc")["runs"].get(report.run)
+        if doc is not None:
+            break
+        time.sleep(0.1)
+    assert doc is not None, "the MPC kept no record of the run"
+    stages, ticks = doc["tick_stages"], doc["tick_wall"]["count"]
+    assert set(stages) == set(TICK_STAGES) and ticks > 10
+    for name in ("wake", "solve", "send"):
+        assert stages[name]["count"] == ticks, (name, stages[name], ticks)
+    assert ticks - 1 <= stages["receive"]["count"] <= ticks
+    for name, spread in stages.items():
+        assert 0.0 <= spread["median"] <= spread["p99"] <= spread["max"], (name, spread)
+    assert stages["solve"]["median"] == pytest.approx(doc["tick_wall"]["median"])
+    assert isinstance(doc["late_ticks"], int) and doc["late_ticks"] >= 0

@@ -95,6 +95,13 @@ class OwnerWatch:
             pass
 
 
+def _spread(values: list) -> dict:
+    """Median, p99 and max [s] of a run's stage times (zeros when it had none)."""
+    v = np.array(values) if values else np.zeros(1)
+    return {"count": len(values), "median": float(np.median(v)),
+            "p99": float(np.percentile(v, 99)), "max": float(np.max(v))}
+
+
 class MpcNode:
     """The MPC service of one robot: TrackRequests in, setpoints out at 50 Hz, statuses at 10
     Hz (module doc)."""
@@ -435,13 +442,15 @@ class MpcNode:
             if state.seq == self._consumed_seq or state.stamp < run.next_tick - 1e-6:
                 continue
             self._consumed_seq = state.seq
-            self._tick(run, state)
+            self._tick(run, state, wall)
 
-    def _tick(self, run: TrackRun, state) -> None:
+    def _tick(self, run: TrackRun, state, arrived: float) -> None:
         w0 = time.perf_counter()
+        woke = time.monotonic()
         with self._lock:
             if self._run is not run:
                 return
+            fastest = min(self._offsets) if self._offsets else None
             tick = self.mpc.tick(state.stamp, state.pose, state.velocity)
             reference = self.mpc.reference
             assert reference is not None  # the run's trajectory is installed
@@ -455,8 +464,16 @@ class MpcNode:
         missed = math.floor((state.stamp - due) / self.dt + 1e-9)
         if missed > 0:
             self.late_ticks += missed
+            run.late_ticks += missed
         run.next_tick = due + self.dt * (missed + 1)
+        w1 = time.perf_counter()
         self._send_plan(sp)
+        stages = run.stages
+        if fastest is not None:
+            stages["receive"].append(arrived - state.stamp / self.clock_rate - fastest)
+        stages["wake"].append(woke - arrived)
+        stages["solve"].append(wall)
+        stages["send"].append(time.perf_counter() - w1)
         err = float(np.hypot(*(state.pose[:2] - ref_pose[0, :2])))
         head = float(abs(wrap_angle(state.pose[2] - ref_pose[0, 2])))
         run.record(state.stamp, err, head)
@@ -523,7 +540,9 @@ class MpcNode:
             walls = np.array(run.tick_walls) if run.tick_walls else np.zeros(1)
             self.finished.append({**doc, "tick_wall": {
                 "count": len(run.tick_walls), "median": float(np.median(walls)),
-                "p99": float(np.percentile(walls, 99)), "max": float(np.max(walls))}})
+                "p99": float(np.percentile(walls, 99)), "max": float(np.max(walls))},
+                "tick_stages": {name: _spread(values) for name, values in run.stages.items()},
+                "late_ticks": run.late_ticks})
 
     def _rest(self) -> None:
         state = self._current_state()
