@@ -300,3 +300,38 @@ def test_the_mpc_keeps_each_runs_tick_times_by_stage(deployment, client_session,
         assert 0.0 <= spread["median"] <= spread["p99"] <= spread["max"], (name, spread)
     assert stages["solve"]["median"] == pytest.approx(doc["tick_wall"]["median"])
     assert isinstance(doc["late_ticks"], int) and doc["late_ticks"] >= 0
+
+
+def _may_raise_priority() -> bool:
+    import subprocess
+    import sys
+
+    probe = "import os; os.setpriority(os.PRIO_PROCESS, 0, -1)"
+    return subprocess.run([sys.executable, "-c", probe], capture_output=True).returncode == 0
+
+
+@pytest.mark.skipif(not _may_raise_priority(), reason="this user may not lower a niceness")
+def test_every_thread_on_the_control_path_runs_ahead_of_other_work(one_deployment):
+    """Issue 24: a State crosses the router to the MPC, a setpoint crosses it back to the
+    plant, so the router's threads run at the control processes' niceness as the MPC's do
+    (at normal priority a busy machine once held a State 15 ms in the router); the plant,
+    the robot's stand-in, is real-time where permitted; the planner is not on the path."""
+    import os
+
+    from omniwheel.bridge.services.processes import CONTROL_NICE
+
+    sup, _ = one_deployment
+
+    def threads(name):
+        pid = sup.children[name].pid
+        return [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+
+    for name in ("router", "mpc-r1"):
+        nices = {os.getpriority(os.PRIO_PROCESS, t) for t in threads(name)}
+        assert nices == {CONTROL_NICE}, (name, nices)
+    plant = [(os.sched_getscheduler(t), os.getpriority(os.PRIO_PROCESS, t))
+             for t in threads("plant-r1")]
+    assert all(policy == os.SCHED_FIFO for policy, _ in plant) or \
+        all(nice == CONTROL_NICE for _, nice in plant), plant
+    ours = os.getpriority(os.PRIO_PROCESS, 0)  # what a process this test starts inherits
+    assert {os.getpriority(os.PRIO_PROCESS, t) for t in threads("planner")} == {ours}

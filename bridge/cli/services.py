@@ -92,7 +92,7 @@ def cmd_router(args) -> int:
     """``omniwheel router``."""
     from omniwheel.bridge.services.processes import run_router
 
-    return run_router(session_config(args, "router"))
+    return run_router(session_config(args, "router"), args.nice)
 
 
 @session_errors
@@ -273,9 +273,13 @@ def register(sub, parser_class) -> None:
         p.set_defaults(func=func, role=role)
         return p
 
-    service("router", "a Zenoh router (default on tcp/127.0.0.1:7447, or $OMNIWHEEL_ENDPOINT)",
-            "A Zenoh router: the rendezvous of every process (with --secure, the deployment's "
-            "access control).", cmd_router, robot=False, robot_id_default=None)
+    rt = service("router", "a Zenoh router (default on tcp/127.0.0.1:7447, or "
+                           "$OMNIWHEEL_ENDPOINT)",
+                 "A Zenoh router: the rendezvous of every process (with --secure, the "
+                 "deployment's access control). Every State and setpoint goes through it, "
+                 "so it runs at the control processes' priority.", cmd_router, robot=False,
+                 robot_id_default=None)
+    add_nice(rt)
     pl = service("plant", "the simulated robot as a process (or its firmware, --serial)",
                  "The simulated robot: PID-controlled wheels on eq. 5, receiving Setpoint and "
                  "publishing State at 100 Hz, like the real robot would.", cmd_plant,

@@ -48,10 +48,18 @@ def _serve(stop: threading.Event, close) -> None:
         close()
 
 
-def run_router(cfg: SessionConfig) -> int:
+#: the control path's niceness (router, plant, MPC, robot bridge, firmware)
+CONTROL_NICE = -10
+
+
+def run_router(cfg: SessionConfig, nice: int | None = CONTROL_NICE) -> int:
     """The router; with ``cfg.secure`` the deployment's (authentication and the access
     control policy of docs/security.md), anywhere it is told to listen; without, on loopback
-    unless ``cfg.insecure``."""
+    unless ``cfg.insecure``. It is on the control path (every State and setpoint crosses
+    it), so it runs at ``nice`` as the control processes do (its Zenoh threads, started
+    after, inherit it): at normal priority a busy machine delayed a State 15 ms in it, a
+    tick late, a run degraded (BENCHMARKS.md, issue 24)."""
+    raise_priority(nice)
     dep, denials = None, None
     if cfg.secure:
         from omniwheel.bridge.deployment.denials import DenialLog
@@ -95,7 +103,6 @@ def run_router(cfg: SessionConfig) -> int:
     return stop.exit_code
 
 
-CONTROL_NICE = -10  # the control processes' niceness (plant, MPC, robot bridge, firmware)
 
 
 def _threads() -> list[int]:
