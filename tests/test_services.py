@@ -313,8 +313,8 @@ def _may_raise_priority() -> bool:
 @pytest.mark.skipif(not _may_raise_priority(), reason="this user may not lower a niceness")
 def test_every_thread_on_the_control_path_runs_ahead_of_other_work(one_deployment):
     """Issue 24: a State crosses the router to the MPC, a setpoint crosses it back to the
-    plant, so the router's threads run at the control processes' niceness as the MPC's do
-    (at normal priority a busy machine once held a State 15 ms in the router); the plant,
+    plant, so the router's threads run at the control processes' niceness as the MPC's do;
+    the plant,
     the robot's stand-in, is real-time where permitted; the planner is not on the path."""
     import os
 

@@ -57,8 +57,8 @@ def run_router(cfg: SessionConfig, nice: int | None = CONTROL_NICE) -> int:
     control policy of docs/security.md), anywhere it is told to listen; without, on loopback
     unless ``cfg.insecure``. It is on the control path (every State and setpoint crosses
     it), so it runs at ``nice`` as the control processes do (its Zenoh threads, started
-    after, inherit it): at normal priority a busy machine delayed a State 15 ms in it, a
-    tick late, a run degraded (BENCHMARKS.md, issue 24)."""
+    after, inherit it): it was the one process on that path left at normal priority
+    (BENCHMARKS.md, issue 24, measures both)."""
     raise_priority(nice)
     dep, denials = None, None
     if cfg.secure:
