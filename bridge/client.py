@@ -37,6 +37,8 @@ from omniwheel.planner import PlanError, Trajectory
 from omniwheel.plant.errors import OmniwheelError
 
 _FINAL = {s.value for s in RunState if s.final}
+#: s to wait after a run's final status for the State of the plan's end
+END_WAIT = 1.0
 STATUS_SILENCE = 1.0  # s without a status: ask the MPC for the run's outcome
 #: s between the MPC's liveliness token going and "MPC gone", while the plant's stays: a
 #: router that is lost takes every token at once, the MPC's alone goes when it dies
@@ -308,6 +310,18 @@ class _Follower:
             self.path_t.append(st.stamp)
             self.path.append(st.pose.copy())
 
+    def wait_for_stamp(self, stamp: float, timeout: float) -> bool:
+        """Wait until a State of robot time ``stamp`` or later is in the path (at most
+        ``timeout`` s); whether one is."""
+        deadline = time.monotonic() + timeout
+        while True:
+            with self.lock:
+                if self.path_t and self.path_t[-1] >= stamp - 1e-9:
+                    return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.005)
+
     def finish(self, doc: dict) -> None:
         """Take ``doc`` as the run's final status (the first one only)."""
         with self.lock:
@@ -479,6 +493,10 @@ def track(session: zenoh.Session, keys: Keys, request: dict, wheels: int,
             on_start(reply)
         deadline = time.monotonic() + 10.0 + timeout_factor * traj.duration
         rest = _follow(session, keys, f, run, traj, deadline, cancel, on_progress)
+        if rest is None and reply.get("t0") is not None:
+            # the State of the plan's end: published before the final status, it may be
+            # taken after it (two subscribers, two threads); without it the path ends early
+            f.wait_for_stamp(float(reply["t0"]) + traj.duration, END_WAIT)
     finally:
         f.close()
         if token is not None:

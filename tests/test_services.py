@@ -300,6 +300,9 @@ def test_the_mpc_keeps_each_runs_tick_times_by_stage(deployment, client_session,
         assert 0.0 <= spread["median"] <= spread["p99"] <= spread["max"], (name, spread)
     assert stages["solve"]["median"] == pytest.approx(doc["tick_wall"]["median"])
     assert isinstance(doc["late_ticks"], int) and doc["late_ticks"] >= 0
+    # the client's path reaches the plan's end (the State the MPC ended on is published
+    # before the final status, and may be taken after it): a final error is measured there
+    assert report.path_t[-1] >= report.t0 + report.trajectory.duration - 1e-9
 
 
 def _may_raise_priority() -> bool:
