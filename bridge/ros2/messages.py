@@ -100,15 +100,19 @@ class Ros2Types:
     def _vector(self, x=0.0, y=0.0, z=0.0):
         return self._t("geometry_msgs/msg/Vector3")(x=float(x), y=float(y), z=float(z))
 
-    def _quaternion(self, phi: float):
-        return self._t("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=math.sin(phi / 2),
-                                                        w=math.cos(phi / 2))
+    def _rotation(self, qz: float, qw: float):
+        """The quaternion of a turn about z (``qz``, ``qw``: sin and cos of half of it)."""
+        return self._t("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=qz, w=qw)
+
+    def _planar(self, x: float, y: float, qz: float, qw: float):
+        return self._t("geometry_msgs/msg/Pose")(
+            position=self._t("geometry_msgs/msg/Point")(x=x, y=y, z=0.0),
+            orientation=self._rotation(qz, qw))
 
     def pose(self, x: float, y: float, phi: float):
         """A geometry_msgs/Pose in the plane."""
-        return self._t("geometry_msgs/msg/Pose")(
-            position=self._t("geometry_msgs/msg/Point")(x=float(x), y=float(y), z=0.0),
-            orientation=self._quaternion(float(phi)))
+        phi = float(phi)
+        return self._planar(float(x), float(y), math.sin(phi / 2), math.cos(phi / 2))
 
     # The State's three messages, each from its numbers: ``*_values(state)`` gives them in
     # the order the builder takes them, so that a Template (below) encodes the same message
@@ -126,11 +130,8 @@ class Ros2Types:
         t = self._t
         return t("nav_msgs/msg/Odometry")(
             header=self._header(sec, nsec, odom), child_frame_id=base,
-            pose=t("geometry_msgs/msg/PoseWithCovariance")(
-                pose=t("geometry_msgs/msg/Pose")(
-                    position=t("geometry_msgs/msg/Point")(x=x, y=y, z=0.0),
-                    orientation=t("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=qz, w=qw)),
-                covariance=_ZEROS36),
+            pose=t("geometry_msgs/msg/PoseWithCovariance")(pose=self._planar(x, y, qz, qw),
+                                                           covariance=_ZEROS36),
             twist=t("geometry_msgs/msg/TwistWithCovariance")(
                 twist=t("geometry_msgs/msg/Twist")(linear=self._vector(v1, v2),
                                                    angular=self._vector(z=omega)),
@@ -153,7 +154,7 @@ class Ros2Types:
             header=self._header(sec, nsec, odom), child_frame_id=base,
             transform=t("geometry_msgs/msg/Transform")(
                 translation=self._vector(x, y),
-                rotation=t("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=qz, w=qw)))
+                rotation=self._rotation(qz, qw)))
         return t("tf2_msgs/msg/TFMessage")(transforms=[stamped])
 
     def transform(self, state, odom: str, base: str):

@@ -467,7 +467,7 @@ class MpcNode:
             run.late_ticks += missed
         run.next_tick = due + self.dt * (missed + 1)
         w1 = time.perf_counter()
-        self._send_plan(sp)
+        self._send_plan(sp, fastest)
         stages = run.stages
         if fastest is not None:
             stages["receive"].append(arrived - state.stamp / self.clock_rate - fastest)
@@ -491,22 +491,21 @@ class MpcNode:
         if run.status_due(state.stamp):
             self._status(run, RunState.TRACKING, t_run, err, head)
 
-    def _delay(self, stamp: float) -> float:
+    def _delay(self, stamp: float, offset: float | None) -> float:
         """The robot-clock time from ``stamp`` until a setpoint sent now arrives: the wall
-        clock now against the smallest recent wall-minus-stamp offset of believed states (the
-        fastest delivery seen), in [0, 0.2] s."""
-        with self._lock:
-            offset = min(self._offsets) if self._offsets else None
+        clock now against ``offset``, the smallest recent wall-minus-stamp offset of believed
+        states (the fastest delivery seen; None: none yet), in [0, 0.2] s."""
         if offset is None:
             return 0.0
         d = (time.monotonic() - offset) * self.clock_rate - stamp
         return min(max(d, 0.0), 0.2)
 
-    def _send_plan(self, sp: Setpoint) -> None:
+    def _send_plan(self, sp: Setpoint, fastest: float | None) -> None:
         """Send this tick's setpoint (``Mpc.setpoint``: with a sequence when the MPC has a
-        plan), noting how late it will arrive on the robot's clock."""
+        plan), noting how late it will arrive on the robot's clock (``fastest``: the tick's
+        fastest delivery seen, :meth:`_delay`)."""
         if sp.sequence is not None:
-            self.delays.append(self._delay(sp.stamp))
+            self.delays.append(self._delay(sp.stamp, fastest))
             now = time.monotonic()
             if self._last_send is not None:
                 self.send_gaps.append(now - self._last_send)
