@@ -48,6 +48,15 @@ CASES = {"pose_two_obstacles": POSE, "circle_with_rotation": CIRCLE,
          "waypoints_five_eight_obstacles": WAYPOINTS}
 
 
+
+def _one(per_wheel) -> float:
+    """The one value of a per-wheel limit every wheel shares (the peers' problems take it)."""
+    values = np.asarray(per_wheel, float)
+    if np.ptp(values) > 0:
+        raise SystemExit("the peers' problems take one motor for every wheel: this robot's "
+                         "wheels have their own drives")
+    return float(values[0])
+
 def peer_python(name: str) -> Path:
     """The peer's venv interpreter, creating the venv on first use."""
     venv = PEERS / name
@@ -115,8 +124,9 @@ def export_spec(planner, request, name: str) -> dict:
         "node_bounds": {"lb": listed(lbZ), "ub": listed(ubZ)},
         "control_bounds": {"lb": listed(lbV), "ub": listed(ubV)},
         "limits": {"wheel_speed": limits.wheel_speed * (1 - backoff["wheel_speed"]),
-                   "envelope": limits.torque_envelope * (1 - backoff["torque_envelope"]),
-                   "slope": limits.envelope_slope, "torque_scale": limits.wheel_torque},
+                   # the peers take one motor for every wheel (the default robot's)
+                   "envelope": limits.envelope_reference * (1 - backoff["torque_envelope"]),
+                   "slope": _one(limits.envelope_slope), "torque_scale": limits.wheel_torque},
         "obstacles": obstacles,
         "path": setup.path.vector().tolist() if problem.circle else None,
         "track_weights": TRACK_WEIGHTS, "regularisation": REGULARISATION,

@@ -186,12 +186,13 @@ def _limit_violations(model, motion: _Motion, limits, tolerance: float) -> list[
     sides = [(psi[:-1], grid[:-1]), (psi[1:], grid[1:])]
     both = np.concatenate([grid[:-1], grid[1:]])
 
-    def worst(kind, value, limit, times, index=True):
+    def worst(kind, value, limit, times, index=True):  # limit: one, or each wheel's
+        limit = np.broadcast_to(limit, value.shape)
         excess = value - limit * rel
         if np.max(excess) > 0:
             j = np.unravel_index(np.argmax(excess), excess.shape)
             idx = int(j[1]) if index and len(j) > 1 else None
-            out.append(Violation(kind, float(value[j] - limit), float(limit),
+            out.append(Violation(kind, float(value[j] - limit[j]), float(limit[j]),
                                  float(times[j[0]]), idx))
 
     worst(WHEEL_TORQUE, np.abs(seg_tau), limits.wheel_torque, grid[:-1])

@@ -232,9 +232,9 @@ def _wheel_speeds(ax, robot: Robot, traj: Trajectory, limits) -> None:
 def _wheel_torque(ax, robot: Robot, traj: Trajectory, limits, i: int) -> None:
     style = wheel_style(i)
     speed = traj.wheel_speed[:, i]
-    hi = np.minimum(limits.torque_envelope - limits.envelope_slope * speed, limits.wheel_torque)
-    lo = np.maximum(-limits.torque_envelope - limits.envelope_slope * speed,
-                    -limits.wheel_torque)
+    bound, slope = limits.torque_envelope[i], limits.envelope_slope[i]
+    hi = np.minimum(bound - slope * speed, limits.wheel_torque)
+    lo = np.maximum(-bound - slope * speed, -limits.wheel_torque)
     ax.fill_between(traj.t, lo, hi, color=style["color"], alpha=0.15, lw=0)
     ax.step(traj.t, traj.wheel_torque[:, i], where="post", lw=1.1, **style)
     ax.set_title(robot.wheels[i].name, fontsize=8, color=style["color"])

@@ -60,7 +60,8 @@ class Problem:
         T = b.variable("T", P) if shape.free_time else b.parameter("T", P)
         self.phase_of = np.repeat(np.arange(P), shape.intervals)
         self.node_of_phase_end = np.cumsum(shape.intervals)
-        p = {name: b.parameter(name, *size) for name, size in parameter_sizes(shape).items()}
+        p = {name: b.parameter(name, *size)
+             for name, size in parameter_sizes(shape, self.n).items()}
         # interval lengths h_k = T_phase / N_phase, a 1 x N row
         select = np.zeros((P, N))
         select[self.phase_of, np.arange(N)] = 1.0 / np.array(shape.intervals)[self.phase_of]
@@ -105,7 +106,8 @@ class Problem:
         N = shape.total_intervals
         X0, X1 = X[:, :-1], X[:, 1:]
         b.constrain(WHEEL_SPEED, wheel_speeds(fn.K, X))
-        b.constrain(TORQUE_ENVELOPE, envelope_torques(U, p["envelope_slope"], fn.K, X0, X1))
+        b.constrain(TORQUE_ENVELOPE, envelope_torques(U, p["envelope_slope"],
+                                                      p["envelope_scale"], fn.K, X0, X1))
         if shape.body_speed:
             b.constrain(BODY_SPEED, fn.body_speed.map(N + 1)(X))
         if shape.body_acceleration:

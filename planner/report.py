@@ -36,7 +36,7 @@ def plan_summary_text(traj: Trajectory, request: PlanRequest, robot: Robot,
     lines.append(f"  peak wheel speed {np.abs(traj.wheel_speed).max():.3f} rad/s "
                  f"(limit {limits.wheel_speed:g} rad/s: {why}), peak torque "
                  f"{np.abs(traj.wheel_torque).max():.4f} N m (limit {limits.wheel_torque:.4g}), "
-                 f"torque-speed envelope use {env.max() / limits.torque_envelope:.1%}")
+                 f"torque-speed envelope use {np.max(env / limits.torque_envelope):.1%}")
     x, y, phi = traj.pose[-1]
     lines.append(f"  end pose ({x:.4f} m, {y:.4f} m, {phi:.4f} rad)")
     timing = traj.extra.get("timing")

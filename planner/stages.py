@@ -81,7 +81,7 @@ WINDING = "winding"
 #: the attribute of :class:`omniwheel.planner.limits.EffectiveLimits` and whether the
 #: constraint is on the limited quantity's square (its norm would not be smooth at zero)
 BACKED_OFF = {WHEEL_TORQUE: ("wheel_torque", False), WHEEL_SPEED: ("wheel_speed", False),
-              TORQUE_ENVELOPE: ("torque_envelope", False), BODY_SPEED: ("body_speed", True),
+              TORQUE_ENVELOPE: ("envelope_reference", False), BODY_SPEED: ("body_speed", True),
               BODY_ACCELERATION: ("body_acceleration", True)}
 # The NLP enforces its limits at the nodes; between nodes a wheel speed held at its limit can
 # bulge over it by O(h^2). The NLP therefore keeps each limit this much (relative) inside the
@@ -244,17 +244,23 @@ def wheel_speeds(K, x):
     return K @ x[3:6, :]
 
 
-def envelope_torques(u, ke, K, x0, x1):
-    """``u + ke psi_dot`` at both ends of intervals (2n x m): torques ``u`` (n x m) held
-    from states ``x0`` to ``x1`` (6 x m), the envelope's slope ``ke``."""
-    return ca.vertcat(u + ke * wheel_speeds(K, x0), u + ke * wheel_speeds(K, x1))
+def envelope_torques(u, ke, scale, K, x0, x1):
+    """``scale (u + ke psi_dot)`` at both ends of intervals (2n x m): torques ``u`` (n x m)
+    held from states ``x0`` to ``x1`` (6 x m), each wheel's envelope slope ``ke`` and scale
+    (n x 1: its bound is the rows' bound over its scale, so that every row keeps one bound
+    and a wheel with a weaker drive keeps its own)."""
+    m = u.shape[1]
+    ke, scale = ca.repmat(ke, 1, m), ca.repmat(scale, 1, m)
+    return ca.vertcat(scale * (u + ke * wheel_speeds(K, x0)),
+                      scale * (u + ke * wheel_speeds(K, x1)))
 
 
-def copper_loss_per_torque2(robot) -> float:
-    """``R / k^2`` [W / (N m)^2]: the copper loss of a wheel per squared wheel torque (the
-    wheel torque is ``k`` times the armature current): the energy objective's weight."""
-    m = MotorParameters.from_motor(robot.motor)
-    return float(m.resistance) / float(torque_per_amp(m)) ** 2
+def copper_loss_per_torque2(robot) -> np.ndarray:
+    """``R / k^2`` [W / (N m)^2], shape (n,): each wheel's copper loss per squared wheel
+    torque (the wheel torque is ``k`` times the armature current): the energy objective's
+    weights."""
+    m = robot.motor_parameters
+    return np.asarray(m.resistance / torque_per_amp(m) ** 2, float)
 
 
 class StageFunctions:
@@ -268,7 +274,7 @@ class StageFunctions:
     def __init__(self, shape: Shape, model: Model):
         n = model.n
         x, x1, u, h = ca.SX.sym("x", 6), ca.SX.sym("x1", 6), ca.SX.sym("u", n), ca.SX.sym("h")
-        ke, tau = ca.SX.sym("ke"), ca.SX.sym("tau")
+        ke, scale, tau = ca.SX.sym("ke", n), ca.SX.sym("scale", n), ca.SX.sym("tau")
         K = ca.DM(model.kinematic_matrix)
         f = model.ode_fn(x, u)
         #: ``ode(x, u)``: eq. 5, the state's derivative
@@ -278,9 +284,10 @@ class StageFunctions:
                                                        steps=SHOOTING_SUBSTEPS)])
         #: ``wheel_speed(x)``: the wheel speeds ``K xi`` (n) at a node
         self.wheel_speed = ca.Function(WHEEL_SPEED, [x], [wheel_speeds(K, x)])
-        #: ``torque_envelope(x, u, x1, ke)``: ``u + ke psi_dot`` at both ends (2n)
-        self.torque_envelope = ca.Function(TORQUE_ENVELOPE, [x, u, x1, ke],
-                                           [envelope_torques(u, ke, K, x, x1)])
+        #: ``torque_envelope(x, u, x1, ke, scale)``: ``scale (u + ke psi_dot)`` at both
+        #: ends (2n)
+        self.torque_envelope = ca.Function(TORQUE_ENVELOPE, [x, u, x1, ke, scale],
+                                           [envelope_torques(u, ke, scale, K, x, x1)])
         self.K = K
         #: ``body_speed(x)``: ``|v|^2`` at a node
         self.body_speed = ca.Function(BODY_SPEED, [x], [x[3] ** 2 + x[4] ** 2])
@@ -300,8 +307,8 @@ class StageFunctions:
         if shape.objective == "time":
             running = REGULARISATION * (effort / tau**2)
         elif shape.objective == "energy":
-            running = effort * copper_loss_per_torque2(model.robot) \
-                + REGULARISATION * (effort / tau**2)
+            loss = ca.DM(copper_loss_per_torque2(model.robot))
+            running = h * ca.dot(loss, u**2) + REGULARISATION * (effort / tau**2)
         else:
             running = TRACK_WEIGHTS["torque"] * (effort / tau**2)
         #: ``running_cost(u, h, tau)``: one interval's cost besides its duration and the
@@ -357,9 +364,10 @@ def constraint_bounds(shape: Shape, limits, backoff: dict, winding: float | None
     return out
 
 
-def parameter_sizes(shape: Shape) -> dict[str, tuple[int, int]]:
-    """The parameters of ``shape``'s NLP by name, with their shapes, in order."""
-    sizes = {"envelope_slope": (1, 1), "torque_scale": (1, 1),
+def parameter_sizes(shape: Shape, n: int) -> dict[str, tuple[int, int]]:
+    """The parameters of ``shape``'s NLP for ``n`` wheels by name, with their shapes, in
+    order."""
+    sizes = {"envelope_slope": (n, 1), "envelope_scale": (n, 1), "torque_scale": (1, 1),
              "obstacle_center": (2, shape.obstacle_slots),
              "obstacle_clearance": (shape.obstacle_slots, 1)}
     if shape.on_a_path:
@@ -369,7 +377,8 @@ def parameter_sizes(shape: Shape) -> dict[str, tuple[int, int]]:
 
 def parameter_values(shape: Shape, setup, limits, backoff: dict) -> dict[str, np.ndarray]:
     """The value of every parameter of :func:`parameter_sizes` for one solve."""
-    values = {"envelope_slope": np.array(limits.envelope_slope),
+    values = {"envelope_slope": np.asarray(limits.envelope_slope),
+              "envelope_scale": limits.envelope_scale,
               "torque_scale": np.array(limits.wheel_torque)}
     if shape.obstacle_slots:
         values["obstacle_center"] = np.column_stack([c for c, r in setup.obstacles])

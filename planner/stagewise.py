@@ -106,7 +106,7 @@ class StageProblem:
         self.fn = StageFunctions(shape, model)
         self.parameters: dict[str, slice] = {}
         start = 0
-        for name, (rows, cols) in parameter_sizes(shape).items():
+        for name, (rows, cols) in parameter_sizes(shape, self.n).items():
             self.parameters[name] = slice(start, start + rows * cols)
             start += rows * cols
         self.np = start
@@ -173,7 +173,8 @@ class StageProblem:
         x_next = fn.step(x, u, h)
         z_next = [x_next, h + v[n] if self.multiphase else h]
         rows = self._node_rows(x, p)
-        rows.append((TORQUE_ENVELOPE, fn.torque_envelope(x, u, x_next, p["envelope_slope"])))
+        rows.append((TORQUE_ENVELOPE, fn.torque_envelope(x, u, x_next, p["envelope_slope"],
+                                                         p["envelope_scale"])))
         if shape.body_acceleration:
             rows.append((BODY_ACCELERATION, fn.body_acceleration(x, u, x_next)))
         if self.circle:

@@ -201,7 +201,8 @@ class TaskSetup:
 
     def _cautious_accel(self, limits: EffectiveLimits) -> float:
         K = self.model.kinematic_matrix
-        force = np.sum(np.abs(K[:, 0])) * min(limits.wheel_torque, limits.torque_envelope)
+        force = np.sum(np.abs(K[:, 0])) * min(limits.wheel_torque,
+                                                 float(np.min(limits.torque_envelope)))
         a = 0.4 * force / self.model.mass_matrix[0, 0]
         if limits.body_acceleration is not None:
             a = min(a, 0.8 * limits.body_acceleration)
@@ -338,8 +339,9 @@ class TaskSetup:
         for i in range(n):
             e = np.zeros(n + 1)
             e[i] = 1.0
-            A += [np.r_[e[:n], -E], np.r_[-e[:n], -E], np.r_[e[:n], -tmax], np.r_[-e[:n], -tmax]]
-            b += [-kt * psi[i], kt * psi[i], 0.0, 0.0]
+            A += [np.r_[e[:n], -E[i]], np.r_[-e[:n], -E[i]], np.r_[e[:n], -tmax],
+                  np.r_[-e[:n], -tmax]]
+            b += [-kt[i] * psi[i], kt[i] * psi[i], 0.0, 0.0]
         res = linprog(c, A_ub=np.array(A), b_ub=np.array(b),
                       A_eq=np.hstack([K.T, np.zeros((3, 1))]), b_eq=Q,
                       bounds=[(None, None)] * n + [(0, None)], method="highs")

@@ -47,7 +47,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 from omniwheel.plant.model import Model, rk4
-from omniwheel.plant.motor import MotorParameters, friction_torque, torque_per_amp
+from omniwheel.plant.motor import friction_torque, torque_per_amp
 from omniwheel.plant.array_ops import CASADI
 from omniwheel.plant.robot import Robot
 from omniwheel.plant.errors import OmniwheelError
@@ -189,24 +189,30 @@ _UNITS = {"rotor_inertia": "kg m^2", "torque_constant": "N m/A", "friction_coulo
           "friction_viscous": "N m s/rad", "radius_scale": ""}
 
 
-def _group_values(robot: Robot, typical: bool = False) -> dict[str, float]:
-    rz = robot.realism
-    values = {"rotor_inertia": robot.motor.rotor_inertia,
-              "torque_constant": robot.motor.torque_constant,
-              "friction_coulomb": rz.friction_coulomb, "friction_viscous": rz.friction_viscous,
-              "radius_scale": 1.0}
-    if typical:  # where the file has 0 (an ideal robot): a value of the right size
+def _group_values(robot: Robot, typical: bool = False) -> dict[str, np.ndarray]:
+    """Each group's robot-file value per wheel, shape (n,); ``typical``: a value of the right
+    size where the file has 0 (an ideal robot)."""
+    n = robot.n_wheels
+    coulomb, viscous = robot.wheel_friction
+    values = {"rotor_inertia": robot.rotor_inertias,
+              "torque_constant": robot.motor_parameters.torque_constant,
+              "friction_coulomb": coulomb, "friction_viscous": viscous,
+              "radius_scale": np.ones(n)}
+    if typical:
         defaults = {"rotor_inertia": 6e-6, "torque_constant": 0.01,
                     "friction_coulomb": 0.045, "friction_viscous": 0.00125}
-        values = {k: v if v > 0 else defaults.get(k, 1.0) for k, v in values.items()}
-    return values
+        values = {k: np.where(v > 0, v, defaults.get(k, 1.0)) for k, v in values.items()}
+    return {k: np.asarray(v, float) for k, v in values.items()}
 
 
 def _vector(robot: Robot, layout: dict[str, slice], typical: bool = False) -> np.ndarray:
+    """The parameter vector of ``layout`` at the robot file's values: a group with one value
+    for every wheel takes the wheels' mean."""
     values = _group_values(robot, typical)
     theta = np.zeros(max(sl.stop for sl in layout.values()))
     for group, sl in layout.items():
-        theta[sl] = values[group]
+        v = values[group]
+        theta[sl] = v if sl.stop - sl.start == v.size else np.mean(v)
     return theta
 
 
@@ -230,7 +236,7 @@ class _Residuals:
         motor = robot.motor
         inertia = ca.vertcat(*[w.axial_inertia + motor.reflected_rotor_inertia(rotor)
                                for w in robot.wheels])
-        mp = dataclasses.replace(MotorParameters.from_motor(motor), torque_constant=c_m)
+        mp = dataclasses.replace(robot.motor_parameters, torque_constant=c_m)
         gain = torque_per_amp(mp)
         smoothing = robot.realism.friction_smoothing
 
@@ -489,20 +495,41 @@ def _levenberg_marquardt(res, theta, data, free, scales, weights, max_iter):
 
 def fitted_robot(robot: Robot, groups: dict[str, np.ndarray]) -> Robot:
     """``robot`` with fitted values (group name -> one value or one per wheel): rotor
-    inertia, torque constant (the back-EMF constant with it: C_e = C_m in SI), friction,
-    wheel radii. A robot file has one motor and one friction for all wheels: per-wheel
-    estimates enter it as their mean."""
+    inertia, torque constant (the back-EMF constant with it: each wheel keeps its C_e / C_m,
+    C_e = C_m in SI), friction, wheel radii. The shared ``[motor]`` and ``[realism]`` take
+    each group's mean over the wheels; a group fitted per wheel goes into each wheel's
+    ``drive`` as well, so the robot file carries every wheel's own values. The rotor inertia
+    is fitted as one for every wheel: a wheel's own is dropped."""
+    n = robot.n_wheels
+    values = {k: np.broadcast_to(np.asarray(v, float).reshape(-1), (n,))
+              if np.size(v) in (1, n) else np.asarray(v, float) for k, v in groups.items()}
+    mean = {k: float(np.mean(v)) for k, v in values.items()}
+    per_wheel = {k for k, v in groups.items() if np.size(v) == n and k != "radius_scale"}
     motor = robot.motor
-    ratio = motor.back_emf_constant / motor.torque_constant
-    mean = {k: float(np.mean(v)) for k, v in groups.items()}
-    scale = np.broadcast_to(np.asarray(groups["radius_scale"], float), (robot.n_wheels,))
+    shared_ratio = motor.back_emf_constant / motor.torque_constant
+    own = robot.motor_parameters
+    ratio = own.back_emf_constant / own.torque_constant  # each wheel's C_e / C_m
+    wheels = []
+    for k, w in enumerate(robot.wheels):
+        drive = dataclasses.replace(w.drive, rotor_inertia=None)
+        if "torque_constant" in per_wheel:
+            c_m = float(values["torque_constant"][k])
+            keep_ratio = abs(ratio[k] - shared_ratio) <= 1e-12 * shared_ratio
+            drive = dataclasses.replace(drive, torque_constant=c_m, back_emf_constant=None
+                                        if keep_ratio else float(ratio[k] * c_m))
+        else:
+            drive = dataclasses.replace(drive, torque_constant=None, back_emf_constant=None)
+        friction = {g: float(values[g][k]) if g in per_wheel else None
+                    for g in ("friction_coulomb", "friction_viscous")}
+        wheels.append(dataclasses.replace(
+            w, radius=float(w.radius * values["radius_scale"][k]),
+            drive=dataclasses.replace(drive, **friction)))
     return dataclasses.replace(
         robot,
         name=f"{robot.name}-fitted",
         motor=dataclasses.replace(motor, rotor_inertia=mean["rotor_inertia"],
                                   torque_constant=mean["torque_constant"],
-                                  back_emf_constant=ratio * mean["torque_constant"]),
+                                  back_emf_constant=shared_ratio * mean["torque_constant"]),
         realism=dataclasses.replace(robot.realism, friction_coulomb=mean["friction_coulomb"],
                                     friction_viscous=mean["friction_viscous"]),
-        wheels=tuple(dataclasses.replace(w, radius=float(w.radius * scale[k]))
-                     for k, w in enumerate(robot.wheels)))
+        wheels=tuple(wheels))

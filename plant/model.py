@@ -231,10 +231,10 @@ class Model:
             return ca.DM(self._mass_matrix_inverse) @ rhs
         return ca.solve(self.mass_matrix_of(wheel_inertia, radius_scale), rhs)
 
-    def wheel_acceleration_limit(self, torque: float) -> float:
-        """Largest wheel acceleration [rad/s^2] that ``torque`` [N m] on every wheel gives
-        along the hardest body axis (v1, v2 or omega): the rate at which any wheel-speed
-        change is safely followable. Used to ramp setpoints (MPC, watchdog, stop)."""
+    def wheel_acceleration_limit(self, torque) -> float:
+        """Largest wheel acceleration [rad/s^2] that ``torque`` [N m] on every wheel (one, or
+        each wheel's, shape (n,)) gives along the hardest body axis (v1, v2 or omega): the
+        rate at which any wheel-speed change is safely followable. Used to ramp setpoints (MPC, watchdog, stop)."""
         K = self.kinematic_matrix
         accel = []
         for axis in range(3):
@@ -246,9 +246,9 @@ class Model:
     @cached_property
     def stop_deceleration(self) -> float:
         """The stop policy's wheel deceleration [rad/s^2]: :meth:`wheel_acceleration_limit` at
-        :data:`STOP_TORQUE_FRACTION` of the stall torque. The watchdog ramps to rest at it; the
-        MPC's setpoints change at most this fast."""
-        return self.wheel_acceleration_limit(STOP_TORQUE_FRACTION * self.robot.stall_wheel_torque)
+        :data:`STOP_TORQUE_FRACTION` of each wheel's own stall torque. The watchdog ramps to
+        rest at it; the MPC's setpoints change at most this fast."""
+        return self.wheel_acceleration_limit(STOP_TORQUE_FRACTION * self.robot.stall_wheel_torques)
 
     #: the frame rotations and the integrator, as methods of the one model object as well
     to_world = staticmethod(to_world)

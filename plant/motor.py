@@ -14,7 +14,7 @@ stall torque, torque-speed envelope) are solved from these same functions, not r
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -68,6 +68,38 @@ class MotorParameters:
             gear_efficiency=motor.gear_efficiency,
             supply_voltage=motor.supply_voltage,
         )
+
+
+    @classmethod
+    def of_robot(cls, robot) -> "MotorParameters":
+        """Each wheel's motor of ``robot``, arrays of shape (n,): the shared ``[motor]`` with
+        what each wheel's ``drive`` sets (its back-EMF constant, where it is not set, keeps the
+        shared ``C_e / C_m`` ratio to its torque constant)."""
+        m = robot.motor
+        ratio = m.back_emf_constant / m.torque_constant
+
+        def per_wheel(name, default):
+            return np.array([default(w.drive) if getattr(w.drive, name) is None
+                             else getattr(w.drive, name) for w in robot.wheels], float)
+
+        c_m = per_wheel("torque_constant", lambda d: m.torque_constant)
+        return cls(
+            resistance=per_wheel("resistance", lambda d: m.resistance),
+            inductance=np.full(robot.n_wheels, m.inductance),
+            torque_constant=c_m,
+            back_emf_constant=per_wheel("back_emf_constant", lambda d: ratio * (
+                d.torque_constant if d.torque_constant is not None else m.torque_constant)),
+            gear_ratio=m.gear_ratio,
+            gear_efficiency=m.gear_efficiency,
+            supply_voltage=m.supply_voltage,
+        )
+
+    def wheel(self, k: int) -> "MotorParameters":
+        """Wheel ``k``'s parameters, scalars."""
+        def at(v):
+            return float(np.asarray(v, float).reshape(-1)[k]) if np.ndim(v) else v
+
+        return MotorParameters(**{f.name: at(getattr(self, f.name)) for f in fields(self)})
 
 
 def current_rate(p: MotorParameters, duty, current, wheel_speed):
@@ -131,33 +163,36 @@ def drive_envelope(p: MotorParameters, coulomb, viscous, smoothing,
     coefficients are read off ``steady_state_current``, ``motor_torque`` and
     ``friction_torque`` by evaluation, never retyped.
 
+    Elementwise: per wheel for per-wheel parameters and friction.
+
     Returns
     -------
-    bound : N m; slope : N m s/rad
+    bound : N m; slope : N m s/rad (arrays of the parameters' broadcast shape)
     """
     def motor_at(speed):
-        return float(np.max(motor_torque(p, steady_state_current(p, supply_fraction, speed))))
+        return np.asarray(motor_torque(p, steady_state_current(p, supply_fraction, speed)),
+                          float)
 
     stall = motor_at(0.0)
     back_emf = stall - motor_at(1.0)  # N m per rad/s
     far = 1e3 * smoothing  # tanh saturated: friction affine from here on
-    f1 = float(np.max(friction_torque(far, coulomb, viscous, smoothing)))
-    f2 = float(np.max(friction_torque(2 * far, coulomb, viscous, smoothing)))
+    f1 = np.asarray(friction_torque(far, coulomb, viscous, smoothing), float)
+    f2 = np.asarray(friction_torque(2 * far, coulomb, viscous, smoothing), float)
     viscous_slope = (f2 - f1) / far
     return stall - (f1 - viscous_slope * far), back_emf + viscous_slope
 
 
-def stall_wheel_torque(motor: Motor) -> float:
-    """Wheel torque at full duty and zero speed [N m]."""
-    return float(torque_envelope(MotorParameters.from_motor(motor), 0.0)[1])
+def stall_wheel_torque(p: MotorParameters):
+    """Wheel torque at full duty and zero speed [N m], per wheel of ``p``."""
+    return torque_envelope(p, 0.0)[1]
 
 
-def no_load_wheel_speed(motor: Motor) -> float:
-    """Wheel speed at full duty where the motor torque vanishes [rad/s] (no load, no friction).
+def no_load_wheel_speed(p: MotorParameters):
+    """Wheel speed at full duty where the motor torque vanishes [rad/s] (no load, no
+    friction), per wheel of ``p``.
 
     The steady torque is affine in the speed; its root is found from two evaluations.
     """
-    p = MotorParameters.from_motor(motor)
     t0 = torque_envelope(p, 0.0)[1]
     t1 = torque_envelope(p, 1.0)[1]
-    return float(-t0 / (t1 - t0))
+    return -t0 / (t1 - t0)

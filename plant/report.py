@@ -44,6 +44,10 @@ def robot_summary(robot: Robot, plan_limits: dict | None = None) -> dict:
                 "radius": w.radius,
                 "s": w.s,
                 "inertia": float(robot.wheel_inertias[i]),
+                "stall_torque": float(robot.stall_wheel_torques[i]),
+                "friction_coulomb": float(robot.wheel_friction[0][i]),
+                "friction_viscous": float(robot.wheel_friction[1][i]),
+                "drive": w.drive.given(),
             }
             for i, w in enumerate(robot.wheels)
         ],
@@ -86,6 +90,10 @@ def robot_summary_text(s: dict) -> str:
                      f"({plan['wheel_speed']:g} rad/s) and {plan['supply_fraction']:.0%} of "
                      "the supply voltage for their torque envelope: the rest is the MPC's "
                      "tracking reserve (docs/planner.md)")
+    for w in s["wheel"]:
+        if w["drive"]:
+            own = ", ".join(f"{k} {v:.6g}" for k, v in w["drive"].items())
+            lines.append(f"  {w['name']}'s own drive: {own} (stall {w['stall_torque']:.4f} N m)")
     m = s["motor"]
     lines.append(f"motor: {m['supply_voltage']} V, R {m['resistance']} Ohm, L {m['inductance']} H "
                  f"(L/R {m['electrical_time_constant'] * 1e3:.2f} ms), C_m {m['torque_constant']}, "

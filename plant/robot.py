@@ -33,6 +33,7 @@ else:  # pragma: no cover - exercised on Python 3.10 only
 
 __all__ = [
     "Body",
+    "Drive",
     "Encoder",
     "Limits",
     "Motor",
@@ -125,6 +126,28 @@ def _spec(check=None, unit: str = "") -> dict:
 
 
 @dataclass(frozen=True)
+class Drive:
+    """One wheel's own motor and gearbox values where they differ from the shared ``[motor]``
+    and ``[realism]`` tables (motors and gearboxes differ from one another; ``omniwheel
+    identify --out`` writes what it fits per wheel here). A field left out is the shared one;
+    ``back_emf_constant`` left out keeps the shared ``C_e / C_m`` ratio to this wheel's
+    torque constant (C_e = C_m in SI)."""
+
+    resistance: float | None = field(default=None, metadata=_spec(_positive, "Ohm"))
+    torque_constant: float | None = field(default=None, metadata=_spec(_positive, "N m/A"))
+    back_emf_constant: float | None = field(default=None, metadata=_spec(_positive, "V s/rad"))
+    rotor_inertia: float | None = field(default=None, metadata=_spec(_non_negative, "kg m^2"))
+    friction_coulomb: float | None = field(default=None, metadata=_spec(_non_negative, "N m"))
+    friction_viscous: float | None = field(default=None,
+                                           metadata=_spec(_non_negative, "N m s/rad"))
+
+    def given(self) -> dict[str, float]:
+        """The fields this wheel sets, by name."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                if getattr(self, f.name) is not None}
+
+
+@dataclass(frozen=True)
 class Wheel:
     """One omniwheel, all vectors in the body frame.
 
@@ -140,6 +163,7 @@ class Wheel:
     mass: float = field(metadata=_spec(_positive, "kg"))  # m_i
     axial_inertia: float = field(metadata=_spec(_positive, "kg m^2"))  # I_i, wheel alone
     diametral_inertia: float = field(metadata=_spec(_non_negative, "kg m^2"))  # I~_i
+    drive: Drive = field(default_factory=Drive)  # this wheel's own motor and friction values
 
     def __post_init__(self):
         n = np.asarray(self.axis, dtype=float)
@@ -181,7 +205,8 @@ class Body:
 
 @dataclass(frozen=True)
 class Motor:
-    """DC motor with gearbox (paper, Table 1). Shared by every wheel."""
+    """DC motor with gearbox (paper, Table 1). Shared by every wheel, but for what a wheel's
+    own :class:`Drive` sets."""
 
     supply_voltage: float = field(metadata=_spec(_positive, "V"))
     resistance: float = field(metadata=_spec(_positive, "Ohm"))
@@ -300,11 +325,21 @@ class Robot:
                 "no yaw authority: the wheel speeds cannot set omega independently of v "
                 "(the kinematic matrix has rank < 3)",
             )
+        coulomb, _ = self.wheel_friction
+        for k, w in enumerate(self.wheels):
+            if coulomb[k] >= self.stall_wheel_torques[k]:
+                where = (f"wheels[{k}].drive.friction_coulomb"
+                         if w.drive.friction_coulomb is not None else "realism.friction_coulomb")
+                raise RobotFileError(where, f"{coulomb[k]:g} N m is not below wheel {w.name!r}'s "
+                                            f"stall torque ({self.stall_wheel_torques[k]:.4g} "
+                                            "N m): the wheel could not turn")
         stall = self.stall_wheel_torque
         if self.limits.wheel_torque is not None and self.limits.wheel_torque > stall:
+            weakest = self.wheels[int(np.argmin(self.stall_wheel_torques))].name
+            which = "the motor's" if self.uniform_drives else f"wheel {weakest!r}'s"
             raise RobotFileError(
                 "limits.wheel_torque",
-                f"{self.limits.wheel_torque} N m exceeds the motor's stall torque at the wheel "
+                f"{self.limits.wheel_torque} N m exceeds {which} stall torque at the wheel "
                 f"({stall:.4g} N m)",
             )
 
@@ -322,23 +357,64 @@ class Robot:
 
         return kinematic_matrix(self)
 
+    @property
+    def uniform_drives(self) -> bool:
+        """Whether every wheel has the shared motor and friction (no wheel's ``drive`` sets
+        anything)."""
+        return not any(w.drive.given() for w in self.wheels)
+
     @cached_property
-    def stall_wheel_torque(self) -> float:
-        """Wheel torque of the motor at the supply voltage and zero speed [N m]."""
+    def motor_parameters(self):
+        """Each wheel's motor (:class:`plant.motor.MotorParameters`, arrays of shape (n,)):
+        the shared ``[motor]`` with what each wheel's ``drive`` sets."""
+        from omniwheel.plant.motor import MotorParameters
+
+        return MotorParameters.of_robot(self)
+
+    @cached_property
+    def wheel_friction(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each wheel's gearbox friction at the axle: Coulomb [N m] and viscous [N m s/rad],
+        shape (n,) each: the ``[realism]`` values with what each wheel's ``drive`` sets."""
+        rz = self.realism
+
+        def per_wheel(name: str) -> np.ndarray:
+            return _read_only(np.array([getattr(w.drive, name) if getattr(w.drive, name)
+                                        is not None else getattr(rz, name)
+                                        for w in self.wheels]))
+
+        return per_wheel("friction_coulomb"), per_wheel("friction_viscous")
+
+    @cached_property
+    def rotor_inertias(self) -> np.ndarray:
+        """Each wheel's rotor inertia at its motor shaft [kg m^2], shape (n,)."""
+        return _read_only(np.array([
+            w.drive.rotor_inertia if w.drive.rotor_inertia is not None
+            else self.motor.rotor_inertia for w in self.wheels]))
+
+    @cached_property
+    def stall_wheel_torques(self) -> np.ndarray:
+        """Each wheel's torque at the supply voltage and zero speed [N m], shape (n,)."""
         from omniwheel.plant.motor import stall_wheel_torque
 
-        return stall_wheel_torque(self.motor)
+        return _read_only(np.asarray(stall_wheel_torque(self.motor_parameters), float))
+
+    @property
+    def stall_wheel_torque(self) -> float:
+        """The weakest wheel's stall torque [N m] (every wheel's, for one shared motor)."""
+        return float(np.min(self.stall_wheel_torques))
 
     @cached_property
     def no_load_wheel_speed(self) -> float:
-        """Wheel speed at the supply voltage with no load and no friction [rad/s]."""
+        """The slowest wheel's speed at the supply voltage with no load and no friction
+        [rad/s]."""
         from omniwheel.plant.motor import no_load_wheel_speed
 
-        return no_load_wheel_speed(self.motor)
+        return float(np.min(no_load_wheel_speed(self.motor_parameters)))
 
     @property
     def wheel_torque_limit(self) -> float:
-        """Largest wheel torque magnitude allowed [N m]: limits.wheel_torque or the stall torque."""
+        """Largest wheel torque magnitude allowed [N m]: limits.wheel_torque or the weakest
+        wheel's stall torque."""
         if self.limits.wheel_torque is not None:
             return self.limits.wheel_torque
         return self.stall_wheel_torque
@@ -346,13 +422,18 @@ class Robot:
     @property
     def wheel_inertias(self) -> np.ndarray:
         """I_i of eq. 5, shape (n,): wheel plus reflected rotor, about the axle [kg m^2]."""
-        rotor = self.motor.reflected_rotor_inertia()
-        return np.array([w.axial_inertia + rotor for w in self.wheels])
+        return np.array([w.axial_inertia + self.motor.reflected_rotor_inertia(rotor)
+                         for w, rotor in zip(self.wheels, self.rotor_inertias)])
 
     @property
     def total_mass(self) -> float:
         """m = m_0 + sum m_i [kg]."""
         return self.body.mass + sum(w.mass for w in self.wheels)
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
 
 
 # ----------------------------------------------------------------------------- loading
@@ -414,7 +495,7 @@ def robot_to_toml(robot: Robot, comment: str = "") -> str:
         lines = []
         for f in dataclasses.fields(obj):
             v = getattr(obj, f.name)
-            if v is not None:
+            if v is not None and not dataclasses.is_dataclass(v):  # sub-tables: their own
                 unit = f.metadata.get("unit")
                 lines.append(f"{f.name} = {value(v)}" + (f"  # [{unit}]" if unit else ""))
         return lines
@@ -425,6 +506,8 @@ def robot_to_toml(robot: Robot, comment: str = "") -> str:
         out += [f"[{section}]", *table(getattr(robot, section)), ""]
     for wheel in robot.wheels:
         out += ["[[wheels]]", *table(wheel), ""]
+        if wheel.drive.given():
+            out += ["[wheels.drive]", *table(wheel.drive), ""]
     for section in ("motor", "pid", "encoder", "limits", "realism"):
         out += [f"[{section}]", *table(getattr(robot, section)), ""]
     return "\n".join(out)

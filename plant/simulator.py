@@ -118,13 +118,15 @@ class PlantState:
 
 def draw_parameters(robot: Robot, preset: Preset | str, seed: int) -> np.ndarray:
     """Per-wheel (R, C_m = C_e, Coulomb, viscous, torque scale) of the plant of ``seed``,
-    shape (5, n): the robot file's values (``ideal``), or spread per wheel by the robot file's
-    ``realism`` tolerances, clipped at 3 sigma (``realistic``). The torque scale starts at 1
-    (fault injection changes it)."""
-    m, rz, n = robot.motor, robot.realism, robot.n_wheels
+    shape (5, n): each wheel's robot-file values (the shared ``[motor]`` and ``[realism]``
+    with what its ``drive`` sets; no friction: ``ideal``), or those spread per wheel by the
+    robot file's ``realism`` tolerances, clipped at 3 sigma (``realistic``). The torque scale
+    starts at 1 (fault injection changes it)."""
+    m, rz, n = robot.motor_parameters, robot.realism, robot.n_wheels
+    coulomb, viscous = robot.wheel_friction
     if not Preset(preset).realistic:
-        return np.array([[m.resistance] * n, [m.torque_constant] * n,
-                         [0.0] * n, [0.0] * n, [1.0] * n])
+        return np.array([m.resistance, m.torque_constant, np.zeros(n), np.zeros(n),
+                         np.ones(n)])
     rng = np.random.default_rng([int(seed), 0x5EED])
 
     def spread(sigma):  # multiplicative, clipped at 3 sigma
@@ -133,8 +135,8 @@ def draw_parameters(robot: Robot, preset: Preset | str, seed: int) -> np.ndarray
     return np.array([
         m.resistance * spread(rz.spread_resistance),
         m.torque_constant * spread(rz.spread_torque_constant),
-        rz.friction_coulomb * spread(rz.spread_friction),
-        rz.friction_viscous * spread(rz.spread_friction),
+        coulomb * spread(rz.spread_friction),
+        viscous * spread(rz.spread_friction),
         np.ones(n),
     ])
 
@@ -254,11 +256,11 @@ class Plant:
             self._p[:] = np.asfortranarray(self.params).ravel(order="F")
 
     def motor_parameters(self, p) -> MotorParameters:
-        """The motor parameters for parameter rows ``p`` (numeric or symbolic), per wheel."""
-        m = self.robot.motor
-        ratio = m.back_emf_constant / m.torque_constant  # keeps C_e = C_m when both spread
+        """The motor parameters for parameter rows ``p`` (CasADi), per wheel."""
+        m = self.robot.motor_parameters
+        ratio = ca.DM(m.back_emf_constant / m.torque_constant)  # C_e / C_m kept when both spread
         return MotorParameters(
-            resistance=p[0, :].T, inductance=m.inductance, torque_constant=p[1, :].T,
+            resistance=p[0, :].T, inductance=ca.DM(m.inductance), torque_constant=p[1, :].T,
             back_emf_constant=ratio * p[1, :].T, gear_ratio=m.gear_ratio,
             gear_efficiency=m.gear_efficiency, supply_voltage=m.supply_voltage,
         )

@@ -59,11 +59,12 @@ class WheelRig:
             raise ValueError(f"preset must be 'ideal', 'realistic' or 'paper', got {preset!r}")
         real = Preset(preset).realistic
         rz = robot.realism
+        coulomb, viscous = robot.wheel_friction
         return cls(
-            motor=MotorParameters.from_motor(robot.motor),
+            motor=robot.motor_parameters.wheel(wheel),
             inertia=float(robot.wheel_inertias[wheel]),
-            coulomb=rz.friction_coulomb if real else 0.0,
-            viscous=rz.friction_viscous if real else 0.0,
+            coulomb=float(coulomb[wheel]) if real else 0.0,
+            viscous=float(viscous[wheel]) if real else 0.0,
             smoothing=rz.friction_smoothing,
             counts_per_rev=robot.encoder.counts_per_rev if real else None,
             speed_noise=rz.speed_noise if real else 0.0,

@@ -9,7 +9,8 @@ from importlib import resources
 import numpy as np
 import pytest
 
-from omniwheel.plant.robot import DEFAULT_ROBOT, RobotFileError, load_robot, robot_from_dict
+from omniwheel.plant.robot import (DEFAULT_ROBOT, RobotFileError, load_robot, robot_from_dict,
+                                   robot_to_toml)
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -123,6 +124,16 @@ BAD_FIELDS = [
     (("wheels",), [], "wheels", "at least one wheel"),
     (("name",), 7, "name", "must be a string"),
     (("realism", "speed_noise"), -0.1, "realism.speed_noise", "non-negative"),
+    (("wheels", 2, "drive"), {"torque_constant": -0.01}, "wheels[2].drive.torque_constant",
+     "positive"),
+    (("wheels", 1, "drive"), {"friction_kinetic": 0.1}, "wheels[1].drive.friction_kinetic",
+     "unknown field"),
+    (("wheels", 0, "drive"), {"friction_coulomb": 0.9}, "wheels[0].drive.friction_coulomb",
+     "stall torque"),
+    (("realism", "friction_coulomb"), 0.8, "realism.friction_coulomb", "stall torque"),
+    (("wheels", 3, "drive"), 0.5, "wheels[3].drive", "must be a table"),
+    (("wheels", 3, "drive"), {"resistance": "4.6 Ohm"}, "wheels[3].drive.resistance",
+     "must be a number"),
 ]
 
 
@@ -185,3 +196,40 @@ def test_directions_are_normalised_and_roller_signed_for_positive_s(table):
     np.testing.assert_allclose(w.roller, [-math.sqrt(0.5), -math.sqrt(0.5)])
     assert w.s > 0
     np.testing.assert_array_equal(np.round(robot.kinematic_matrix, 3), EQ6)
+
+
+def test_a_wheel_may_have_its_own_motor_and_friction(table, tmp_path):
+    """``[wheels.drive]`` sets what one wheel's motor and gearbox have of their own; the rest
+    is the shared ``[motor]`` and ``[realism]``, and the file reads back equal."""
+    table["wheels"][2]["drive"] = {"torque_constant": 0.0105, "friction_coulomb": 0.07,
+                                   "resistance": 4.9}
+    table["wheels"][0]["drive"] = {"friction_viscous": 0.002, "rotor_inertia": 7e-6}
+    robot = robot_from_dict(table)
+    shared = robot_from_dict({**table, "wheels": [
+        {k: v for k, v in w.items() if k != "drive"} for w in table["wheels"]]})
+    assert shared.uniform_drives and not robot.uniform_drives
+    m = robot.motor_parameters
+    np.testing.assert_array_equal(m.torque_constant, [0.01115, 0.01115, 0.0105, 0.01115])
+    # the back-EMF constant keeps the shared C_e / C_m (C_e = C_m in SI)
+    np.testing.assert_array_equal(m.back_emf_constant, m.torque_constant)
+    np.testing.assert_array_equal(m.resistance, [4.6, 4.6, 4.9, 4.6])
+    coulomb, viscous = robot.wheel_friction
+    np.testing.assert_array_equal(coulomb, [0.045, 0.045, 0.07, 0.045])
+    np.testing.assert_array_equal(viscous, [0.002, 0.00125, 0.00125, 0.00125])
+    # the weaker motor has the lower stall torque: R up 6.5 %, C_m down 5.8 %
+    stall = robot.stall_wheel_torques
+    assert stall[2] == pytest.approx(shared.stall_wheel_torque * 0.0105 / 0.01115 * 4.6 / 4.9)
+    assert robot.stall_wheel_torque == stall[2] < stall[0] == shared.stall_wheel_torque
+    # wheel 1's own rotor, reflected through the gear, in eq. 5's inertia
+    ratio = robot.motor.gear_ratio
+    assert robot.wheel_inertias[0] - shared.wheel_inertias[0] == pytest.approx(
+        (7e-6 - 6.2e-6) * ratio**2)
+    np.testing.assert_array_equal(robot.wheel_inertias[1:], shared.wheel_inertias[1:])
+    path = tmp_path / "own.toml"
+    path.write_text(robot_to_toml(robot, "per-wheel drives"))
+    assert load_robot(path) == robot
+    assert "[wheels.drive]" in path.read_text()
+    # a torque limit above the weak wheel's stall torque is refused, naming that wheel
+    table["limits"]["wheel_torque"] = float(stall[0]) - 1e-4
+    with pytest.raises(RobotFileError, match="wheel 'rear-left'.s stall torque"):
+        robot_from_dict(table)

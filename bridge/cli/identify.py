@@ -175,7 +175,8 @@ def _fit(args) -> int:
     for e in fit.estimates.values():
         lines.append(f"  {e.name} = {e.value:.6g} +- {e.ci95:.2g} (95 %), file {e.nominal:.6g}")
     if not args.common:
-        lines.append("per-wheel torque constants and friction enter as their means")
+        lines.append("each wheel's torque constant and friction are in its [wheels.drive]; "
+                     "[motor] and [realism] hold their means")
     try:
         with open(args.out, "w") as f:
             f.write(robot_to_toml(fit.robot, "\n".join(lines)) + "\n")

@@ -162,12 +162,15 @@ class Ros2Types:
         return self.transform_of(odom, base, *self.transform_values(state.stamp, state.pose))
 
     @staticmethod
-    def joint_values(stamp: float, angles, speeds, currents, torque_per_amp: float) -> tuple:
+    def joint_values(stamp: float, angles, speeds, currents, torque_per_amp) -> tuple:
         """(sec, nanosec, angles..., speeds..., torques...) of a State's joint states: angle
         [rad] (``angles``, integrated from the speeds), speed [rad/s], torque [N m] from the
-        measured current (NaN where none is)."""
+        measured current (NaN where none is) and each wheel's torque per ampere [N m/A] (one
+        for all, or a tuple of one per wheel)."""
+        per_amp = torque_per_amp if isinstance(torque_per_amp, tuple) \
+            else (torque_per_amp,) * len(currents)
         return (*_stamp(stamp), *map(float, angles), *map(float, speeds),
-                *(torque_per_amp * float(c) for c in currents))
+                *(float(k) * float(c) for k, c in zip(per_amp, currents)))
 
     def joint_state_of(self, names, sec, nsec, *values):
         """sensor_msgs/JointState of the wheels ``names``: ``values`` their angles, speeds,
@@ -178,7 +181,7 @@ class Ros2Types:
             header=self._header(sec, nsec, ""), name=list(names), position=v[:n],
             velocity=v[n:2 * n], effort=v[2 * n:3 * n])
 
-    def joint_state(self, state, names, angles, torque_per_amp: float):
+    def joint_state(self, state, names, angles, torque_per_amp):
         """sensor_msgs/JointState of a State (:meth:`joint_state_of`)."""
         return self.joint_state_of(names, *self.joint_values(
             state.stamp, angles, state.wheel_speed, state.wheel_current, torque_per_amp))
@@ -291,13 +294,12 @@ class StateStreams:
     NAMES = ("odom", "tf", "joint_states")
 
     def __init__(self, types: Ros2Types, robot, robot_id: str):
-        from omniwheel.plant.motor import MotorParameters, torque_per_amp
+        from omniwheel.plant.motor import torque_per_amp
 
         self.types = types
         self.frames = odom, base = (f"{robot_id}/odom", f"{robot_id}/base_link")
         self.names = [w.name for w in robot.wheels]
-        self.torque_per_amp = float(np.mean(torque_per_amp(MotorParameters.from_motor(
-            robot.motor))))
+        self.torque_per_amp = tuple(float(k) for k in torque_per_amp(robot.motor_parameters))
         n = len(self.names)
         self._templates = {
             "odom": Template(types, TYPES["odom"], partial(types.odometry_of, odom, base),

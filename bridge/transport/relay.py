@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import random
 import threading
+from typing import Any
 
 import zenoh
 
@@ -80,8 +81,9 @@ class LossyRelay:
 
     def close(self) -> None:
         """Undeclare everything."""
-        for e in [*self._subs, self._live, self._plan, *self._tokens.values(),
-                  self._state_pub, self._sp_pub]:
+        entities: list[Any] = [*self._subs, self._live, self._plan, *self._tokens.values(),
+                               self._state_pub, self._sp_pub]
+        for e in entities:
             try:
                 e.undeclare()
             except Exception:
