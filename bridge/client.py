@@ -71,7 +71,9 @@ class RunReport:
     (done, degraded or aborted); path_t (m,) : robot clock [s] of the recorded states;
     path (m, 3) : their poses; t0 : robot clock at the plan's start [s]; dropped : malformed
     or implausible messages by reason; cancelled : the client cancelled the run; at_rest :
-    after a cancel, whether the robot was then seen at rest."""
+    after a cancel, whether the robot was then seen at rest; duration : the run's [s], the
+    plan's and ``tail``, the seconds past its end over which a plan that ends moving is
+    brought to rest (docs/mpc.md, "The end of a plan")."""
 
     run: str
     trajectory: Trajectory
@@ -82,6 +84,26 @@ class RunReport:
     dropped: dict = field(default_factory=dict)
     cancelled: bool = False
     at_rest: bool = False
+    duration: float | None = None
+    tail: float = 0.0
+
+    def __post_init__(self):
+        if self.duration is None:
+            self.duration = self.trajectory.duration
+
+    @property
+    def reference_path(self) -> tuple[np.ndarray, np.ndarray]:
+        """The run's reference: times from its start (m,) and poses (m, 3), the plan's
+        samples and its tail's (``mpc.reference.Reference.path``)."""
+        from omniwheel.mpc.reference import Reference
+
+        return Reference(self.trajectory, 0.0, self.tail).path()
+
+    @property
+    def end_pose(self) -> np.ndarray:
+        """Where the run's reference ends (x, y, phi), at rest: the plan's end, or its
+        tail's."""
+        return self.reference_path[1][-1]
 
     @property
     def ok(self) -> bool:
@@ -356,15 +378,15 @@ def _start_run(session, keys: Keys, traj: Trajectory, tolerances, owner: str | N
     raise PlanError("timeout", f"no MPC answered on {keys.track}")
 
 
-def _follow(session, keys: Keys, f: _Follower, run: str, traj: Trajectory, deadline: float,
+def _follow(session, keys: Keys, f: _Follower, run: str, lasts: float, deadline: float,
             cancel: threading.Event | None, on_progress) -> bool | None:
-    """Wait for the run's end; when the client cancelled it, whether the robot was seen at
+    """Wait for the end of the run (``lasts`` s long); when the client cancelled it, whether the robot was seen at
     rest after (else None). A final status missed (a router restart, say) is asked of the
     MPC."""
     asked = 0.0
     while not f.done.wait(0.1):
         if on_progress is not None and f.last is not None:
-            on_progress(float(f.last.get("t", 0.0)), traj.duration)
+            on_progress(float(f.last.get("t", 0.0)), lasts)
         now = time.monotonic()
         if cancel is not None and cancel.is_set():
             return _cancel_and_wait(session, keys, f, run)
@@ -485,18 +507,19 @@ def track(session: zenoh.Session, keys: Keys, request: dict, wheels: int,
     try:
         reply = _start_run(session, keys, traj, tolerances, None if detach else owner)
         run = f.run = reply["run"]
-        log.info("run %s started (%.2f s%s)", run, traj.duration, ", detached" if detach
-                 else "")
+        # the run's duration: the plan's and, for one that ends moving, its tail to rest
+        lasts = float(reply.get("duration") or traj.duration)
+        log.info("run %s started (%.2f s%s)", run, lasts, ", detached" if detach else "")
         if recorder is not None:
             recorder.track_reply(reply)
         if on_start is not None:
             on_start(reply)
-        deadline = time.monotonic() + 10.0 + timeout_factor * traj.duration
-        rest = _follow(session, keys, f, run, traj, deadline, cancel, on_progress)
+        deadline = time.monotonic() + 10.0 + timeout_factor * lasts
+        rest = _follow(session, keys, f, run, lasts, deadline, cancel, on_progress)
         if rest is None and reply.get("t0") is not None:
-            # the State of the plan's end: published before the final status, it may be
+            # the State of the run's end: published before the final status, it may be
             # taken after it (two subscribers, two threads); without it the path ends early
-            f.wait_for_stamp(float(reply["t0"]) + traj.duration, END_WAIT)
+            f.wait_for_stamp(float(reply["t0"]) + lasts, END_WAIT)
     finally:
         f.close()
         if token is not None:
@@ -508,4 +531,5 @@ def track(session: zenoh.Session, keys: Keys, request: dict, wheels: int,
         return RunReport(run, traj, f.final, np.array(f.path_t),
                          np.array(f.path).reshape(-1, 3),
                          float(reply.get("t0", state.stamp)), dict(f.dropped),
-                         cancelled=rest is not None, at_rest=bool(rest))
+                         cancelled=rest is not None, at_rest=bool(rest), duration=lasts,
+                         tail=float(reply.get("tail") or 0.0))

@@ -43,13 +43,15 @@ def free_endpoint() -> str:
 
 
 def _final_error(report) -> float:
-    """Distance from the plan's end at the plan's end time (robot clock)."""
+    """Distance from the run's end (the plan's, or its tail's to rest) at the run's end time
+    (robot clock)."""
     if len(report.path) < 2:
         return float("nan")
-    t_end = report.t0 + report.trajectory.duration
+    t_end = report.t0 + report.duration
     x = np.interp(t_end, report.path_t, report.path[:, 0])
     y = np.interp(t_end, report.path_t, report.path[:, 1])
-    return float(np.hypot(x - report.trajectory.pose[-1, 0], y - report.trajectory.pose[-1, 1]))
+    end = report.end_pose
+    return float(np.hypot(x - end[0], y - end[1]))
 
 
 def secure_endpoint(secure: str) -> str:
@@ -138,6 +140,7 @@ def _row(title: str, report) -> dict:
     f = report.final
     return {"name": title, "state": "cancelled" if report.cancelled else f.get("state"),
             "reason": f.get("reason", ""), "duration_s": report.trajectory.duration,
+            "tail_s": report.tail,
             "rms_position_error_m": f.get("rms_position_error"),
             "max_heading_error_deg": math.degrees(f.get("max_heading_error") or 0.0),
             "final_position_error_m": _final_error(report),
@@ -146,7 +149,9 @@ def _row(title: str, report) -> dict:
 
 def _line(row: dict) -> str:
     return (f"{row['name']}: {row['state']}" + (f" ({row['reason']})" if row["reason"] else "")
-            + f", {row['duration_s']:.2f} s, RMS position error "
+            + f", {row['duration_s']:.2f} s"
+            + (f" and {row['tail_s']:.2f} s to rest" if row.get("tail_s") else "")
+            + ", RMS position error "
               f"{1e3 * (row['rms_position_error_m'] or 0):.2f} mm, max heading error "
               f"{row['max_heading_error_deg']:.3f} deg, final position error "
               f"{1e3 * row['final_position_error_m']:.2f} mm")
@@ -167,7 +172,7 @@ def plot_runs(robot, reports, out) -> None:
         ax = fig.add_subplot(grid[0, i])
         traj = report.trajectory
         req = parse_request({**request, "start": {"pose": list(traj.pose[0])}})
-        keep = (report.path_t >= report.t0) & (report.path_t <= report.t0 + traj.duration
+        keep = (report.path_t >= report.t0) & (report.path_t <= report.t0 + report.duration
                                                + 0.05) if len(report.path) else []
         if len(report.path) and np.any(keep):
             draw_path(ax, robot, traj, req, label="robot (over Zenoh)", pose=report.path[keep])
@@ -181,6 +186,7 @@ def plot_runs(robot, reports, out) -> None:
         below(ax)
         err = fig.add_subplot(grid[1, i])
         if len(report.path):
-            draw_errors(err, traj, report.path_t, report.path, report.t0)
+            draw_errors(err, traj, report.path_t, report.path, report.t0,
+                        report.reference_path)
         err.set_title("tracking error against the plan", fontsize=8)
     fig.savefig(out, dpi=110)

@@ -52,11 +52,16 @@ from omniwheel.mpc.reference import Reference
 from omniwheel.planner.trajectory import Trajectory
 from omniwheel.plant.angles import wrap_angle
 
-__all__ = ["SEQUENCE_ROWS", "SINGLE_TTL", "Mpc", "MpcSettings", "MpcTick", "TickMode"]
+__all__ = ["SEQUENCE_ROWS", "SINGLE_TTL", "TAIL_DECELERATION", "Mpc", "MpcSettings", "MpcTick",
+           "TickMode"]
 
 SINGLE_TTL = 0.1  # s, of a setpoint without a sequence (fallback modes, rest)
 SEQUENCE_ROWS = 14  # future rows per setpoint: 0.3 s at the MPC's period
 TERMINAL_EVERY = 5  # periods between the precomputed terminal costs (0.1 s at 50 Hz)
+#: a plan that ends moving is tracked on to rest: its final twist ramps down so that the
+#: fastest wheel slows at this share of the stop deceleration (:meth:`Mpc.rest_tail`)
+TAIL_DECELERATION = 0.5
+REST_SPEED = 1e-3  # rad/s: a plan whose wheels end slower than this ends at rest
 _ACCEPTED = {osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE}
 
 
@@ -223,6 +228,17 @@ class Mpc:
         of the stop policy (:attr:`Model.stop_deceleration`)."""
         return model_for(self.robot).stop_deceleration * self.settings.dt
 
+    def rest_tail(self, trajectory: Trajectory) -> float:
+        """s the run of ``trajectory`` goes on past its end to come to rest, tracked: 0 for a
+        plan that ends at rest; for one that ends moving, its speed comes down along the
+        reference's smoothstep, whose steepest slope (1.5 / tail) slows the fastest wheel at
+        :data:`TAIL_DECELERATION` of the stop deceleration (so no wheel is braked at its
+        limit, and the reference stays on the plan's last line or arc)."""
+        speed = float(np.max(np.abs(self.K @ np.asarray(trajectory.velocity[-1], float))))
+        if speed < REST_SPEED:
+            return 0.0
+        return 1.5 * speed / (TAIL_DECELERATION * model_for(self.robot).stop_deceleration)
+
     def update_solver_settings(self, **kwargs) -> None:
         """Change OSQP settings at run time (max_iter, time_limit, eps_abs, ...)."""
         self.solver.update_settings(**kwargs)
@@ -241,9 +257,9 @@ class Mpc:
         held only around each use of the shared linearisation buffers, so that a running
         control loop ticks in between; past ``deadline`` (``time.monotonic()``) it raises
         TimeoutError."""
-        reference = Reference(trajectory, 0.0)
+        reference = Reference(trajectory, 0.0, self.rest_tail(trajectory))
         dt, N = self.settings.dt, self.N
-        count = int(math.ceil(reference.duration / dt)) + 2
+        count = int(math.ceil(reference.end / dt)) + 2
         knots = np.arange(0, count, TERMINAL_EVERY)
         times = (knots[:, None] + N - 1 + np.array([0, 1])) * dt  # each knot's last stage
         terminal: list[np.ndarray] = []

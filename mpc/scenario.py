@@ -188,7 +188,9 @@ def run_closed_loop(robot: Robot, request, *, seed: int = 0, preset: str = "real
     ``plant_robot``: the robot the plant simulates, when it is not the one planned and
     controlled for (a real robot is never quite its file). ``sample_period``: also keep the
     plant's State fields at this period (``RunResult.samples``: t, velocity, wheel_speed
-    measured, wheel_current: the mean over the period), as a recording of the run would."""
+    measured, wheel_current: the mean over the period), as a recording of the run would.
+    A plan that ends moving is tracked on over its tail to rest (``Mpc.rest_tail``), as the
+    MPC service runs it."""
     if not isinstance(request, PlanRequest):
         request = parse_request(request)
     planner = planner or Planner(robot)
@@ -216,7 +218,7 @@ def run_closed_loop(robot: Robot, request, *, seed: int = 0, preset: str = "real
         return reference.states([t])[0][0]
 
     t, pose, vel, ref, sp = _record(plant, state, dt, reference_at, setpoint_of,
-                                    traj.duration + extra_time, fault, delay, samples,
+                                    reference.end + extra_time, fault, delay, samples,
                                     sample_period)
     return RunResult(name or request.task.type, RunMode.CLOSED_LOOP, seed, t, pose, vel, ref, sp,
                      ticks, traj, {k: np.array(v) for k, v in samples.items()} if samples

@@ -138,13 +138,18 @@ def below(ax, columns: int = 3) -> None:
               frameon=False)
 
 
-def draw_errors(ax, traj: Trajectory, t: np.ndarray, pose: np.ndarray, t0: float = 0.0) -> None:
+def draw_errors(ax, traj: Trajectory, t: np.ndarray, pose: np.ndarray, t0: float = 0.0,
+                run_path: tuple[np.ndarray, np.ndarray] | None = None) -> None:
     """A tracked run's position error [mm] (left axis) and heading error [deg] (right axis)
-    against the plan, over the run's time ``t - t0`` [s]."""
+    against the plan, over the run's time ``t - t0`` [s]; ``run_path`` (times from the
+    start, poses): the run's reference where it is not the plan's samples alone (a plan
+    that ends moving goes on to rest: ``mpc.reference.Reference.path``)."""
+    ref_t, ref_pose = run_path if run_path is not None else (traj.t - traj.t[0], traj.pose)
+    end = float(ref_t[-1])
     tau = np.asarray(t, float) - t0
-    keep = (tau >= 0) & (tau <= traj.duration + 0.05)
+    keep = (tau >= 0) & (tau <= end + 0.05)
     tau, pose = tau[keep], np.asarray(pose)[keep]
-    ref = np.column_stack([np.interp(np.clip(tau, 0, traj.duration), traj.t, traj.pose[:, j])
+    ref = np.column_stack([np.interp(np.clip(tau, 0, end), ref_t, ref_pose[:, j])
                            for j in range(3)])
     pos = 1e3 * np.hypot(pose[:, 0] - ref[:, 0], pose[:, 1] - ref[:, 1])
     head = np.degrees(np.abs(wrap_angle(pose[:, 2] - ref[:, 2])))

@@ -38,6 +38,28 @@ def test_paper_scenario_tracks_in_closed_loop(robot, planner, mpc, name):
         assert o["max_heading_error_deg"] > 5.0
 
 
+def test_a_circle_that_ends_at_speed_is_tracked_to_rest(robot, planner, mpc):
+    """The paper's circle (``track`` objective) ends at 1 m/s: the run goes on over its
+    planned tail to rest, tracked like the rest of it (no hard stop outside the reference).
+    Without the tail the run ended with the robot at full speed, and the MPC's stop braked it
+    untracked (4 to 11.5 mm off the circle, BENCHMARKS.md)."""
+    request = parse_request(SCENARIOS["circle_with_rotation"])
+    traj = planner.plan(request)
+    assert np.hypot(*traj.velocity[-1, :2]) > 0.9
+    run = run_closed_loop(robot, request, seed=2, planner=planner, mpc=mpc, trajectory=traj)
+    tail = mpc.rest_tail(traj)
+    assert tail > 0.3 and run.t[-1] == pytest.approx(traj.duration + tail, abs=0.02)
+    m = run.metrics()
+    assert m["rms_position_error_m"] <= 0.01 and m["max_heading_error_deg"] <= 0.5
+    # at the run's end the robot is at rest where the reference rests, on the circle (as
+    # much at rest as at the end of a time-optimal pose plan: up to 0.05 m/s and 0.19 rad/s
+    # while the PIDs settle, measured; without the tail it ended at 1 m/s and 1.5 rad/s)
+    assert np.hypot(*run.velocity[-1, :2]) < 0.05 and abs(run.velocity[-1, 2]) < 0.2
+    assert m["final_position_error_m"] < 0.005
+    past = run.t > traj.duration
+    assert np.max(run.position_error[past]) < 0.01
+
+
 def test_wheel_speeds_and_rates_stay_inside_the_limits(robot, planner, mpc):
     request = parse_request(SCENARIOS["circle_with_rotation"])
     run = run_closed_loop(robot, request, seed=2, planner=planner, mpc=mpc)

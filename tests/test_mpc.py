@@ -217,6 +217,74 @@ def test_reference_grid_is_the_interpolated_reference(planner):
                 np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
 
 
+def test_a_plan_that_ends_moving_comes_to_rest_along_its_last_arc(robot, response, planner):
+    """The circle of the ``track`` objective ends at full speed; its reference goes on along
+    the same circle with the twist ramped down (:meth:`Mpc.rest_tail`) and stops at ``end``;
+    a plan that ends at rest has no tail."""
+    from omniwheel.mpc.controller import TAIL_DECELERATION
+    from omniwheel.mpc.reference import Reference
+    from omniwheel.plant.model import model_for
+
+    traj = planner.plan({"task": {"type": "circle", "radius": 0.65, "speed": 1.0,
+                                  "rotate": True}})
+    mpc = Mpc(robot, response=response)
+    tail = mpc.rest_tail(traj)
+    fastest = np.max(np.abs(robot.kinematic_matrix @ traj.velocity[-1]))
+    assert fastest > 20.0  # the plan does end at speed
+    assert tail == pytest.approx(1.5 * fastest / (TAIL_DECELERATION
+                                                  * model_for(robot).stop_deceleration))
+    ref = Reference(traj, 1.0, tail)
+    assert ref.end == pytest.approx(traj.duration + tail)
+    P = traj.pose[:, :2]
+    cx, cy, c = np.linalg.lstsq(np.c_[2 * P, np.ones(len(P))], (P**2).sum(1), rcond=None)[0]
+    radius = np.sqrt(c + cx**2 + cy**2)
+    assert radius == pytest.approx(0.65, abs=1e-3)
+    times = 1.0 + traj.duration + np.linspace(0.0, tail + 0.5, 200)
+    pose, xi = ref.states(times)
+    # on the circle, the speed and the turn rate falling to zero along a smoothstep
+    np.testing.assert_allclose(np.hypot(pose[:, 0] - cx, pose[:, 1] - cy), radius, atol=1e-4)
+    x = np.clip((times - 1.0 - traj.duration) / tail, 0.0, 1.0)
+    scale = 1.0 - 3.0 * x**2 + 2.0 * x**3
+    np.testing.assert_allclose(xi[:, 2], scale * traj.velocity[-1, 2], rtol=1e-12)
+    np.testing.assert_allclose(np.hypot(xi[:, 0], xi[:, 1]),
+                               scale * np.hypot(*traj.velocity[-1, :2]), rtol=1e-12)
+    # the pose is the integral of that twist (a finite-difference check) and rests after end
+    world = np.diff(pose, axis=0) / np.diff(times)[:, None]
+    mid = 0.5 * (xi[1:] + xi[:-1])
+    phi = 0.5 * (pose[1:, 2] + pose[:-1, 2])
+    v_world = np.c_[np.cos(phi) * mid[:, 0] - np.sin(phi) * mid[:, 1],
+                    np.sin(phi) * mid[:, 0] + np.cos(phi) * mid[:, 1], mid[:, 2]]
+    # (from the first step on: the tail's direction is the circle's tangent, 8 mrad from the
+    # plan's last sample, which bends off in its last interval)
+    np.testing.assert_allclose(world[1:], v_world[1:], atol=2e-3)
+    rest = times > 1.0 + ref.end
+    np.testing.assert_allclose(pose[rest], np.broadcast_to(pose[rest][0], pose[rest].shape),
+                               atol=1e-12)
+    # the path a run follows ends there, the plan's samples first
+    t, poses = ref.path()
+    np.testing.assert_array_equal(poses[:len(traj.t)], ref.pose)
+    assert t[-1] == pytest.approx(ref.end) and np.all(np.diff(t) > 0)
+    np.testing.assert_allclose(poses[-1], ref.states([1.0 + ref.end])[0][0], atol=1e-12)
+    # without rotation the heading holds and the reference stays on the circle too (a
+    # constant body twist would leave it along the tangent: 89 mm over this tail)
+    fixed = planner.plan({"task": {"type": "circle", "radius": 0.65, "speed": 1.0,
+                                    "rotate": False}})
+    ref = Reference(fixed, 0.0, mpc.rest_tail(fixed))
+    P = fixed.pose[:, :2]
+    cx, cy, c = np.linalg.lstsq(np.c_[2 * P, np.ones(len(P))], (P**2).sum(1), rcond=None)[0]
+    pose, xi = ref.states(fixed.duration + np.linspace(0.0, ref.tail + 0.5, 200))
+    r = np.hypot(pose[:, 0] - cx, pose[:, 1] - cy)  # the plan ends 0.11 mm off its circle
+    assert abs(r[0] - 0.65) < 2e-4
+    np.testing.assert_allclose(r, r[0], atol=5e-5)
+    np.testing.assert_allclose(pose[:, 2], fixed.pose[-1, 2], atol=5e-4)  # ends at -1 mrad/s
+    assert np.linalg.norm(xi[-1]) == 0.0
+    # a pose task ends at rest: no tail, and the reference holds the end
+    still = planner.plan({"task": {"type": "pose", "goal": [0.5, 0.2, 0.3]}})
+    assert mpc.rest_tail(still) == 0.0
+    with pytest.raises(ValueError, match="tail"):
+        Reference(traj, 0.0, -1.0)
+
+
 def test_the_tick_fills_the_qp_as_the_layout_says(robot, response, planner):
     """The scattered Jacobians (``QpLayout.A_data``) are the listed entries in OSQP's order,
     and the cached P data is the layout's for the tick's terminal cost."""

@@ -484,7 +484,7 @@ def test_forged_status_and_foreign_cancel_leave_the_run_alone(secured, robot):
     assert report.final["state"] == truth["state"], (report.final, truth)
     assert report.final.get("reason", "") == truth.get("reason", "") != "forged"
     assert report.final["rms_position_error"] == truth["rms_position_error"]
-    assert report.trajectory.duration - report.final["t"] < 0.05  # it ran to its end
+    assert report.duration - report.final["t"] < 0.05  # it ran to its end
     assert cancel_answers == []  # no MPC answered them: the router never delivered them
 
 

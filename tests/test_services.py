@@ -65,7 +65,7 @@ def test_two_robots_at_once_without_cross_talk(deployment, client_session, robot
     # own run (a busy machine skips ticks, never adds them; the other MPC's would double it)
     for rid, report in reports.items():
         got = stats(client_session, Keys(rid), "plant")["accepted"].get("setpoint", 0)
-        expected = report.trajectory.duration / 0.02
+        expected = report.duration / 0.02  # the run's: the plan's and its tail's to rest
         assert 0 < got - before[rid] <= expected + 15
 
 
@@ -272,6 +272,43 @@ def test_a_cancel_names_its_run_and_cancels_no_other(deployment, client_session,
     assert seen["other"] == {"version": 1, "run": None, "accepted": True, "cancelled": False}
     assert seen["own"]["run"] == report.run and seen["own"]["cancelled"] is True
     assert report.final["state"] == "aborted" and report.final["reason"] == "cancelled"
+
+
+def test_a_plan_that_ends_moving_runs_on_to_rest(deployment, client_session, robot):
+    """Part 3 of issue 24 over Zenoh: a line of the ``track`` objective ends at its speed;
+    the TrackReply's duration is the plan's and its tail's (``tail``, extension), the run's
+    path (``run/plan``) goes on to rest, and the robot's own path follows it past the plan's
+    end (untracked, the stop at the run's end braked it within 0.18 m of the 1 m/s circle's
+    end; the tail of this 0.5 m/s line is 0.09 m long)."""
+    from omniwheel.bridge.transport.net import first_reply
+
+    keys = Keys("r1")
+    seen = {}
+
+    def on_start(reply):
+        seen["reply"] = reply
+        answer = first_reply(client_session, keys.run_plan, None, 5.0)
+        seen["plan"] = json.loads(answer.ok.payload.to_bytes())
+
+    line = {"task": {"type": "line", "heading_deg": 0, "speed": 0.5, "duration": 1.0},
+            "objective": "track"}
+    report = track(client_session, keys, line, robot.n_wheels, on_start=on_start, robot=robot)
+    assert_honest(report.final)
+    traj, reply, plan = report.trajectory, seen["reply"], seen["plan"]
+    assert np.hypot(*traj.velocity[-1, :2]) > 0.45  # the plan ends at speed
+    assert reply["tail"] > 0.05
+    assert reply["duration"] == pytest.approx(traj.duration + reply["tail"], abs=1e-9)
+    assert plan["run"] == report.run and plan["t"][-1] == pytest.approx(reply["duration"])
+    phi, (v1, v2) = traj.pose[-1, 2], traj.velocity[-1, :2]
+    along = np.array([np.cos(phi) * v1 - np.sin(phi) * v2, np.sin(phi) * v1 + np.cos(phi) * v2])
+    along /= np.linalg.norm(along)  # the direction the plan ends moving in (world)
+    ahead = (np.array(plan["pose"])[-1, :2] - traj.pose[-1, :2]) @ along
+    assert ahead == pytest.approx(0.5 * np.hypot(v1, v2) * reply["tail"], rel=0.05)
+    if report.final["state"] != "aborted":
+        # the robot went on along the line past the plan's end, as the tail does
+        past = report.path[report.path_t > report.t0 + traj.duration]
+        assert (past[-1, :2] - traj.pose[-1, :2]) @ along > 0.6 * ahead
+        assert report.path_t[-1] >= report.t0 + reply["duration"] - 1e-9
 
 
 def test_the_mpc_keeps_each_runs_tick_times_by_stage(deployment, client_session, robot):

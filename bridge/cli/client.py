@@ -89,10 +89,11 @@ def cmd_track(args) -> int:
         wait_for_services(session, keys, ("plant", "mpc", "planner"), args.wait, stop)
         if args.detach:
             reply, traj = start_detached(session, keys, request, robot.n_wheels, tolerances)
+            lasts = float(reply.get("duration") or traj.duration)  # with its tail to rest
             doc = {"run": reply["run"], "state": "tracking", "detached": True,
-                   "duration": traj.duration}
+                   "duration": lasts}
             print(json.dumps(doc) if args.json else
-                  f"run {reply['run']} started, detached ({traj.duration:.2f} s): it goes on "
+                  f"run {reply['run']} started, detached ({lasts:.2f} s): it goes on "
                   f"without this client; stop it with `omniwheel cancel --id {args.id}`")
             return ExitCode.OK
         if args.record:
@@ -140,7 +141,7 @@ def _print_outcome(args, report) -> None:
     if args.json:
         doc = f if report.cancelled else {
             "run": report.run, "state": f.get("state"), "reason": f.get("reason", ""),
-            "duration": report.trajectory.duration,
+            "duration": report.duration,
             "rms_position_error": f.get("rms_position_error"),
             "max_heading_error": f.get("max_heading_error")}
         print(json.dumps(doc))

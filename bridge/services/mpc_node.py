@@ -49,6 +49,7 @@ from omniwheel.mpc.controller import SINGLE_TTL, Mpc, MpcSettings
 from omniwheel.bridge.wire.messages import (CLIENT_TOKEN, TrackReplyMessage, TrackRequestMessage,
                                        TrackStatusMessage, decode_track_request,
                                        tolerances_of, wire_doc)
+from omniwheel.mpc.reference import Reference
 from omniwheel.mpc.tracking import RunState, StateGate, TrackRun
 from omniwheel.plant.robot import Robot
 from omniwheel.planner import PlanError, Trajectory, parse_request
@@ -147,7 +148,7 @@ class MpcNode:
             f"{self.keys.prefix}/{self.keys.robot_id}/alive/*", self._on_liveliness, history=True)
         self._track_q = session.declare_queryable(self.keys.track, self._on_track)
         self._stats_q = session.declare_queryable(self.keys.stats("mpc"), self._on_stats)
-        self._run_plan: tuple[str, float, Trajectory] | None = None  # (run, t0, plan)
+        self._run_plan: tuple[str, float, Reference] | None = None  # (run, t0, reference)
         self._plan_q = session.declare_queryable(self.keys.run_plan, self._on_run_plan)
         self._token = session.liveliness().declare_token(self.keys.alive("mpc"))
         self._control = threading.Thread(target=self._control_loop, name="mpc-control",
@@ -212,9 +213,9 @@ class MpcNode:
             active = self._run_plan if self._run is not None else None
         doc: dict = {"version": 1, "run": None}
         if active is not None:
-            run, t0, traj = active
-            doc = {"version": 1, "run": run, "t0": t0, "t": traj.t.tolist(),
-                   "pose": traj.pose.tolist()}
+            run, t0, reference = active
+            t, pose = reference.path()
+            doc = {"version": 1, "run": run, "t0": t0, "t": t.tolist(), "pose": pose.tolist()}
         reply_json(query, self.keys.run_plan, doc)
 
     def _on_track(self, query) -> None:
@@ -341,8 +342,9 @@ class MpcNode:
                                                "is gone) before its run started", "client")
         run_id = uuid.uuid4().hex[:12]
         t0 = self._start(run_id, traj, prepared, tolerances, owner)
+        reference = prepared[0]
         reply_json(query, self.keys.track, wire_doc(TrackReplyMessage(
-            1, run_id, True, duration=traj.duration, t0=t0)))
+            1, run_id, True, duration=reference.end, t0=t0, tail=reference.tail)))
 
     def _plan(self, plan: dict, state) -> Trajectory:
         if not isinstance(plan, dict):
@@ -401,8 +403,8 @@ class MpcNode:
             lim = self.mpc.wheel_limit
             self.mpc.install(prepared, t0)
             self.mpc.reset(last_sent=np.clip(latest.wheel_speed, -lim, lim))
-            self._run = TrackRun(run_id, traj.duration, t0, tolerances)
-            self._run_plan = (run_id, t0, traj)
+            self._run = TrackRun(run_id, prepared[0].end, t0, tolerances)
+            self._run_plan = (run_id, t0, prepared[0])
             self._owner = owner
             self._last_send = None
             self._loop_wall = time.monotonic()

@@ -63,8 +63,9 @@ class TrackReplyMessage(Struct):
     version: Literal[1]
     run: Optional[str]
     accepted: bool
-    duration: Optional[float] = None  # s
+    duration: Optional[float] = None  # s, of the run: the plan and its tail to rest
     t0: Optional[float] = None  # extension: robot-clock start of the run, s
+    tail: Optional[float] = None  # extension: s of the run past the plan's end, to rest
     cancelled: Optional[bool] = None  # extension: the reply to a cancel
 
 
