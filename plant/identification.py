@@ -72,6 +72,9 @@ MIN_MOTION = 1e-3
 #: BENCHMARKS.md, issue 22); a longer recording is fitted on runs of :data:`FIT_RUN`
 #: consecutive states spread evenly over all of it (``omniwheel identify`` says how many)
 MAX_FIT_STATES = 20_000
+#: weight of the anchor's row (the wheels' mean torque constant held at the file's) against
+#: the weighted residuals, each of about unit size
+ANCHOR_WEIGHT = 1e3
 FIT_RUN = 500
 #: magnitudes past which a sample is not a measurement of a robot (m/s or rad/s, rad/s, A)
 PLAUSIBLE = {"velocity": 100.0, "wheel_speed": 1e4, "wheel_current": 1e3}
@@ -161,15 +164,16 @@ class Fit:
 
 
 _GROUPS = ("rotor_inertia", "torque_constant", "friction_coulomb", "friction_viscous",
-           "radius_scale")
+           "radius_scale", "body_mass", "body_inertia")
 _PER_WHEEL_ALWAYS = {"radius_scale"}
+_ONE_ALWAYS = {"rotor_inertia", "body_mass", "body_inertia"}
 
 
 def _layout(n: int, per_wheel: bool) -> dict[str, slice]:
     """Where each group of parameters sits in the parameter vector."""
     out, start = {}, 0
     for group in _GROUPS:
-        size = n if group in _PER_WHEEL_ALWAYS or (per_wheel and group != "rotor_inertia") \
+        size = n if group in _PER_WHEEL_ALWAYS or (per_wheel and group not in _ONE_ALWAYS) \
             else 1
         out[group] = slice(start, start + size)
         start += size
@@ -186,7 +190,8 @@ def parameter_names(n: int, per_wheel: bool = True) -> list[str]:
 
 
 _UNITS = {"rotor_inertia": "kg m^2", "torque_constant": "N m/A", "friction_coulomb": "N m",
-          "friction_viscous": "N m s/rad", "radius_scale": ""}
+          "friction_viscous": "N m s/rad", "radius_scale": "", "body_mass": "kg",
+          "body_inertia": "kg m^2"}
 
 
 def _group_values(robot: Robot, typical: bool = False) -> dict[str, np.ndarray]:
@@ -197,7 +202,8 @@ def _group_values(robot: Robot, typical: bool = False) -> dict[str, np.ndarray]:
     values = {"rotor_inertia": robot.rotor_inertias,
               "torque_constant": robot.motor_parameters.torque_constant,
               "friction_coulomb": coulomb, "friction_viscous": viscous,
-              "radius_scale": np.ones(n)}
+              "radius_scale": np.ones(n), "body_mass": np.array([robot.body.mass]),
+              "body_inertia": np.array([robot.body.inertia])}
     if typical:
         defaults = {"rotor_inertia": 6e-6, "torque_constant": 0.01,
                     "friction_coulomb": 0.045, "friction_viscous": 0.00125}
@@ -244,8 +250,9 @@ class _Residuals:
         current = ca.SX.sym("current", n)
         psi_dot = model.wheel_speeds(xi, scale)
         tau = gain * current - friction_torque(psi_dot, coulomb, viscous, smoothing, CASADI)
+        body = (theta[layout["body_mass"]], theta[layout["body_inertia"]])
         rate = ca.Function("rate", [xi, current, theta],
-                           [model.dynamics(xi, tau, inertia, scale)])
+                           [model.dynamics(xi, tau, inertia, scale, body)])
 
         # one interval: from xi_0 over h with the interval's mean current (the torque is
         # linear in the current, so its mean is what moves the robot)
@@ -290,7 +297,7 @@ class _Residuals:
 
 
 def identify(robot: Robot, data: Measurements, *, max_iter: int = 50,
-             fix_radius: bool = False, per_wheel: bool = True) -> Fit:
+             fix_radius: bool = False, per_wheel: bool = True, fix_body: bool = False) -> Fit:
     """Fit the parameters of ``robot`` (its values are the starting point) to ``data``.
 
     ``per_wheel``: a torque constant and a friction per wheel (motors and gearboxes differ
@@ -310,24 +317,30 @@ def identify(robot: Robot, data: Measurements, *, max_iter: int = 50,
     if fix_radius:
         free[layout["radius_scale"]] = False
         notes.append("radii fixed at the robot file's (fix_radius)")
+    if fix_body:
+        free[layout["body_mass"]] = free[layout["body_inertia"]] = False
+        notes.append("the platform's mass and inertia fixed at the robot file's (fix_body)")
     res = _Residuals(robot, layout)
     res._keep = keep
     Hk = H[keep]
     scales = _vector(robot, layout, typical=True)  # the solver works on theta / scales
     theta = scales.copy()  # from the robot file's values (typical ones where it has 0)
+    anchor = None if fix_body else (layout["torque_constant"], float(np.mean(
+        theta[layout["torque_constant"]])), ANCHOR_WEIGHT)
 
     weights = np.ones(2)
     iterations = 0
     for stage in range(2):  # a fit, then the fit weighted by the first one's residual RMS
         theta, it = _levenberg_marquardt(res, theta, (X, W, I, Hk), free, scales, weights,
-                                         max_iter)
+                                         max_iter, anchor)
         iterations += it
         r_k, _, r_d, _, _, _ = res.evaluate(theta, (X, W, I, Hk))
         rms = np.array([np.sqrt(np.mean(r_k**2)), np.sqrt(np.mean(r_d**2))])
         weights = 1.0 / np.maximum(rms, 1e-12)
 
     r_k, J_k, r_d, J_d, psi, end = res.evaluate(theta, (X, W, I, Hk))
-    std = _standard_deviations(theta, scales, free, names, weights, (r_k, J_k, r_d, J_d))
+    std = _standard_deviations(theta, scales, free, names, weights, (r_k, J_k, r_d, J_d),
+                               anchor)
     ci = np.zeros(len(names))
     ci[free] = 1.96 * std
     nominal = _vector(robot, layout)
@@ -404,12 +417,14 @@ def _checked(robot: Robot, data: Measurements, fix_radius: bool):
     return t, X, W, I
 
 
-def _standard_deviations(theta, scales, free, names, weights, residuals) -> np.ndarray:
+def _standard_deviations(theta, scales, free, names, weights, residuals,
+                         anchor=None) -> np.ndarray:
     """Each free parameter's standard deviation from the weighted fit's Jacobian, or an
     IdentificationError naming the parameters the recording does not determine."""
     r_k, J_k, r_d, J_d = residuals
     J = np.vstack([weights[0] * J_k, weights[1] * J_d])[:, free] * scales[free]
     r = np.r_[weights[0] * r_k.ravel(), weights[1] * r_d.ravel()]
+    r, J = _anchored(r, J, theta, free, scales, anchor)
     dof = max(1, r.size - int(free.sum()))
     s2 = float(r @ r) / dof
     u, sv, vt = np.linalg.svd(J, full_matrices=False)
@@ -456,7 +471,19 @@ def _simulated(res, theta, t, X, I, window):
     return out
 
 
-def _levenberg_marquardt(res, theta, data, free, scales, weights, max_iter):
+def _anchored(r, J, theta, free, scales, anchor):
+    """The residuals and Jacobian with the anchor's row: ``anchor`` = (slice of the torque
+    constants, the file's mean, weight), or None."""
+    if anchor is None:
+        return r, J
+    rows, mean, weight = anchor
+    row = np.zeros(theta.size)
+    row[rows] = weight / (mean * (rows.stop - rows.start))
+    return (np.r_[r, weight * (np.mean(theta[rows]) / mean - 1.0)],
+            np.vstack([J, (row * scales)[free]]))
+
+
+def _levenberg_marquardt(res, theta, data, free, scales, weights, max_iter, anchor=None):
     """Minimise the weighted squared residuals over the free parameters (scaled)."""
     theta = theta.copy()
     damping = 1e-3
@@ -465,7 +492,7 @@ def _levenberg_marquardt(res, theta, data, free, scales, weights, max_iter):
         r_k, J_k, r_d, J_d, _, _ = res.evaluate(th, data)
         r = np.r_[weights[0] * r_k.ravel(), weights[1] * r_d.ravel()]
         J = np.vstack([weights[0] * J_k, weights[1] * J_d])[:, free] * scales[free]
-        return r, J
+        return _anchored(r, J, th, free, scales, anchor)
 
     r, J = cost_and_jac(theta)
     cost = float(r @ r)
@@ -527,6 +554,8 @@ def fitted_robot(robot: Robot, groups: dict[str, np.ndarray]) -> Robot:
     return dataclasses.replace(
         robot,
         name=f"{robot.name}-fitted",
+        body=dataclasses.replace(robot.body, mass=mean.get("body_mass", robot.body.mass),
+                                 inertia=mean.get("body_inertia", robot.body.inertia)),
         motor=dataclasses.replace(motor, rotor_inertia=mean["rotor_inertia"],
                                   torque_constant=mean["torque_constant"],
                                   back_emf_constant=shared_ratio * mean["torque_constant"]),

@@ -169,12 +169,29 @@ class Model:
 
     # ------------------------------------------------------------------ eq. 5
 
-    def _eq5_terms(self, sh, inertia):
+    def _body(self, body):
+        """Total mass [kg], centre of mass (2,) [m] and moment of inertia about O [kg m^2]:
+        the robot file's, or of the platform's mass and inertia ``body`` = (m_0, I_0)
+        (numbers or CasADi symbols: identification fits them) with the file's wheels."""
+        if body is None:
+            return self.mass, ca.DM(self.com), self.rotational_inertia
+        m0, i0 = body
+        w = self.robot.wheels
+        wheels_mass = sum(wi.mass for wi in w)
+        moment = sum(wi.mass * ca.DM(r) for wi, r in zip(w, self._r))
+        mass = m0 + wheels_mass
+        com = (m0 * ca.DM(self.robot.body.com) + moment) / mass
+        inertia = i0 + sum(wi.mass * float(r @ r) + wi.diametral_inertia
+                           for wi, r in zip(w, self._r))
+        return mass, com, inertia
+
+    def _eq5_terms(self, sh, inertia, i_hat=None):
         """Gamma (2x2), m R (2,), I_hat: the wheel-inertia terms of eq. 5, from each wheel's
-        ``s_i h_i`` [m] and axial inertia ``I_i`` [kg m^2] (numbers, or CasADi symbols)."""
+        ``s_i h_i`` [m] and axial inertia ``I_i`` [kg m^2] (numbers, or CasADi symbols), on
+        top of the moment of inertia ``i_hat`` (default the robot's, no wheel spin)."""
         gamma = ca.DM.zeros(2, 2)
         m_R = ca.DM.zeros(2)
-        i_hat = self.rotational_inertia
+        i_hat = self.rotational_inertia if i_hat is None else i_hat
         for r, alpha, sh_i, inertia_i in zip(self._r, self._alpha, sh, inertia):
             weight = inertia_i / sh_i**2  # I_i / (s_i^2 h_i^2), h_i squared (see module doc)
             jr_alpha = float((J @ r) @ alpha)
@@ -183,15 +200,17 @@ class Model:
             i_hat = i_hat + weight * jr_alpha**2
         return gamma, m_R, i_hat
 
-    def mass_matrix_of(self, wheel_inertia=None, radius_scale=None):
+    def mass_matrix_of(self, wheel_inertia=None, radius_scale=None, body=None):
         """Eq. 5's mass matrix (3, 3) [kg, kg m, kg m^2] with the wheels' axial inertias
-        ``wheel_inertia`` (n,) [kg m^2, rotor reflected included] and radius scales (each
-        optional, numbers or CasADi symbols): a CasADi matrix."""
+        ``wheel_inertia`` (n,) [kg m^2, rotor reflected included], radius scales and the
+        platform's mass and inertia ``body`` = (m_0, I_0) (each optional, numbers or CasADi
+        symbols): a CasADi matrix."""
         inertia = self._inertia if wheel_inertia is None else [
             wheel_inertia[i] for i in range(self.n)]
-        gamma, m_R, i_hat = self._eq5_terms(self._scaled_sh(radius_scale), inertia)
-        coupling = self.mass * ca.DM(J @ self.com) + m_R  # m (J r_c + R)
-        return ca.blockcat([[gamma + self.mass * ca.DM.eye(2), coupling],
+        mass, com, base = self._body(body)
+        gamma, m_R, i_hat = self._eq5_terms(self._scaled_sh(radius_scale), inertia, base)
+        coupling = mass * (ca.DM(J) @ com) + m_R  # m (J r_c + R)
+        return ca.blockcat([[gamma + mass * ca.DM.eye(2), coupling],
                             [coupling.T, i_hat]])
 
     @cached_property
@@ -203,17 +222,17 @@ class Model:
     def _mass_matrix_inverse(self) -> np.ndarray:
         return np.linalg.inv(self.mass_matrix)
 
-    def dynamics(self, xi, tau, wheel_inertia=None, radius_scale=None):
+    def dynamics(self, xi, tau, wheel_inertia=None, radius_scale=None, body=None):
         """Eq. 5: xi_dot, shape (3,), from xi and the wheel axle torques tau [N m], shape (n,).
 
-        ``wheel_inertia`` (n,) [kg m^2] and ``radius_scale`` (n,), optional and possibly
-        symbolic, replace the robot file's wheel inertias (rotor included) and radii: the
-        same equations with other parameters (identification fits them). Without them the
-        mass matrix is the constant :attr:`mass_matrix`, inverted once."""
+        ``wheel_inertia`` (n,) [kg m^2], ``radius_scale`` (n,) and ``body`` (the platform's
+        mass m_0 [kg] and inertia I_0 [kg m^2]), optional and possibly symbolic, replace the
+        robot file's wheel inertias (rotor included), radii and platform: the same equations
+        with other parameters (identification fits them). Without them the mass matrix is
+        the constant :attr:`mass_matrix`, inverted once."""
         v = xi[0:2]
         omega = xi[2]
-        m = self.mass
-        rc = ca.DM(self.com)
+        m, rc, _ = self._body(body)
         Jm = ca.DM(J)
         # Right-hand sides: -sum mu_i alpha_i and -sum mu_i (J r_i, alpha_i), mu_i = M_i/(s_i h_i)
         force = ca.DM.zeros(2)
@@ -227,9 +246,9 @@ class Model:
         bias_v = m * omega * (Jm @ (v + omega * (Jm @ rc)))
         bias_omega = m * omega * ca.dot(v, rc)
         rhs = ca.vertcat(force - bias_v, moment - bias_omega)
-        if wheel_inertia is None and radius_scale is None:
+        if wheel_inertia is None and radius_scale is None and body is None:
             return ca.DM(self._mass_matrix_inverse) @ rhs
-        return ca.solve(self.mass_matrix_of(wheel_inertia, radius_scale), rhs)
+        return ca.solve(self.mass_matrix_of(wheel_inertia, radius_scale, body), rhs)
 
     def wheel_acceleration_limit(self, torque) -> float:
         """Largest wheel acceleration [rad/s^2] that ``torque`` [N m] on every wheel (one, or

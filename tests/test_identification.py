@@ -43,7 +43,8 @@ def truth_of(nominal, true, seed):
     """The true value of every fitted parameter (per wheel, as the plant of ``seed`` draws
     them)."""
     p = draw_parameters(true, "realistic", seed)
-    out = {"rotor_inertia": true.motor.rotor_inertia}
+    out = {"rotor_inertia": true.motor.rotor_inertia, "body_mass": true.body.mass,
+           "body_inertia": true.body.inertia}
     for k in range(nominal.n_wheels):
         out[f"torque_constant_{k + 1}"] = p[1, k]
         out[f"friction_coulomb_{k + 1}"] = p[2, k]
@@ -203,7 +204,7 @@ def test_refuses_what_it_cannot_fit(robot, manoeuvre):
         data, velocity=np.linalg.lstsq(K, data.wheel_speed.T, rcond=None)[0].T)
     with pytest.raises(IdentificationError, match="odometry"):
         identify(robot, odometry)
-    with pytest.raises(IdentificationError, match="does not determine rotor_inertia"):
+    with pytest.raises(IdentificationError, match="does not determine .*body_mass"):
         identify(robot, odometry, fix_radius=True)
     # a robot standing still for 10 s: nothing is excited
     k = 1000

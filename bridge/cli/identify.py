@@ -165,7 +165,8 @@ def _fit(args) -> int:
                          f"robot file has {robot.n_wheels} wheels", "robot")
     t0 = time.perf_counter()
     try:
-        fit = identify(robot, data, per_wheel=not args.common, fix_radius=args.fix_radius)
+        fit = identify(robot, data, per_wheel=not args.common, fix_radius=args.fix_radius,
+                       fix_body=args.fix_body)
     except IdentificationError as exc:
         raise UsageError(str(exc), "file") from None
     elapsed = time.perf_counter() - t0
@@ -217,8 +218,8 @@ def register(sub, parser_class) -> None:
         description="identify excite --record FILE.mcap: plan an excitation manoeuvre from "
                     "where the robot stands (at rest), track it over Zenoh and record it. "
                     "identify FILE.mcap --out FILE.toml: fit rotor inertia, torque constants, "
-                    "friction and wheel radii to a recording (docs/identification.md) and "
-                    "write the fitted robot file.")
+                    "friction, wheel radii and the platform's mass and inertia to a recording "
+                    "(docs/identification.md) and write the fitted robot file.")
     ident.add_argument("target", metavar="excite|FILE.mcap",
                        help="'excite' to record an excitation run, or a recording to fit")
     add_robot(ident)
@@ -231,6 +232,10 @@ def register(sub, parser_class) -> None:
     ident.add_argument("--fix-radius", action="store_true",
                        help="keep the file's wheel radii (velocities from odometry carry "
                             "nothing on them)")
+    ident.add_argument("--fix-body", action="store_true",
+                       help="keep the file's platform mass and inertia (a robot weighed) and "
+                            "fit the torque constants' scale instead (default: the wheels' mean "
+                            "torque constant is the file's, the platform is fitted)")
     ident.add_argument("--record", metavar="FILE.mcap",
                        help="excite: the recording to write")
     ident.add_argument("--id", type=robot_id, default="r1", help="excite: robot id (default r1)")
