@@ -47,7 +47,7 @@ from omniwheel.plant.watchdog import Setpoint
 from omniwheel.mpc.tick_function import TickAssembly
 from omniwheel.mpc.wheel_response import WheelResponse, identify_wheel_response
 from omniwheel.mpc.prediction import NX, PredictionModel
-from omniwheel.mpc.qp import QpLayout
+from omniwheel.mpc.qp import EnvelopeRows, QpLayout
 from omniwheel.mpc.reference import Reference
 from omniwheel.planner.trajectory import Trajectory
 from omniwheel.plant.angles import wrap_angle
@@ -85,6 +85,10 @@ class MpcSettings:
     observer_gain : share of each one-period velocity prediction error added to the
         disturbance estimate (0: no offset-free action)
     max_disturbance : bound on the estimate [m/s, m/s, rad/s]
+    envelope_weight : the soft torque-speed envelope (issue 24 part 2, docs/mpc.md): the
+        linear cost per N m of a stage's slack beyond each wheel's envelope (0: no envelope
+        rows, the QP as before); envelope_quadratic its quadratic cost per (N m)^2;
+        envelope_supply the share of the supply voltage the envelope allows
 
     eps_abs, eps_rel, max_iter, time_limit : OSQP (time_limit in s; 0: none)
     """
@@ -107,6 +111,9 @@ class MpcSettings:
     rho: float = 1.0
     observer_gain: float = 0.2
     max_disturbance: tuple = (0.3, 0.3, 1.5)
+    envelope_weight: float = 0.0
+    envelope_quadratic: float = 1e3
+    envelope_supply: float = 1.0
 
     def __post_init__(self):
         if not (isinstance(self.horizon, int) and self.horizon >= 2):
@@ -174,7 +181,7 @@ class Mpc:
         self.Q = np.diag([s.position_weight, s.position_weight, s.heading_weight,
                           s.velocity_weight, s.velocity_weight, s.velocity_weight, 0, 0, 0])
         self.R = s.setpoint_weight * np.eye(self.n) + s.consistency_weight * self.null
-        self.qp = QpLayout(self.N, self.n, self.Q, self.R)
+        self.qp = QpLayout(self.N, self.n, self.Q, self.R, self._envelope_rows())
         self.nz, self.m = self.qp.nz, self.qp.m
         self.solver = self.qp.osqp(s)
         self._bind_linearise()
@@ -227,6 +234,25 @@ class Mpc:
         """Largest setpoint change per period the motors can follow: the wheel acceleration
         of the stop policy (:attr:`Model.stop_deceleration`)."""
         return model_for(self.robot).stop_deceleration * self.settings.dt
+
+    def _envelope_rows(self) -> EnvelopeRows | None:
+        """The QP's soft envelope (``qp.EnvelopeRows``) of each wheel's own limits, or None
+        when ``envelope_weight`` is 0: the torque of a stage's body acceleration and its
+        wheels' back-EMF share at the stage's mean speed, ``|tau + k psi| <= E``."""
+        s = self.settings
+        if s.envelope_weight <= 0:
+            return None
+        from omniwheel.planner.limits import limits_for
+
+        model = model_for(self.robot)
+        K, M = self.K, model.mass_matrix
+        torque = K @ np.linalg.inv(K.T @ K)  # least-norm wheel torques of K' tau = M xi_dot
+        lim = limits_for(self.robot, None, s.envelope_supply)
+        slope = np.diag(lim.envelope_slope) @ K
+        accel = torque @ M / s.dt
+        null = np.linalg.svd(K.T)[2][3:].T  # (n, n - 3): K' null = 0
+        return EnvelopeRows(accel + 0.5 * slope, -accel + 0.5 * slope, torque,
+                            lim.torque_envelope, null, s.envelope_weight, s.envelope_quadratic)
 
     def rest_tail(self, trajectory: Trajectory) -> float:
         """s the run of ``trajectory`` goes on past its end to come to rest, tracked: 0 for a
@@ -427,7 +453,7 @@ class Mpc:
         ok = bool(result.info.status_val in _ACCEPTED and z is not None
                   and np.all(np.isfinite(z)))
         if ok:
-            r_abs = r_ref + z[6 * N:].reshape(N, n)
+            r_abs = r_ref + z[6 * N:6 * N + n * N].reshape(N, n)
             ok = self._inside_limits(r_abs, last)
             if not ok:
                 status = f"{status} (outside the limits)"
@@ -503,9 +529,17 @@ class Mpc:
         dx = z[:6 * N].reshape(N, 6)
         np.subtract(prev["x"][1:], x_ref[1:N, :6], out=dx[:N - 1])
         np.subtract(prev["x"][-1], x_ref[N, :6], out=dx[N - 1])
-        dr = z[6 * N:].reshape(N, n)
+        dr = z[6 * N:6 * N + n * N].reshape(N, n)
         np.subtract(prev["r"][1:], r_ref[:N - 1], out=dr[:N - 1])
         np.subtract(prev["r"][-1], r_ref[N - 1], out=dr[N - 1])
+        qp = self.qp
+        if qp.ns:  # the envelope's slacks and internal torques, shifted likewise
+            start = 6 * N + n * N
+            for size, width in ((qp.ns, 1), (qp.nl, qp.nl // N)):
+                was = prev["z"][start:start + size].reshape(N, width)
+                now = z[start:start + size].reshape(N, width)
+                now[:-1], now[-1] = was[1:], was[-1]
+                start += size
         self.solver.warm_start(x=z, y=prev["y"])
 
     def _failure(self, t, reason, status, t_start, iterations, timings=None) -> MpcTick:

@@ -14,7 +14,27 @@ from omniwheel.mpc.prediction import NX
 if TYPE_CHECKING:
     from omniwheel.mpc.controller import MpcSettings
 
-__all__ = ["QpLayout"]
+__all__ = ["EnvelopeRows", "QpLayout"]
+
+
+class EnvelopeRows:
+    """The soft torque-speed envelope of the MPC's QP (issue 24 part 2): per stage ``j``
+    and wheel ``i``, the net wheel torque the predicted motion needs and the wheel's back-EMF
+    share, ``row = a xi_{j+1} + b xi_j + bias_j``, kept in ``[-E, E]`` up to the stage's
+    slack ``s_j >= 0`` (cost ``linear s + quadratic s^2``).
+
+    a, b : (n, 3); bound : (n,) [N m]; the torque of a body acceleration is the least-norm
+    wheel torques of eq. 5 (``K (K'K)^-1 (M xi_dot + bias)``) plus any internal torque
+    ``null @ lambda_j`` (``null``: (n, n - 3), the torques that move nothing, ``K' null =
+    0``; ``lambda_j`` a variable of the stage): the motion is asked only if some torques
+    within every wheel's envelope give it, as the planner's time-optimal plans squeeze the
+    wheels against one another to use every envelope at once."""
+
+    def __init__(self, a: np.ndarray, b: np.ndarray, torque: np.ndarray, bound: np.ndarray,
+                 null: np.ndarray, linear: float, quadratic: float, internal: float = 1e-3):
+        self.a, self.b, self.torque = np.asarray(a, float), np.asarray(b, float), torque
+        self.bound, self.null = np.asarray(bound, float), np.asarray(null, float)
+        self.linear, self.quadratic, self.internal = float(linear), float(quadratic), internal
 
 
 class QpLayout:
@@ -28,11 +48,18 @@ class QpLayout:
     values of a tick are one gather away from OSQP's CSC data.
     """
 
-    def __init__(self, N: int, n: int, Q: np.ndarray, R: np.ndarray):
+    def __init__(self, N: int, n: int, Q: np.ndarray, R: np.ndarray,
+                 envelope: "EnvelopeRows | None" = None):
         self.N, self.n = N, n
         S = 6
         nx, nu = S * N, n * N
-        self.nz = nx + nu
+        self.envelope = envelope
+        # per stage: a slack softening its rows, and the internal (null-space) torque the
+        # wheels may add to the least-norm torques of its acceleration
+        ns = N if envelope is not None else 0
+        nl = N * envelope.null.shape[1] if envelope is not None else 0
+        self.nz = nx + nu + ns + nl
+        self.ns, self.nl = ns, nl
         rows, cols = [], []
 
         def block(r0, c0, h, w):
@@ -59,8 +86,12 @@ class QpLayout:
         cols.append(nx + np.arange(nu - n))
         self.m = m_rate + nu
         self.m_dyn, self.m_rate = m_dyn, m_rate
+        fixed = [np.ones(nu), np.ones(nu), -np.ones(nu - n)]
+        if envelope is not None:
+            self.m_env = self.m
+            fixed += self._envelope_pattern(envelope, rows, cols, nx + nu)
         self.A_perm, self.A_indices, self.A_indptr = _pattern(rows, cols, self.m, self.nz)
-        self._A_fixed = np.concatenate([np.ones(nu), np.ones(nu), -np.ones(nu - n)])
+        self._A_fixed = np.concatenate(fixed)
         # where each listed entry lands in OSQP's data: a tick scatters the Jacobians there
         where = np.empty_like(self.A_perm)
         where[self.A_perm] = np.arange(self.A_perm.size)
@@ -69,7 +100,13 @@ class QpLayout:
         self._A_base = np.empty(self.A_perm.size)
         self._A_base[where[:S * N]] = 1.0
         self._A_base[where[sizes[-1]:]] = self._A_fixed
+        self._cost_pattern(Q, R)
 
+    def _cost_pattern(self, Q: np.ndarray, R: np.ndarray) -> None:
+        """P's pattern: the stage costs, the terminal block, the setpoints' and the
+        envelope's variables'."""
+        N, n, S, envelope = self.N, self.n, 6, self.envelope
+        nx, nu, ns, nl = S * N, n * N, self.ns, self.nl
         # cost J = sum dX'Q dX + [dX_N, xi_N-1]' P_N [..] + sum dr'R dr + 2 g'z; OSQP minimises
         # 1/2 z'Pz + q'z, so its P is twice ours. The terminal block (9x9, from the Riccati
         # equation of the 9-state model) owns the velocity diagonal of dX_N-1 as well.
@@ -96,7 +133,46 @@ class QpLayout:
             prow.append(nx + n * j + ru)
             pcol.append(nx + n * j + cu)
         self._P_R = np.tile(2 * R[ru, cu], N)
+        if envelope is not None:  # the slacks' quadratic cost, the internal torques' tiny one
+            prow.append(nx + nu + np.arange(ns + nl))
+            pcol.append(nx + nu + np.arange(ns + nl))
+            self._P_R = np.r_[self._P_R, np.full(ns, 2 * envelope.quadratic),
+                              np.full(nl, 2 * envelope.internal)]
         self.P_perm, self.P_indices, self.P_indptr = _pattern(prow, pcol, self.nz, self.nz)
+
+    def _envelope_pattern(self, env: "EnvelopeRows", rows: list, cols: list,
+                          slack0: int) -> list[np.ndarray]:
+        """Append the envelope rows' entries (each stage's upper rows, then its lower rows,
+        then the slacks' bounds) to ``rows``/``cols``; returns their constant values."""
+        N, n, S = self.N, self.n, 6
+        values = []
+        r0 = self.m
+        null = env.null  # (n, n - 3)
+        k = null.shape[1]
+        internal0 = slack0 + N
+        for j in range(N):
+            for side in (-1.0, 1.0):  # upper rows: row - s <= ..; lower rows: row + s >= ..
+                rr, cc = np.meshgrid(np.arange(n), np.arange(3), indexing="ij")
+                rows.append((r0 + rr).ravel())  # on xi_{j+1}
+                cols.append((S * j + 3 + cc).ravel())
+                values.append(env.a.ravel())
+                if j >= 1:  # on xi_j (xi_0 is measured: in the bounds)
+                    rows.append((r0 + rr).ravel())
+                    cols.append((S * (j - 1) + 3 + cc).ravel())
+                    values.append(env.b.ravel())
+                rows.append(r0 + np.arange(n))
+                cols.append(np.full(n, slack0 + j))
+                values.append(np.full(n, side))
+                rr, cc = np.meshgrid(np.arange(n), np.arange(k), indexing="ij")
+                rows.append((r0 + rr).ravel())  # the stage's internal torques
+                cols.append((internal0 + k * j + cc).ravel())
+                values.append(null.ravel())
+                r0 += n
+        rows.append(r0 + np.arange(N))  # 0 <= s
+        cols.append(slack0 + np.arange(N))
+        values.append(np.ones(N))
+        self.m = r0 + N
+        return values
 
     def P_data(self, terminal: np.ndarray) -> np.ndarray:
         """OSQP's P data (upper triangle, CSC order) with the terminal cost ``terminal`` (9x9)."""

@@ -45,8 +45,10 @@ class Reference:
         #: s after the start where the reference is at rest for good (its tail's end)
         self.end = self.duration + self.tail
         self._data = np.hstack([self.pose, self.velocity])
-        self._end_velocity, self._end_turn = self._final_motion() if self.tail > 0 \
-            else (np.zeros(2), 0.0)
+        self._end_velocity: np.ndarray = np.zeros(2)
+        self._end_turn = 0.0
+        if self.tail > 0:
+            self._end_velocity, self._end_turn = self._final_motion()
         # samples dt apart (the last may be closer): the interval of a time is one division
         steps = np.diff(self.t[:-1])
         self._step = float(self.t[1]) if len(self.t) > 2 and np.allclose(

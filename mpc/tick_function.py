@@ -18,6 +18,7 @@ from omniwheel.mpc.wheel_response import WheelResponse
 from omniwheel.mpc.prediction import NX, PredictionModel
 from omniwheel.mpc.qp import QpLayout
 from omniwheel.plant.compiled import bind_buffers, compile_function
+from omniwheel.plant.model import Model
 
 __all__ = ["TickAssembly"]
 
@@ -66,6 +67,10 @@ class TickAssembly:
         lower = ca.vertcat(dynamics, -lim - r_flat, last - rate - r_ref[:, 0], step - rate)
         upper = ca.vertcat(dynamics, lim - r_flat, last + rate - r_ref[:, 0], step + rate)
         q = ca.vertcat(ca.MX(S * N, 1), ca.vec(ca.DM(null_q.T) @ r_ref))
+        if layout.envelope is not None:
+            env_lower, env_upper, env_q = _envelope_bounds(layout, model, x_ref, x0)
+            lower, upper = ca.vertcat(lower, env_lower), ca.vertcat(upper, env_upper)
+            q = ca.vertcat(q, env_q)
         # the matrix values in QpLayout's listed order, then OSQP's (A_perm)
         listed = ca.vertcat(
             ca.DM.ones(S * N),
@@ -92,3 +97,27 @@ class TickAssembly:
             (self.pose, self.xi, self.disturbance, self.x0, self.last, self.limits),
             (self.x_ref, self.r_ref, self.F0, self.A0, self.B0, self.Ax, self.lower,
              self.upper, self.q))
+
+
+def _envelope_bounds(layout: QpLayout, model: PredictionModel, x_ref, x0):
+    """The envelope rows' bounds (``qp.EnvelopeRows``) about the reference, and the slacks'
+    linear cost: per stage, ``-E - c <= row + s`` and ``row - s <= E - c`` with ``c`` the
+    reference's own row (stage 0 from the measured velocity, which is no variable) and the
+    velocity terms of eq. 5 at the stage's start."""
+    env = layout.envelope
+    assert env is not None
+    N, n = layout.N, layout.n
+    body = Model(model.robot)
+    xi = ca.SX.sym("xi", 3)
+    bias = ca.Function("bias", [xi], [-ca.DM(body.mass_matrix) @ body.dynamics(
+        xi, ca.DM.zeros(n))])  # M xi_dot + bias = K' tau: the bias of eq. 5
+    start = ca.horzcat(x0[3:6], x_ref[3:6, 1:N])  # each stage's first velocity
+    c = (ca.DM(env.a) @ x_ref[3:6, 1:] + ca.DM(env.b) @ start
+         + ca.DM(env.torque) @ bias.map(N)(start))
+    E = ca.repmat(ca.DM(env.bound), 1, N)
+    inf = ca.DM.inf(n, N)
+    lower = ca.vertcat(-inf, -E - c)  # per stage: its n upper rows, then its n lower rows
+    upper = ca.vertcat(E - c, inf)
+    return (ca.vertcat(ca.vec(lower), ca.DM.zeros(N)),
+            ca.vertcat(ca.vec(upper), ca.DM.inf(N)),
+            ca.vertcat(ca.DM.ones(N) * env.linear, ca.DM.zeros(layout.nl)))

@@ -344,3 +344,65 @@ def test_the_compiled_tick_builds_the_qp_of_the_formulas(robot, response, planne
         np.testing.assert_allclose(qp["A"], mpc.qp.A_data(A, B), **tol)
         assert tick.mode == "mpc"
         assert n == r_ref.shape[1]
+
+
+def test_the_soft_envelope_rows_are_the_torques_of_the_predicted_motion(robot, response,
+                                                                        planner):
+    """Issue 24 part 2's variant (``envelope_weight`` > 0): for any QP point, each stage's
+    envelope rows are the least-norm wheel torques of its predicted acceleration (eq. 5's
+    mass matrix and velocity terms at the reference) plus its internal torque, and each
+    wheel's back-EMF share at the stage's mean speed, less or plus the stage's slack; their
+    bounds are each wheel's envelope about the reference, stage 0 from the measured
+    velocity; the slacks are bounded below by 0 and cost what the settings say."""
+    from omniwheel.planner.limits import limits_for
+    from omniwheel.plant.model import Model
+
+    settings = MpcSettings(envelope_weight=700.0, envelope_quadratic=50.0)
+    mpc = Mpc(robot, settings, response)
+    traj = planner.plan({"task": {"type": "pose", "goal": [1.0, 0.4, 0.8]}})
+    mpc.set_trajectory(traj, 0.0)
+    N, n, dt = mpc.N, mpc.n, settings.dt
+    body, K = Model(robot), robot.kinematic_matrix
+    M = body.mass_matrix
+    lim = limits_for(robot, None, 1.0)
+    null = mpc.qp.envelope.null
+    np.testing.assert_allclose(K.T @ null, 0.0, atol=1e-12)
+    rng = np.random.default_rng(8)
+    for k in (3, 20, 45):
+        t = 0.02 * k
+        pose, vel = mpc.reference.states([t])
+        measured = vel[0] + rng.normal(0, 0.05, 3)
+        tick = mpc.tick(t, pose[0], measured)
+        assert tick.mode == "mpc", tick
+        qp = mpc.last_qp
+        _, A = mpc.qp.matrices(qp["P"], qp["A"])
+        z = rng.normal(size=mpc.nz)
+        x_ref = mpc._assembly.x_ref
+        dxi = z[:6 * N].reshape(N, 6)[:, 3:6]  # the velocities' deviations, stages 1..N
+        start = np.vstack([measured, x_ref[1:N, 3:6]])
+        slack = z[6 * N + n * N:6 * N + n * N + N]
+        internal = z[6 * N + n * N + N:].reshape(N, -1)
+        rows = (A @ z)[mpc.qp.m_env:mpc.qp.m_env + 2 * n * N].reshape(N, 2, n)
+        lower = qp["l"][mpc.qp.m_env:].copy()
+        upper = qp["u"][mpc.qp.m_env:].copy()
+        for j in range(N):
+            # A z: the rows' part in the deviations (xi_0 is measured, no variable)
+            before = np.zeros(3) if j == 0 else dxi[j - 1]
+            accel = (dxi[j] - before) / dt
+            torque = K @ np.linalg.solve(K.T @ K, M @ accel) + null @ internal[j]
+            row = torque + lim.envelope_slope * (K @ (0.5 * (dxi[j] + before)))
+            np.testing.assert_allclose(rows[j, 0], row - slack[j], atol=1e-8)
+            np.testing.assert_allclose(rows[j, 1], row + slack[j], atol=1e-8)
+            # the bounds: the envelope about the reference's own row
+            ref_accel = (x_ref[j + 1, 3:6] - start[j]) / dt
+            bias = -M @ np.array(body.dynamics_fn(start[j], np.zeros(n))).ravel()
+            c = (K @ np.linalg.solve(K.T @ K, M @ ref_accel + bias)
+                 + lim.envelope_slope * (K @ (0.5 * (x_ref[j + 1, 3:6] + start[j]))))
+            block = slice(2 * n * j, 2 * n * (j + 1))
+            np.testing.assert_allclose(upper[block][:n], lim.torque_envelope - c, atol=1e-8)
+            np.testing.assert_allclose(lower[block][n:], -lim.torque_envelope - c, atol=1e-8)
+            assert np.all(np.isinf(lower[block][:n])) and np.all(np.isinf(upper[block][n:]))
+        assert np.all(lower[2 * n * N:] == 0.0) and np.all(np.isinf(upper[2 * n * N:]))
+        q = qp["q"][6 * N + n * N:]
+        np.testing.assert_array_equal(q[:N], 700.0)
+        np.testing.assert_array_equal(q[N:], 0.0)

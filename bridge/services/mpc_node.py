@@ -535,15 +535,17 @@ class MpcNode:
                 tolerances={"rms_position_error": run.tolerances.rms_position_error,
                             "max_heading_error": run.tolerances.max_heading_error})
         doc = wire_doc(msg)
-        self._status_pub.put(json.dumps(doc).encode())
         if final:
-            # the stats' copy also says how long this run's ticks took (not on the wire)
+            # kept before it goes out: a client that asks the stats on the final status
+            # finds the record (it missed it once, asking in between); the stats' copy also
+            # says how long this run's ticks took (not on the wire)
             walls = np.array(run.tick_walls) if run.tick_walls else np.zeros(1)
             self.finished.append({**doc, "tick_wall": {
                 "count": len(run.tick_walls), "median": float(np.median(walls)),
                 "p99": float(np.percentile(walls, 99)), "max": float(np.max(walls))},
                 "tick_stages": {name: _spread(values) for name, values in run.stages.items()},
                 "late_ticks": run.late_ticks})
+        self._status_pub.put(json.dumps(doc).encode())
 
     def _rest(self) -> None:
         state = self._current_state()
