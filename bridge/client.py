@@ -380,8 +380,8 @@ def _start_run(session, keys: Keys, traj: Trajectory, tolerances, owner: str | N
 
 def _follow(session, keys: Keys, f: _Follower, run: str, lasts: float, deadline: float,
             cancel: threading.Event | None, on_progress) -> bool | None:
-    """Wait for the end of the run (``lasts`` s long); when the client cancelled it, whether the robot was seen at
-    rest after (else None). A final status missed (a router restart, say) is asked of the
+    """Wait for the end of the run (``lasts`` s long); when the client cancelled it, whether
+    the robot was seen at rest after (else None). A final status missed (a router restart, say) is asked of the
     MPC."""
     asked = 0.0
     while not f.done.wait(0.1):

@@ -58,8 +58,8 @@ __all__ = ["SEQUENCE_ROWS", "SINGLE_TTL", "TAIL_DECELERATION", "Mpc", "MpcSettin
 SINGLE_TTL = 0.1  # s, of a setpoint without a sequence (fallback modes, rest)
 SEQUENCE_ROWS = 14  # future rows per setpoint: 0.3 s at the MPC's period
 TERMINAL_EVERY = 5  # periods between the precomputed terminal costs (0.1 s at 50 Hz)
-#: a plan that ends moving is tracked on to rest: its final twist ramps down so that the
-#: fastest wheel slows at this share of the stop deceleration (:meth:`Mpc.rest_tail`)
+#: a plan that ends moving is tracked on to rest: its speed comes down so that the fastest
+#: wheel slows, at the steepest, at this share of the stop deceleration (:meth:`Mpc.rest_tail`)
 TAIL_DECELERATION = 0.5
 REST_SPEED = 1e-3  # rad/s: a plan whose wheels end slower than this ends at rest
 _ACCEPTED = {osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE}
@@ -120,10 +120,14 @@ class MpcSettings:
             raise ValueError(f"horizon must be an integer >= 2, got {self.horizon!r}")
         if not 0 < self.speed_fraction <= 1:
             raise ValueError(f"speed_fraction must be in (0, 1], got {self.speed_fraction!r}")
-        for name in ("dt", "position_weight", "heading_weight", "fallback_s"):
+        for name in ("dt", "position_weight", "heading_weight", "fallback_s", "envelope_supply"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be positive and finite, got {value!r}")
+        for name in ("envelope_weight", "envelope_quadratic"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be non-negative and finite, got {value!r}")
 
 
 class TickMode(str, enum.Enum):

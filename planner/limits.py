@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from omniwheel.planner.request import PlanRequest
+from omniwheel.plant.array_ops import read_only
 from omniwheel.plant.motor import drive_envelope
 from omniwheel.plant.robot import Robot, RobotFileError
 
@@ -74,13 +75,8 @@ def limits_for(robot: Robot, request: PlanRequest | None = None,
     return EffectiveLimits(
         wheel_speed=tighter(speed_fraction * robot.limits.wheel_speed, "wheel_speed"),
         wheel_torque=tighter(robot.wheel_torque_limit, "wheel_torque"),
-        torque_envelope=_read_only(np.broadcast_to(bound, (robot.n_wheels,)).copy()),
-        envelope_slope=_read_only(np.broadcast_to(slope, (robot.n_wheels,)).copy()),
+        torque_envelope=read_only(np.broadcast_to(bound, (robot.n_wheels,)).copy()),
+        envelope_slope=read_only(np.broadcast_to(slope, (robot.n_wheels,)).copy()),
         body_speed=tighter(robot.limits.body_speed, "body_speed"),
         body_acceleration=tighter(robot.limits.body_acceleration, "body_acceleration"),
     )
-
-
-def _read_only(a: np.ndarray) -> np.ndarray:
-    a.setflags(write=False)
-    return a

@@ -10,7 +10,13 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-__all__ = ["CASADI", "NUMPY", "Ops"]
+__all__ = ["CASADI", "NUMPY", "Ops", "read_only"]
+
+
+def read_only(a: np.ndarray) -> np.ndarray:
+    """``a``, made read-only (a value a frozen description hands out)."""
+    a.setflags(write=False)
+    return a
 
 
 class Ops:

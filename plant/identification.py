@@ -15,7 +15,15 @@ torque constant as a symbol, and its gearbox friction law, never a copy. Fitted:
 ``friction_coulomb``   the Coulomb part of the gearbox friction at the wheel [N m]
 ``friction_viscous``   its viscous part [N m s/rad]
 ``radius_scale_<k>``   wheel k's radius as a multiple of the robot file's
+``body_mass``          the platform's mass m_0 [kg]
+``body_inertia``       the platform's moment of inertia I_0 about O [kg m^2]
 =====================  ====================================================================
+
+Currents, wheel speeds and velocities determine eq. 5 only up to one common factor (every
+inertia, torque constant and friction scaled alike moves the robot alike): the fit holds the
+wheels' mean torque constant at the robot file's (an anchor row in the least squares) and
+fits the platform, or, with ``fix_body``, holds the platform at the file's and fits the
+torque constants' scale (docs/identification.md).
 
 What is measured, per State: the body velocity ``xi`` (an external pose source, or the
 simulator), the wheel speeds and the motor currents. Two groups of residuals:
@@ -304,8 +312,9 @@ def identify(robot: Robot, data: Measurements, *, max_iter: int = 50,
     from one another: a common value absorbs their spread into the inertia and the radii,
     up to 3.4 % and 1.5 % measured), else one for all wheels. ``fix_radius``: keep every
     wheel's radius (velocities that are odometry computed from the wheel speeds carry no
-    information on it). Raises IdentificationError naming what the data cannot
-    determine."""
+    information on it). ``fix_body``: keep the platform's mass and inertia (a robot that was
+    weighed) and anchor the fit's one free scale there instead of at the wheels' mean torque
+    constant. Raises IdentificationError naming what the data cannot determine."""
     n = robot.n_wheels
     t, X, W, I = _checked(robot, data, fix_radius)
     H = np.diff(t)

@@ -69,26 +69,20 @@ class MotorParameters:
             supply_voltage=motor.supply_voltage,
         )
 
-
     @classmethod
     def of_robot(cls, robot) -> "MotorParameters":
         """Each wheel's motor of ``robot``, arrays of shape (n,): the shared ``[motor]`` with
         what each wheel's ``drive`` sets (its back-EMF constant, where it is not set, keeps the
         shared ``C_e / C_m`` ratio to its torque constant)."""
-        m = robot.motor
+        m, drives = robot.motor, [w.drive for w in robot.wheels]
         ratio = m.back_emf_constant / m.torque_constant
-
-        def per_wheel(name, default):
-            return np.array([default(w.drive) if getattr(w.drive, name) is None
-                             else getattr(w.drive, name) for w in robot.wheels], float)
-
-        c_m = per_wheel("torque_constant", lambda d: m.torque_constant)
+        c_m = np.array([d.own("torque_constant", m.torque_constant) for d in drives])
         return cls(
-            resistance=per_wheel("resistance", lambda d: m.resistance),
+            resistance=np.array([d.own("resistance", m.resistance) for d in drives]),
             inductance=np.full(robot.n_wheels, m.inductance),
             torque_constant=c_m,
-            back_emf_constant=per_wheel("back_emf_constant", lambda d: ratio * (
-                d.torque_constant if d.torque_constant is not None else m.torque_constant)),
+            back_emf_constant=np.array([d.own("back_emf_constant", ratio * c)
+                                        for d, c in zip(drives, c_m)]),
             gear_ratio=m.gear_ratio,
             gear_efficiency=m.gear_efficiency,
             supply_voltage=m.supply_voltage,

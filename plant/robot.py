@@ -24,6 +24,7 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
+from omniwheel.plant.array_ops import read_only
 from omniwheel.plant.errors import OmniwheelError
 
 if sys.version_info >= (3, 11):
@@ -140,6 +141,11 @@ class Drive:
     friction_coulomb: float | None = field(default=None, metadata=_spec(_non_negative, "N m"))
     friction_viscous: float | None = field(default=None,
                                            metadata=_spec(_non_negative, "N m s/rad"))
+
+    def own(self, name: str, shared: float) -> float:
+        """This wheel's ``name`` where it sets it, else ``shared``."""
+        value = getattr(self, name)
+        return shared if value is None else value
 
     def given(self) -> dict[str, float]:
         """The fields this wheel sets, by name."""
@@ -378,25 +384,23 @@ class Robot:
         rz = self.realism
 
         def per_wheel(name: str) -> np.ndarray:
-            return _read_only(np.array([getattr(w.drive, name) if getattr(w.drive, name)
-                                        is not None else getattr(rz, name)
-                                        for w in self.wheels]))
+            return read_only(np.array([w.drive.own(name, getattr(rz, name))
+                                       for w in self.wheels]))
 
         return per_wheel("friction_coulomb"), per_wheel("friction_viscous")
 
     @cached_property
     def rotor_inertias(self) -> np.ndarray:
         """Each wheel's rotor inertia at its motor shaft [kg m^2], shape (n,)."""
-        return _read_only(np.array([
-            w.drive.rotor_inertia if w.drive.rotor_inertia is not None
-            else self.motor.rotor_inertia for w in self.wheels]))
+        return read_only(np.array([w.drive.own("rotor_inertia", self.motor.rotor_inertia)
+                                   for w in self.wheels]))
 
     @cached_property
     def stall_wheel_torques(self) -> np.ndarray:
         """Each wheel's torque at the supply voltage and zero speed [N m], shape (n,)."""
         from omniwheel.plant.motor import stall_wheel_torque
 
-        return _read_only(np.asarray(stall_wheel_torque(self.motor_parameters), float))
+        return read_only(np.asarray(stall_wheel_torque(self.motor_parameters), float))
 
     @property
     def stall_wheel_torque(self) -> float:
@@ -429,11 +433,6 @@ class Robot:
     def total_mass(self) -> float:
         """m = m_0 + sum m_i [kg]."""
         return self.body.mass + sum(w.mass for w in self.wheels)
-
-
-def _read_only(a: np.ndarray) -> np.ndarray:
-    a.setflags(write=False)
-    return a
 
 
 # ----------------------------------------------------------------------------- loading
