@@ -243,6 +243,38 @@ def test_ctrl_c_during_up_start_up_stops_everything(tmp_path):
     assert "Traceback" not in err and not _children_of(proc.pid)
 
 
+_INTERRUPT_IN_A_STRING = """
+import builtins, sys
+_exec = builtins.exec
+_done = []
+
+
+def _interrupting_exec(source, *args, **kwargs):
+    # the first string exec'd while the command line imports (a dataclass's methods): a
+    # Ctrl-C arriving inside it, as one did on a fresh clone
+    if isinstance(source, str) and "omniwheel.bridge.cli" in sys.modules and not _done:
+        _done.append(1)
+        return _exec("raise KeyboardInterrupt", *args, **kwargs)
+    return _exec(source, *args, **kwargs)
+
+
+builtins.exec = _interrupting_exec
+"""
+
+
+def test_ctrl_c_inside_generated_code_still_ends_with_status_130(tmp_path):
+    """CPython remembers an interrupt that escaped code exec'd from a string and, under
+    ``python -m``, ended the process by SIGINT (-2) although the command caught it and said
+    so in one line (CI, a fresh clone: a Ctrl-C 1 s into ``up``). The interrupt is injected
+    into the first such exec of the command's imports."""
+    (tmp_path / "sitecustomize.py").write_text(_INTERRUPT_IN_A_STRING)
+    env = dict(os.environ, PYTHONPATH=str(tmp_path))
+    proc = subprocess.run(omniwheel("robot", "show"), capture_output=True, text=True,
+                          timeout=120, env=env)
+    assert proc.returncode == ExitCode.INTERRUPTED, (proc.returncode, proc.stderr)
+    assert proc.stderr == "omniwheel: interrupted\n" and proc.stdout == ""
+
+
 def test_what_answers_at_an_endpoint_is_named(up):
     """Only a router that refused the session is called secured: an HTTP server, a silent
     port and a port nobody listens on are named for what they are; an unsecured router

@@ -26,7 +26,7 @@ from omniwheel.bridge.cli import (
 )
 from omniwheel.bridge.cli.common import CliError, CliParser, ExitCode
 
-__all__ = ["ExitCode", "build_parser", "main"]
+__all__ = ["ExitCode", "build_parser", "forget_interrupt", "main"]
 
 log = logging.getLogger("omniwheel")
 
@@ -97,6 +97,18 @@ def _fail(err: CliError, as_json: bool) -> int:
     else:
         print(f"omniwheel: error: {err}", file=sys.stderr)
     return err.exit_code
+
+
+def forget_interrupt(status: int) -> int:
+    """``status``, with CPython's memory of an interrupt this process handled cleared.
+
+    CPython (3.11, ``Python/pythonrun.c``) notes a KeyboardInterrupt that escapes code run by
+    ``exec`` of a string (as a dataclass's generated methods are, while a module imports),
+    and under ``python -m`` ends the process by SIGINT at exit even after the interrupt was
+    caught and answered with status 130 (measured: a Ctrl-C 1 s into ``omniwheel up`` on a
+    fresh clone printed its line and ended by signal 2). Running one string clears the note."""
+    exec("pass")
+    return status
 
 
 def main(argv: Sequence[str] | None = None) -> int:
