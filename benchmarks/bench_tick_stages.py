@@ -14,7 +14,10 @@ MPC's own per-stage tick times (its stats, ``tick_stages``):
 with the run's late ticks (control periods whose State came after the tick was due) and its
 outcome. Prints, per load, the median over runs of each stage's per-run median and p99.
 
-    .venv/bin/python benchmarks/bench_tick_stages.py [--runs 4] [--loads 0 2 4]
+    .venv/bin/python benchmarks/bench_tick_stages.py [--runs 4] [--loads 0 2 4] [--case slalom]
+
+Each run's line gives its outcome and max heading error, its late ticks, and each stage's
+median / p99 / max.
 """
 
 from __future__ import annotations
@@ -59,9 +62,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", type=int, default=4, help="runs per load")
     ap.add_argument("--loads", type=int, nargs="+", default=[0, 2, 4])
+    ap.add_argument("--case", choices=("circle", "slalom"), default="circle",
+                    help="the demo's manoeuvre tracked (default the paper's circle)")
     args = ap.parse_args()
     robot = load_robot()
-    request = SHOWCASE[0][1]
+    request = SHOWCASE[0 if args.case == "circle" else 1][1]
     sup = Supervisor(free_endpoint())
     sup.start(timeout=90)
     session = sup.client()
@@ -84,12 +89,14 @@ def main() -> None:
                 doc = _run_doc(session, report.run)
                 row = {"state": doc["state"], "late_ticks": doc.get("late_ticks"),
                        "ticks": doc["tick_wall"]["count"], "loadavg_1min": loadavg,
-                       "stages": doc["tick_stages"]}
+                       "stages": doc["tick_stages"],
+                       "max_heading_deg": float(np.degrees(doc["max_heading_error"]))}
                 out[str(load)].append(row)
-                print(f"load {load} run {k}: {row['state']}, {row['late_ticks']} late of "
-                      f"{row['ticks']}; " + ", ".join(
+                print(f"load {load} run {k}: {row['state']} ({row['max_heading_deg']:.2f} "
+                      f"deg), {row['late_ticks']} late of {row['ticks']}; " + ", ".join(
                           f"{s} {1e3 * row['stages'][s]['median']:.2f}/"
-                          f"{1e3 * row['stages'][s]['p99']:.2f} ms" for s in TICK_STAGES),
+                          f"{1e3 * row['stages'][s]['p99']:.2f}/"
+                          f"{1e3 * row['stages'][s]['max']:.1f} ms" for s in TICK_STAGES),
                       flush=True)
     finally:
         session.close()
