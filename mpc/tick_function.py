@@ -18,7 +18,7 @@ from omniwheel.mpc.wheel_response import WheelResponse
 from omniwheel.mpc.prediction import NX, PredictionModel
 from omniwheel.mpc.qp import QpLayout
 from omniwheel.plant.compiled import bind_buffers, compile_function
-from omniwheel.plant.model import Model
+from omniwheel.plant.model import model_for
 
 __all__ = ["TickAssembly"]
 
@@ -107,7 +107,7 @@ def _envelope_bounds(layout: QpLayout, model: PredictionModel, x_ref, x0):
     env = layout.envelope
     assert env is not None
     N, n = layout.N, layout.n
-    body = Model(model.robot)
+    body = model_for(model.robot)
     xi = ca.SX.sym("xi", 3)
     bias = ca.Function("bias", [xi], [-ca.DM(body.mass_matrix) @ body.dynamics(
         xi, ca.DM.zeros(n))])  # M xi_dot + bias = K' tau: the bias of eq. 5
