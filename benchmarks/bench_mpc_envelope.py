@@ -31,11 +31,12 @@ VARIANTS = ["", "envelope_weight=1000,envelope_supply=1.1"]
 
 
 def settings_of(spec: str) -> MpcSettings:
-    """``name=value,...`` of MpcSettings' numeric fields ("": the defaults)."""
-    kw = {}
+    """``name=value,...`` of MpcSettings' fields ("": the defaults)."""
+    kw: dict = {}
     for part in filter(None, spec.split(",")):
         name, _, value = part.partition("=")
-        kw[name.strip()] = type(getattr(MpcSettings(), name.strip()))(float(value))
+        kind = type(getattr(MpcSettings(), name.strip()))
+        kw[name.strip()] = value.strip() if kind is str else kind(float(value))
     return MpcSettings(**kw)
 
 

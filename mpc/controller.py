@@ -44,6 +44,7 @@ from omniwheel.plant.compiled import bind_buffers
 from omniwheel.plant.model import model_for
 from omniwheel.plant.robot import Robot
 from omniwheel.plant.watchdog import Setpoint
+from omniwheel.mpc.loop_tick import LoopTick
 from omniwheel.mpc.tick_function import TickAssembly
 from omniwheel.mpc.wheel_response import WheelResponse, identify_wheel_response
 from omniwheel.mpc.prediction import NX, PredictionModel
@@ -63,6 +64,8 @@ TERMINAL_EVERY = 5  # periods between the precomputed terminal costs (0.1 s at 5
 TAIL_DECELERATION = 0.5
 REST_SPEED = 1e-3  # rad/s: a plan whose wheels end slower than this ends at rest
 _ACCEPTED = {osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE}
+#: what the MPC predicts with (``MpcSettings.model``)
+MODELS = ("wheel_loop", "response")
 
 
 @dataclass(frozen=True)
@@ -85,10 +88,20 @@ class MpcSettings:
     observer_gain : share of each one-period velocity prediction error added to the
         disturbance estimate (0: no offset-free action)
     max_disturbance : bound on the estimate [m/s, m/s, rad/s]
+    model : what the MPC predicts with. ``"wheel_loop"`` (default): it plans each motor's
+        duty on eq. 5 with the motors, inside ``duty_limit``, and sends the setpoints that
+        make each wheel's PID give it (``mpc.wheel_loop``, ``mpc.loop_tick``).
+        ``"response"``: the linear model of the PID-controlled wheels identified from the
+        plant (``mpc.wheel_response``), the QP in the setpoints (issue 4's design)
+    duty_limit : the share of full duty the wheel-loop model plans up to
+    duty_weight : its cost per unit duty squared off the plan's own duties (the plan's
+        internal torques, which the tracking cost does not see); duty_rate_weight : per
+        unit squared of a duty's change per period
     envelope_weight : the soft torque-speed envelope (issue 24 part 2, docs/mpc.md): the
         linear cost per N m of a stage's slack beyond each wheel's envelope (0: no envelope
         rows, the QP as before); envelope_quadratic its quadratic cost per (N m)^2;
-        envelope_supply the share of the supply voltage the envelope allows
+        envelope_supply the share of the supply voltage the envelope allows (the response
+        model's only)
 
     eps_abs, eps_rel, max_iter, time_limit : OSQP (time_limit in s; 0: none)
     """
@@ -114,6 +127,10 @@ class MpcSettings:
     envelope_weight: float = 0.0
     envelope_quadratic: float = 1e3
     envelope_supply: float = 1.0
+    model: str = "wheel_loop"
+    duty_limit: float = 0.98
+    duty_weight: float = 1.0
+    duty_rate_weight: float = 1.0
 
     def __post_init__(self):
         if not (isinstance(self.horizon, int) and self.horizon >= 2):
@@ -124,10 +141,18 @@ class MpcSettings:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be positive and finite, got {value!r}")
-        for name in ("envelope_weight", "envelope_quadratic"):
+        for name in ("envelope_weight", "envelope_quadratic", "duty_weight", "duty_rate_weight"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be non-negative and finite, got {value!r}")
+        if self.model not in MODELS:
+            raise ValueError(f"model must be one of {', '.join(map(repr, MODELS))}, got "
+                             f"{self.model!r}")
+        if not 0 < self.duty_limit <= 1:
+            raise ValueError(f"duty_limit must be in (0, 1], got {self.duty_limit!r}")
+        if self.model == "wheel_loop" and self.envelope_weight > 0:
+            raise ValueError("envelope_weight belongs to the response model (model="
+                             "'response'): the wheel-loop model bounds the duties themselves")
 
 
 class TickMode(str, enum.Enum):
@@ -170,12 +195,8 @@ class Mpc:
                  response: WheelResponse | None = None):
         self.robot = robot
         self.settings = s = settings or MpcSettings()
-        self.response = response or identify_wheel_response(robot, dt=s.dt)
-        if abs(self.response.dt - s.dt) > 1e-12:
-            raise ValueError("the wheel response was identified at a different period")
         self.n = robot.n_wheels
         self.N = s.horizon
-        self.model = PredictionModel(robot, self.response, s.horizon)
         K = robot.kinematic_matrix
         self.K = K
         self.null = np.eye(self.n) - K @ np.linalg.pinv(K)  # setpoints no motion explains
@@ -185,12 +206,14 @@ class Mpc:
         self.Q = np.diag([s.position_weight, s.position_weight, s.heading_weight,
                           s.velocity_weight, s.velocity_weight, s.velocity_weight, 0, 0, 0])
         self.R = s.setpoint_weight * np.eye(self.n) + s.consistency_weight * self.null
-        self.qp = QpLayout(self.N, self.n, self.Q, self.R, self._envelope_rows())
-        self.nz, self.m = self.qp.nz, self.qp.m
-        self.solver = self.qp.osqp(s)
-        self._bind_linearise()
-        self._assembly = TickAssembly(self.model, self.response, self.qp, K,
-                                      self._null_q_of(s))
+        #: the wheel-loop model's tick (``model="wheel_loop"``), else None
+        self._loop: LoopTick | None = None
+        self.response = response
+        if s.model == "wheel_loop":
+            self._loop = LoopTick(robot, s, K)
+            self.solver = self._loop.solver
+        else:
+            self._build_response_qp(response)
         self.reference: Reference | None = None
         self._terminal: list[np.ndarray] = []
         self._P_cache: dict[int, np.ndarray] = {}
@@ -203,6 +226,21 @@ class Mpc:
         self._accepted: dict | None = None  # last accepted absolute plan
         self._solved = False  # a solution since the trajectory was set
         self.last_qp: dict | None = None
+
+    def _build_response_qp(self, response: WheelResponse | None) -> None:
+        """The response model's prediction, QP layout, OSQP and compiled tick
+        (``model="response"``)."""
+        s = self.settings
+        self.response = response or identify_wheel_response(self.robot, dt=s.dt)
+        if abs(self.response.dt - s.dt) > 1e-12:
+            raise ValueError("the wheel response was identified at a different period")
+        self.model = PredictionModel(self.robot, self.response, s.horizon)
+        self.qp = QpLayout(self.N, self.n, self.Q, self.R, self._envelope_rows())
+        self.nz, self.m = self.qp.nz, self.qp.m
+        self.solver = self.qp.osqp(s)
+        self._bind_linearise()
+        self._assembly = TickAssembly(self.model, self.response, self.qp, self.K,
+                                      self._null_q_of(s))
 
     @property
     def planned_setpoints(self) -> np.ndarray | None:
@@ -228,6 +266,9 @@ class Mpc:
     def qp_matrices(self) -> tuple[sp.csc_matrix, sp.csc_matrix]:
         """P (upper triangle) and A of the last tick's QP, in the fixed pattern (copies;
         ``last_qp`` itself holds the tick's buffers, valid until the next tick)."""
+        if self._loop is not None:
+            raise RuntimeError("qp_matrices is the response model's; the wheel-loop model's "
+                               "QP is last_qp (its condensed H and g)")
         if self.last_qp is None:
             raise RuntimeError("no tick yet")
         return self.qp.matrices(self.last_qp["P"].copy(), self.last_qp["A"].copy())
@@ -288,6 +329,8 @@ class Mpc:
         control loop ticks in between; past ``deadline`` (``time.monotonic()``) it raises
         TimeoutError."""
         reference = Reference(trajectory, 0.0, self.rest_tail(trajectory))
+        if self._loop is not None:  # its terminal cost is a stage's, scaled
+            return reference, []
         dt, N = self.settings.dt, self.N
         count = int(math.ceil(reference.end / dt)) + 2
         knots = np.arange(0, count, TERMINAL_EVERY)
@@ -326,6 +369,8 @@ class Mpc:
         self._P_cache = {}
         self._accepted = None
         self._solved = False
+        if self._loop is not None:
+            self._loop.restart()
 
     def retime(self, t0: float) -> None:
         """Move the trajectory's start to absolute time ``t0`` (cheap: the precomputed terminal
@@ -336,6 +381,8 @@ class Mpc:
         self.reference.t0 = float(t0)
         self._accepted = None
         self._solved = False
+        if self._loop is not None:
+            self._loop.restart()
 
     def _null_q_of(self, s: MpcSettings) -> np.ndarray:
         """The linear cost of the setpoints per reference setpoint: ``q_r = null_q^T r``
@@ -424,6 +471,8 @@ class Mpc:
             return self._rest(t, "no trajectory", t_start)
         if not math.isfinite(pose.sum() + velocity.sum()):  # NaN or inf anywhere
             return self._failure(t, "measured state is not finite", "invalid_input", t_start, 0)
+        if self._loop is not None:
+            return self._loop_tick(t, pose, velocity, t_start)
         N, n, dt = self.N, self.n, self.settings.dt
         self._observe(velocity)
         t_lin = time.perf_counter()
@@ -474,6 +523,27 @@ class Mpc:
         self._predicted = (asm.F0 + dx0 @ asm.A0 + (self._last_sent - r_ref[0]) @ asm.B0)[3:6]
         timings["total"] = time.perf_counter() - t_start
         return MpcTick(t, r_abs[0].copy(), TickMode.MPC, status, "", result.info.iter, timings)
+
+    def _loop_tick(self, t: float, pose: np.ndarray, velocity: np.ndarray,
+                   t_start: float) -> MpcTick:
+        """The wheel-loop model's tick (``mpc.loop_tick``), gated like the response model's:
+        its setpoints inside the speed limit, the first inside the rate limit of the last."""
+        assert self._loop is not None and self.reference is not None
+        solution = self._loop.solve(t, pose, velocity, self.reference, self._last_sent)
+        self.last_qp = self._loop.last_qp
+        timings = solution.timings
+        if solution.setpoints is None:
+            return self._failure(t, f"OSQP: {solution.status}", solution.status, t_start,
+                                 solution.iterations, timings)
+        lim, rate = self.wheel_limit, self.rate_limit
+        rows = np.clip(solution.setpoints, -lim, lim)
+        rows[0] = np.clip(rows[0], self._last_sent - rate, self._last_sent + rate)
+        self._solved = True
+        self._accepted = {"t": t, "r": rows}
+        self._last_sent = rows[0].copy()
+        timings["total"] = time.perf_counter() - t_start
+        return MpcTick(t, rows[0].copy(), TickMode.MPC, solution.status, "",
+                       solution.iterations, timings)
 
     def _assemble(self, t: float, pose: np.ndarray, velocity: np.ndarray):
         """The tick's QP data in the assembly's buffers (mpc.tick_function: reference,
@@ -561,7 +631,10 @@ class Mpc:
                            iterations, timings)
         if self._solved and self.reference is not None \
                 and age <= self.settings.fallback_s + self.settings.feedforward_s + 1e-9:
-            r_ff = self._reference_inputs(np.array([t, t + self.settings.dt]))[1][0]
+            if self._loop is not None:
+                r_ff = self._loop.feedforward_setpoints(t, self.reference)
+            else:
+                r_ff = self._reference_inputs(np.array([t, t + self.settings.dt]))[1][0]
             r = np.clip(r_ff, -self.wheel_limit, self.wheel_limit)
             self._last_sent = r.copy()
             timings["total"] = time.perf_counter() - t_start
@@ -593,5 +666,8 @@ class Mpc:
         self._accepted = None
         self.disturbance = np.zeros(3)
         self._predicted = None
-        self.solver.warm_start(x=np.zeros(self.nz), y=np.zeros(self.m))
+        if self._loop is not None:
+            self._loop.reset()
+        else:
+            self.solver.warm_start(x=np.zeros(self.nz), y=np.zeros(self.m))
         self.solver.update_settings(rho=self.settings.rho)  # undo the adaptation

@@ -151,6 +151,20 @@ class Reference:
         self._past_end(late, rows)
         return np.r_[self.t, late], np.vstack([self.pose, rows[:, :3]])
 
+    def torques(self, times) -> np.ndarray:
+        """The plan's wheel torques (m, n) [N m] at absolute ``times``: its piecewise-constant
+        controls where it has them, else its samples interpolated; zero before its start and
+        past its end (the tail to rest is the feedback's)."""
+        tau = np.asarray(times, float) - self.t0
+        traj = self.traj
+        if traj.control is not None:
+            out = traj.control.at(tau + traj.t[0])
+        else:
+            torque = traj.wheel_torque
+            out = np.column_stack([np.interp(tau, self.t, torque[:, i])
+                                   for i in range(torque.shape[1])])
+        return np.where(((tau >= 0.0) & (tau <= self.duration))[:, None], out, 0.0)
+
     def states(self, times) -> tuple[np.ndarray, np.ndarray]:
         """(pose (m, 3), velocity (m, 3)) at absolute ``times`` (m,)."""
         tau = np.asarray(times, float) - self.t0

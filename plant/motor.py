@@ -34,6 +34,7 @@ __all__ = [
     "no_load_wheel_speed",
     "stall_wheel_torque",
     "steady_state_current",
+    "steady_state_duty",
     "torque_envelope",
 ]
 
@@ -132,6 +133,14 @@ def steady_state_current(p: MotorParameters, duty, wheel_speed):
     """Current where dI/dt = 0 [A]. ``current_rate`` is affine in the current: solve it."""
     at_zero = current_rate(p, duty, 0.0, wheel_speed)
     slope = current_rate(p, duty, 1.0, wheel_speed) - at_zero
+    return -at_zero / slope
+
+
+def steady_state_duty(p: MotorParameters, current, wheel_speed):
+    """Duty [-] at which ``current`` [A] is steady at ``wheel_speed`` [rad/s]:
+    ``current_rate`` is affine in the duty: solve it (elementwise)."""
+    at_zero = current_rate(p, 0.0, current, wheel_speed)
+    slope = current_rate(p, 1.0, current, wheel_speed) - at_zero
     return -at_zero / slope
 
 

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 from omniwheel.plant.compiled import SYMBOLIC_LOCK, bind_buffers, compile_function
-from omniwheel.plant.model import model_for, rk4, to_world
+from omniwheel.plant.model import Model, model_for, rk4, to_world
 from omniwheel.plant.motor import (
     MotorParameters,
     current_rate,
@@ -46,7 +46,7 @@ from omniwheel.plant.pid import RPM_PER_RAD_S, pid_update
 from omniwheel.plant.robot import PAPER_TOLERANCES, Preset, Robot
 
 __all__ = ["Plant", "PlantState", "Preset", "Simulator", "SpeedNoise", "built_robot",
-           "draw_parameters"]
+           "draw_parameters", "file_parameters", "wheel_rate"]
 
 _NOISE_BLOCK = 1024  # ticks of noise drawn together (a function of seed and block index)
 _TICKS: dict = {}  # (robot, built robot, realistic, substeps) -> (tick, compiled tick)
@@ -202,6 +202,49 @@ class SpeedNoise:
         return cols[0] if len(cols) == 1 else np.hstack(cols)
 
 
+def file_parameters(robot: Robot) -> np.ndarray:
+    """Each wheel's (R, C_m, Coulomb, viscous, torque scale) as the robot file gives them,
+    friction included, shape (5, n): the centre of the realistic preset's spread, and the
+    MPC's model of the wheels (``mpc.wheel_loop``)."""
+    m = robot.motor_parameters
+    coulomb, viscous = robot.wheel_friction
+    return np.array([m.resistance, m.torque_constant, coulomb, viscous,
+                     np.ones(robot.n_wheels)])
+
+
+def motor_parameters_of(robot: Robot, p) -> MotorParameters:
+    """The motor parameters for parameter rows ``p`` (5, n; CasADi), per wheel: the back-EMF
+    constant keeps the file's ratio to the torque constant when both spread."""
+    m = robot.motor_parameters
+    ratio = ca.DM(m.back_emf_constant / m.torque_constant)
+    return MotorParameters(
+        resistance=p[0, :].T, inductance=ca.DM(m.inductance), torque_constant=p[1, :].T,
+        back_emf_constant=ratio * p[1, :].T, gear_ratio=m.gear_ratio,
+        gear_efficiency=m.gear_efficiency, supply_voltage=m.supply_voltage,
+    )
+
+
+def wheel_rate(model: Model, robot: Robot, y, duty, p):
+    """Continuous dynamics of ``y = (pose, xi, current, wheel_angle, charge)`` under each
+    motor's ``duty`` held, for parameter rows ``p`` (CasADi): eq. 5 (``model``, the robot as
+    built) driven by each wheel's motor torque less its gearbox friction. The plant's
+    physics, and the MPC's model of the wheels (``mpc.wheel_loop``)."""
+    n = robot.n_wheels
+    pose, xi, current = y[0:3], y[3:6], y[6:6 + n]
+    mp = motor_parameters_of(robot, p)
+    psi_dot = model.wheel_speeds(xi)
+    friction = friction_torque(psi_dot, p[2, :].T, p[3, :].T, robot.realism.friction_smoothing,
+                               CASADI)
+    tau = p[4, :].T * motor_torque(mp, current) - friction
+    return ca.vertcat(
+        model.pose_rate(pose, xi),
+        model.dynamics(xi, tau),
+        current_rate(mp, duty, current, psi_dot),
+        psi_dot,
+        current,
+    )
+
+
 class Plant:
     """The simulated robot: model, motors, PIDs, for one robot and preset.
 
@@ -257,31 +300,12 @@ class Plant:
 
     def motor_parameters(self, p) -> MotorParameters:
         """The motor parameters for parameter rows ``p`` (CasADi), per wheel."""
-        m = self.robot.motor_parameters
-        ratio = ca.DM(m.back_emf_constant / m.torque_constant)  # C_e / C_m kept when both spread
-        return MotorParameters(
-            resistance=p[0, :].T, inductance=ca.DM(m.inductance), torque_constant=p[1, :].T,
-            back_emf_constant=ratio * p[1, :].T, gear_ratio=m.gear_ratio,
-            gear_efficiency=m.gear_efficiency, supply_voltage=m.supply_voltage,
-        )
+        return motor_parameters_of(self.robot, p)
 
     def rate(self, y, duty, p):
         """Continuous dynamics of (pose, xi, current, wheel_angle, charge) with duty held
         (CasADi)."""
-        n = self.n
-        pose, xi, current = y[0:3], y[3:6], y[6:6 + n]
-        mp = self.motor_parameters(p)
-        psi_dot = self.model.wheel_speeds(xi)
-        friction = friction_torque(psi_dot, p[2, :].T, p[3, :].T,
-                                   self.robot.realism.friction_smoothing, CASADI)
-        tau = p[4, :].T * motor_torque(mp, current) - friction
-        return ca.vertcat(
-            self.model.pose_rate(pose, xi),
-            self.model.dynamics(xi, tau),
-            current_rate(mp, duty, current, psi_dot),
-            psi_dot,
-            current,
-        )
+        return wheel_rate(self.model, self.robot, y, duty, p)
 
     def _tick(self) -> tuple[ca.Function, ca.Function]:
         """The PID tick (symbolic, and compiled), built once per robot as built, preset kind

@@ -1,7 +1,8 @@
 """The paper's experiments in closed loop on the realistic plant, and a torque fault.
 
 Margins: the issue's goals (max heading error 0.5 deg, RMS position error 1 cm against the
-plan); measured on seeds 0-2 at 0.44 deg and 0.61 cm at worst (BENCHMARKS.md, docs/mpc.md).
+plan). With the wheel-loop model, the time-optimal plans on seeds 0-11 in-process: 0.21 deg
+and 5.3 mm at worst (issue 24, BENCHMARKS.md, docs/mpc.md).
 """
 
 from __future__ import annotations
@@ -9,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from omniwheel.mpc.controller import Mpc
+from omniwheel.mpc.controller import Mpc, MpcSettings
 from omniwheel.mpc.experiments import SCENARIOS
 from omniwheel.mpc.wheel_response import identify_wheel_response
 from omniwheel.mpc.scenario import Fault, run_closed_loop, run_open_loop
@@ -18,7 +19,13 @@ from omniwheel.planner import parse_request
 
 @pytest.fixture(scope="module")
 def mpc(robot):
-    return Mpc(robot, response=identify_wheel_response(robot))
+    return Mpc(robot)
+
+
+@pytest.fixture(scope="module")
+def response_mpc(robot):
+    """Issue 4's design (``model="response"``), kept as the baseline."""
+    return Mpc(robot, MpcSettings(model="response"), identify_wheel_response(robot))
 
 
 @pytest.mark.slow
@@ -143,11 +150,7 @@ def test_time_optimal_plans_track_within_a_centimetre(time_optimal_runs, name, s
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name, seed", [
-    pytest.param(name, seed, marks=pytest.mark.xfail(
-        strict=True, reason="measured 0.71 deg (goal 0.5): the heading error of this "
-                            "manoeuvre on this seed's motor spread, see the issue 9 note"))
-    if (name, seed) == ("waypoints_past_a_post", 2) else (name, seed) for name, seed in CASES])
+@pytest.mark.parametrize("name, seed", CASES)
 def test_time_optimal_plans_track_within_half_a_degree(time_optimal_runs, name, seed):
     _, runs = time_optimal_runs
     assert runs[name, seed][1]["max_heading_error_deg"] <= 0.5, runs[name, seed][1]

@@ -1,4 +1,5 @@
-"""The OSQP MPC: LQR equivalence, a dense reference, the fixed pattern, status gating."""
+"""The OSQP MPC: the response model's LQR equivalence, dense reference and fixed pattern;
+status gating on both models (the wheel-loop model's own QP: tests/test_wheel_loop.py)."""
 
 from __future__ import annotations
 
@@ -34,7 +35,7 @@ def test_identified_response_has_unit_gain_and_predicts(response):
 
 
 def test_first_move_equals_lqr_without_active_constraints(robot, response):
-    settings = MpcSettings(eps_abs=1e-9, eps_rel=1e-9, max_iter=20000)
+    settings = MpcSettings(eps_abs=1e-9, eps_rel=1e-9, max_iter=20000, model="response")
     mpc = Mpc(robot, settings, response)
     mpc.set_trajectory(rest_trajectory(), 0.0)
     x0 = 0.3 * np.array([0.002, -0.001, 0.004, 0.003, -0.002, 0.01])
@@ -69,7 +70,7 @@ def _dense_reference(P_upper, q, A, l, u):
 def test_osqp_agrees_with_a_dense_solve(robot, response, planner, task):
     """Horizon 6, from rest, with a setpoint rate constraint: it is active on the first moves."""
     settings = MpcSettings(horizon=6, eps_abs=1e-9, eps_rel=1e-9, max_iter=50000,
-                           rate_limit=1.69)
+                           rate_limit=1.69, model="response")
     mpc = Mpc(robot, settings, response)
     traj = planner.plan({"task": task})
     mpc.set_trajectory(traj, 0.0)
@@ -86,7 +87,7 @@ def test_osqp_agrees_with_a_dense_solve(robot, response, planner, task):
 
 
 def test_sparsity_pattern_never_changes(robot, response, planner):
-    mpc = Mpc(robot, MpcSettings(), response)
+    mpc = Mpc(robot, MpcSettings(model="response"), response)
     traj = planner.plan({"task": {"type": "circle", "radius": 0.65, "speed": 1.0,
                                   "rotate": True}})
     mpc.set_trajectory(traj, 0.0)
@@ -119,8 +120,11 @@ def test_sparsity_pattern_never_changes(robot, response, planner):
             np.testing.assert_array_equal(dense[6 * j:6 * j + 6, cols], -Bj[j, :6, :])
 
 
-def _line_mpc(robot, response, planner, **settings):
-    mpc = Mpc(robot, MpcSettings(**settings), response)
+MODELS = ["wheel_loop", "response"]
+
+
+def _line_mpc(robot, response, planner, model="response", **settings):
+    mpc = Mpc(robot, MpcSettings(model=model, **settings), response)
     traj = planner.plan({"task": {"type": "line", "heading_deg": 30, "speed": 0.5,
                                   "duration": 2.0}})
     mpc.set_trajectory(traj, 0.0)
@@ -136,13 +140,19 @@ def _run_ticks(mpc, traj, start, count):
     return out
 
 
-def test_gating_on_max_iter_falls_back_then_stops(robot, response, planner):
-    mpc, traj = _line_mpc(robot, response, planner)
+@pytest.mark.parametrize("model", MODELS)
+def test_gating_on_max_iter_falls_back_then_stops(robot, response, planner, model):
+    mpc, traj = _line_mpc(robot, response, planner, model)
     good = _run_ticks(mpc, traj, 0.0, 20)
     assert all(t.mode == "mpc" for t in good)
     plan = mpc._accepted["r"].copy()
-    mpc.update_solver_settings(max_iter=1)
-    bad = _run_ticks(mpc, traj, 0.4, 25)
+    # one ADMM iteration, and tolerances no iterate meets, not even OSQP's "inaccurate"
+    # (the wheel-loop model's box-constrained QP can meet its own after one)
+    mpc.update_solver_settings(max_iter=1, eps_abs=1e-14, eps_rel=1e-14)
+    bad, loop_states = [], []
+    for k in range(25):  # the wheel-loop model's estimate after each tick, kept
+        bad += _run_ticks(mpc, traj, 0.4 + 0.02 * k, 1)
+        loop_states.append(None if mpc._loop is None else mpc._loop.z.copy())
     fallback = [t for t in bad if t.mode == "fallback"]
     rest = [t for t in bad if t.mode == "rest"]
     feedforward = [t for t in bad if t.mode == "feedforward"]
@@ -151,8 +161,16 @@ def test_gating_on_max_iter_falls_back_then_stops(robot, response, planner):
     np.testing.assert_allclose(fallback[1].setpoints, plan[2], atol=1e-12)
     # then the plan's feedforward, up to 0.75 s after the last good solution
     assert len(feedforward) == 13 and "feedforward" in feedforward[0].reason
-    ff = mpc._reference_inputs(np.array([feedforward[0].t, feedforward[0].t + 0.02]))[1][0]
+    if model == "response":
+        ff = mpc._reference_inputs(np.array([feedforward[0].t, feedforward[0].t + 0.02]))[1][0]
+    else:  # the setpoints of the plan's duties at the plan's wheel speeds, from the loop
+        latest = mpc._loop.z  # estimate of that tick
+        mpc._loop.z = loop_states[bad.index(feedforward[0])]
+        ff = mpc._loop.feedforward_setpoints(feedforward[0].t, mpc.reference)
+        mpc._loop.z = latest
     np.testing.assert_allclose(feedforward[0].setpoints, ff, atol=1e-12)
+    assert np.max(np.abs(ff - robot.kinematic_matrix @ mpc.reference.states(
+        [feedforward[0].t + 0.01])[1][0])) < 3.0  # near the plan's wheel speeds
     more = _run_ticks(mpc, traj, 0.9, 30)
     rest = [t for t in more if t.mode == "rest"]
     assert rest and "bringing the wheels to rest" in rest[0].reason
@@ -161,17 +179,19 @@ def test_gating_on_max_iter_falls_back_then_stops(robot, response, planner):
     sent = np.array([more[more.index(rest[0]) - 1].setpoints] + [t.setpoints for t in rest])
     assert np.all(np.abs(np.diff(sent, axis=0)) <= mpc.stop_rate + 1e-9)
     np.testing.assert_allclose(more[-1].setpoints, 0.0, atol=1e-12)
-    mpc.update_solver_settings(max_iter=400)
+    mpc.update_solver_settings(max_iter=400, eps_abs=mpc.settings.eps_abs,
+                               eps_rel=mpc.settings.eps_rel)
     assert _run_ticks(mpc, traj, 2.1, 1)[0].mode == "mpc"  # and it recovers
 
 
-def test_a_failure_on_the_first_tick_brings_the_wheels_to_rest(robot, response, planner):
-    mpc, traj = _line_mpc(robot, response, planner)
-    mpc.update_solver_settings(max_iter=1)
+@pytest.mark.parametrize("model", MODELS)
+def test_a_failure_on_the_first_tick_brings_the_wheels_to_rest(robot, response, planner,
+                                                              model):
+    mpc, traj = _line_mpc(robot, response, planner, model)
+    mpc.update_solver_settings(max_iter=1, eps_abs=1e-14, eps_rel=1e-14)
     ticks = _run_ticks(mpc, traj, 0.0, 3)
     assert [t.mode for t in ticks] == ["rest"] * 3  # no solution yet: no feedforward either
     assert all(np.all(t.setpoints == 0.0) for t in ticks)
-    mpc.update_solver_settings(max_iter=400)
 
 
 def test_gating_on_an_infeasible_bound(robot, response, planner):
@@ -184,14 +204,16 @@ def test_gating_on_an_infeasible_bound(robot, response, planner):
     assert all(np.all(np.isfinite(t.setpoints)) for t in ticks)
 
 
-def test_non_finite_measurement_is_a_failure(robot, response, planner):
-    mpc, traj = _line_mpc(robot, response, planner)
+@pytest.mark.parametrize("model", MODELS)
+def test_non_finite_measurement_is_a_failure(robot, response, planner, model):
+    mpc, traj = _line_mpc(robot, response, planner, model)
     tick = mpc.tick(0.0, [np.nan, 0, 0], [0, 0, 0])
     assert tick.mode == "rest" and "not finite" in tick.reason
 
 
-def test_time_limit_status_is_gated(robot, response, planner):
-    mpc, traj = _line_mpc(robot, response, planner, time_limit=1e-7)
+@pytest.mark.parametrize("model", MODELS)
+def test_time_limit_status_is_gated(robot, response, planner, model):
+    mpc, traj = _line_mpc(robot, response, planner, model, time_limit=1e-7)
     ticks = _run_ticks(mpc, traj, 0.0, 3)
     assert all(t.mode != "mpc" or t.status == "solved" for t in ticks)
     assert any("time limit" in t.status for t in ticks)
@@ -298,7 +320,7 @@ def test_the_tick_fills_the_qp_as_the_layout_says(robot, response, planner):
     np.testing.assert_array_equal(layout.A_data(A, B), listed[layout.A_perm])
     traj = planner.plan({"task": {"type": "line", "heading_deg": 0, "speed": 0.4,
                                   "duration": 1.0}})
-    mpc = Mpc(robot, MpcSettings(), response)
+    mpc = Mpc(robot, MpcSettings(model="response"), response)
     mpc.set_trajectory(traj, 0.0)
     for k in range(12):
         mpc.tick(0.02 * k, traj.pose[0], traj.velocity[0])
@@ -310,7 +332,7 @@ def test_the_compiled_tick_builds_the_qp_of_the_formulas(robot, response, planne
     """The assembly (mpc/tick_function.py) against the QP written out in NumPy from the
     linearisation: dynamics right-hand side with the measured state, setpoint and rate
     bounds, linear cost, matrix values; with a rate limit, a disturbance, off the path."""
-    mpc = Mpc(robot, MpcSettings(rate_limit=2.0), response)
+    mpc = Mpc(robot, MpcSettings(rate_limit=2.0, model="response"), response)
     traj = planner.plan({"task": {"type": "circle", "radius": 0.65, "speed": 1.0,
                                   "rotate": True}})
     mpc.set_trajectory(traj, 0.0)
@@ -357,7 +379,7 @@ def test_the_soft_envelope_rows_are_the_torques_of_the_predicted_motion(robot, r
     from omniwheel.planner.limits import limits_for
     from omniwheel.plant.model import Model
 
-    settings = MpcSettings(envelope_weight=700.0, envelope_quadratic=50.0)
+    settings = MpcSettings(envelope_weight=700.0, envelope_quadratic=50.0, model="response")
     mpc = Mpc(robot, settings, response)
     traj = planner.plan({"task": {"type": "pose", "goal": [1.0, 0.4, 0.8]}})
     mpc.set_trajectory(traj, 0.0)
