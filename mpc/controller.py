@@ -224,6 +224,7 @@ class Mpc:
         self._xi_prev: np.ndarray | None = None
         self._phi_prev: float | None = None
         self._accepted: dict | None = None  # last accepted absolute plan
+        self._sequence: dict | None = None  # the last tick's, if it went out as a sequence
         self._solved = False  # a solution since the trajectory was set
         self.last_qp: dict | None = None
 
@@ -368,6 +369,7 @@ class Mpc:
         self._terminal = terminal
         self._P_cache = {}
         self._accepted = None
+        self._sequence = None
         self._solved = False
         if self._loop is not None:
             self._loop.restart()
@@ -380,6 +382,7 @@ class Mpc:
             raise RuntimeError("no trajectory set")
         self.reference.t0 = float(t0)
         self._accepted = None
+        self._sequence = None
         self._solved = False
         if self._loop is not None:
             self._loop.restart()
@@ -456,13 +459,16 @@ class Mpc:
 
     # ------------------------------------------------------------------ tick
 
-    def tick(self, t: float, pose, velocity) -> MpcTick:
+    def tick(self, t: float, pose, velocity, delay: float = 0.0) -> MpcTick:
         """One control period at time ``t`` from the measured pose (world) and body velocity.
 
         Parameters
         ----------
         t : s, the same clock as ``set_trajectory``'s ``t0``
         pose : (3,) x [m], y [m], phi [rad]; velocity : (3,) v1, v2 [m/s], omega [rad/s]
+        delay : s from ``t`` until this tick's setpoint reaches the robot, as the caller
+            measures it (the wheel-loop model plays the previous sequence until then; the
+            response model does not use it)
         """
         t_start = time.perf_counter()
         pose = np.asarray(pose, float).reshape(3)
@@ -472,7 +478,7 @@ class Mpc:
         if not math.isfinite(pose.sum() + velocity.sum()):  # NaN or inf anywhere
             return self._failure(t, "measured state is not finite", "invalid_input", t_start, 0)
         if self._loop is not None:
-            return self._loop_tick(t, pose, velocity, t_start)
+            return self._loop_tick(t, pose, velocity, t_start, delay)
         N, n, dt = self.N, self.n, self.settings.dt
         self._observe(velocity)
         t_lin = time.perf_counter()
@@ -525,11 +531,12 @@ class Mpc:
         return MpcTick(t, r_abs[0].copy(), TickMode.MPC, status, "", result.info.iter, timings)
 
     def _loop_tick(self, t: float, pose: np.ndarray, velocity: np.ndarray,
-                   t_start: float) -> MpcTick:
+                   t_start: float, delay: float) -> MpcTick:
         """The wheel-loop model's tick (``mpc.loop_tick``), gated like the response model's:
         its setpoints inside the speed limit, the first inside the rate limit of the last."""
         assert self._loop is not None and self.reference is not None
-        solution = self._loop.solve(t, pose, velocity, self.reference, self._last_sent)
+        solution = self._loop.solve(t, pose, velocity, self.reference, self._last_sent,
+                                    self._playing(t), delay)
         self.last_qp = self._loop.last_qp
         timings = solution.timings
         if solution.setpoints is None:
@@ -540,10 +547,20 @@ class Mpc:
         rows[0] = np.clip(rows[0], self._last_sent - rate, self._last_sent + rate)
         self._solved = True
         self._accepted = {"t": t, "r": rows}
+        self._sequence = self._accepted  # goes out as a sequence (Mpc.setpoint)
         self._last_sent = rows[0].copy()
         timings["total"] = time.perf_counter() - t_start
         return MpcTick(t, rows[0].copy(), TickMode.MPC, solution.status, "",
                        solution.iterations, timings)
+
+    def _playing(self, t: float) -> np.ndarray:
+        """What the robot plays at ``t`` until this tick's setpoint arrives: the row due of
+        the last sequence sent, or the last setpoint sent alone (fallback modes, rest)."""
+        sent = self._sequence
+        if sent is None:
+            return self._last_sent
+        j = int(round((t - sent["t"]) / self.settings.dt))
+        return sent["r"][min(max(j, 0), min(SEQUENCE_ROWS, len(sent["r"]) - 1))]
 
     def _assemble(self, t: float, pose: np.ndarray, velocity: np.ndarray):
         """The tick's QP data in the assembly's buffers (mpc.tick_function: reference,
@@ -618,6 +635,7 @@ class Mpc:
 
     def _failure(self, t, reason, status, t_start, iterations, timings=None) -> MpcTick:
         timings = dict(timings or {})
+        self._sequence = None  # what goes out now is one setpoint
         prev = self._accepted
         age = math.inf if prev is None else t - prev["t"]
         if prev is not None and age <= self.settings.fallback_s + 1e-9:
@@ -647,6 +665,7 @@ class Mpc:
         return tick
 
     def _rest(self, t, reason, t_start) -> MpcTick:
+        self._sequence = None
         step = np.clip(-self._last_sent, -self.stop_rate, self.stop_rate)
         self._last_sent = self._last_sent + step
         return MpcTick(t, self._last_sent.copy(), TickMode.REST if self.reference is not None
@@ -657,6 +676,7 @@ class Mpc:
         """Forget the trajectory: following ticks bring the wheels to rest."""
         self.reference = None
         self._accepted = None
+        self._sequence = None
 
     def reset(self, last_sent=None) -> None:
         """Start afresh (for example after the robot was moved by hand): a run after a reset
@@ -664,6 +684,7 @@ class Mpc:
         self._last_sent = np.zeros(self.n) if last_sent is None else np.asarray(last_sent, float)
         self._xi_prev = None
         self._accepted = None
+        self._sequence = None
         self.disturbance = np.zeros(3)
         self._predicted = None
         if self._loop is not None:

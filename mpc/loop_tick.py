@@ -54,7 +54,8 @@ class LoopTick:
         self.weights = np.tile(stage, N)
         self.weights[-6:] *= TERMINAL_SCALE
         change = np.eye(nu) - np.eye(nu, k=-n)  # d_j - d_j-1; d_-1 the duty in effect
-        self._regular = s.duty_weight * np.eye(nu) + s.duty_rate_weight * change.T @ change
+        self._rate = s.duty_rate_weight * change.T @ change
+        self._regular = s.duty_weight * np.eye(nu) + self._rate
         upper = sp.csc_matrix(np.triu(np.ones((nu, nu))))
         self._upper = np.triu_indices(nu)  # row-major; CSC order below
         order = np.lexsort((self._upper[0], self._upper[1]))  # by column, then row
@@ -79,6 +80,8 @@ class LoopTick:
 
     def restart(self) -> None:
         """A new run: forget the previous run's duties (the loop's state goes on)."""
+        self._before = np.zeros(self.n)  # what played before the last setpoint arrived
+        self._late = 0  # for that many PID ticks
         self._duties: np.ndarray | None = None
         self._duties_t = 0.0
         self.solver.warm_start(x=np.zeros(self.N * self.n))
@@ -87,8 +90,9 @@ class LoopTick:
 
     def observe(self, pose_ref_phi: float, pose: np.ndarray, velocity: np.ndarray,
                 last_sent: np.ndarray) -> np.ndarray:
-        """The loop's state now: last tick's estimate run one period under the setpoint
-        that went out, its one-period velocity error added to the disturbance, then reset
+        """The loop's state now: last tick's estimate run one period under the setpoints
+        that played (the one before until the last arrived, then it), its one-period
+        velocity error added to the disturbance, then reset
         to the measured pose (in the reference's heading branch) and velocity. A first
         estimate holds each wheel's PID at the error sum that keeps its speed (at rest:
         none)."""
@@ -102,6 +106,7 @@ class LoopTick:
             z[nx + 2 * n:nx + 3 * n] = hold
         else:
             loop.z[:], loop.setpoint[:], loop.w[:] = self.z, last_sent, self.w
+            loop.before[:], loop.late[0] = self._before, self._late
             loop.loop()
             z = loop.z_next.copy()
             gain = self.settings.observer_gain
@@ -117,19 +122,27 @@ class LoopTick:
     # ------------------------------------------------------------------ tick
 
     def solve(self, t: float, pose: np.ndarray, velocity: np.ndarray, reference: Reference,
-              last_sent: np.ndarray) -> LoopSolution:
-        """This tick's setpoints (N, n) from the measured pose and velocity at ``t``."""
+              last_sent: np.ndarray, playing: np.ndarray, delay: float = 0.0) -> LoopSolution:
+        """This tick's setpoints (N, n) from the measured pose and velocity at ``t``;
+        ``playing`` (n) is the setpoint the robot plays until this tick's arrives, ``delay``
+        [s] after ``t``."""
         t0 = time.perf_counter()
         s, N, n, dt, loop = self.settings, self.N, self.n, self.settings.dt, self.wheels
         pose_ref, xi_ref = reference.grid(t, dt, N + 1)
         z = self.observe(pose_ref[0, 2], pose, velocity, last_sent)
+        # what plays this period until this tick's setpoint arrives (whatever it will be:
+        # a solution's, or a fallback's): the next observation's start
+        self._before, self._late = np.asarray(playing, float).copy(), loop.late_ticks(delay)
         d_ff = self.feedforward_duties(t, reference, xi_ref)
         loop.x0[:] = z[:loop.nx]
         loop.duties[:] = self._shifted(t, d_ff)
         loop.w[:] = self.w
         loop.rollout()
+        # the first late PID ticks play the setpoint before, which gives about the
+        # rollout's first duty: the first duty's change acts on the rest of the period only
+        share = self._late / loop.ticks
         H, g = self._condensed(np.hstack([pose_ref[1:], xi_ref[1:]]), d_ff,
-                               z[loop.nx + 2 * n:loop.nx + 3 * n])
+                               z[loop.nx + 2 * n:loop.nx + 3 * n], 1.0 - share)
         lim = s.duty_limit
         lower, upper = -lim - loop.duties.ravel(), lim - loop.duties.ravel()
         t_update = time.perf_counter()
@@ -146,13 +159,15 @@ class LoopTick:
         if not (result.info.status_val in _ACCEPTED and dd is not None
                 and np.all(np.isfinite(dd))):
             return LoopSolution(None, result.info.status, result.info.iter, timings)
+        rollout_first = loop.duties[0].copy()
         duties = np.clip(loop.duties + dd.reshape(N, n), -lim, lim)
         self._duties, self._duties_t = duties, t
         # the predicted body velocities under the new duties (the linearisation's)
         xi = loop.xs[:, 3:6].copy()
         xi[1:] += (self._G[:, 3:6, :] @ dd)
         xi[0] = velocity
-        setpoints = self._setpoints(z, duties, xi)
+        target = share * rollout_first + (1.0 - share) * duties[0]  # the period's mean
+        setpoints = self._setpoints(z, duties, xi, playing, self._late, target)
         return LoopSolution(setpoints, result.info.status, result.info.iter, timings)
 
     def feedforward_duties(self, t: float, reference: Reference, xi_ref=None) -> np.ndarray:
@@ -188,32 +203,34 @@ class LoopTick:
         out[self.N - k:] = self._duties[-1]
         return out
 
-    def _condensed(self, y_ref: np.ndarray, d_ff: np.ndarray,
-                   in_effect: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _condensed(self, y_ref: np.ndarray, d_ff: np.ndarray, in_effect: np.ndarray,
+                   first_share: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """The QP in the duties' deviations ``dd`` from the rollout's: ``dd' H dd + 2 g'
-        dd``; ``in_effect`` (n) the duty the PIDs hold now (the first change's start)."""
+        dd``; ``in_effect`` (n) the duty the PIDs hold now (the first change's start);
+        ``first_share`` the share of the first period the first duty's change acts on."""
         loop, N, n = self.wheels, self.N, self.n
         G, S = self._G, self._S
         S[:] = 0.0
         for j in range(N):  # S = d x_j+1 / d duties, built stage by stage
             cols = slice(0, (j + 1) * n)
             S[:, cols] = loop.A[j].T @ S[:, cols]
-            S[:, j * n:(j + 1) * n] += loop.B[j].T
+            S[:, j * n:(j + 1) * n] += loop.B[j].T if j else first_share * loop.B[0].T
             G[j] = S[:6]
         Gf = G.reshape(6 * N, N * n)
         error = (loop.xs[1:, :6] - y_ref).ravel()
         WG = self.weights[:, None] * Gf
         offset = (loop.duties - d_ff).ravel()
         H = Gf.T @ WG + self._regular
-        g = WG.T @ error + self.settings.duty_weight * offset \
-            + (self._regular - self.settings.duty_weight * np.eye(N * n)) @ loop.duties.ravel()
+        g = WG.T @ error + self.settings.duty_weight * offset + self._rate @ loop.duties.ravel()
         g[:n] -= self.settings.duty_rate_weight * in_effect
         return H, g
 
-    def _setpoints(self, z: np.ndarray, duties: np.ndarray, xi: np.ndarray) -> np.ndarray:
+    def _setpoints(self, z: np.ndarray, duties: np.ndarray, xi: np.ndarray,
+                   playing: np.ndarray, late: int, target: np.ndarray) -> np.ndarray:
         """The setpoints (N, n): the PID law's for each stage's duty at its predicted wheel
-        speeds, the first solved on the loop model (Newton's method on the period's mean
-        duty) for the wheels not planned at their limit."""
+        speeds, the first solved on the loop model (Newton's method: the period's mean duty
+        ``target``, with ``playing`` its first ``late`` PID ticks) for the wheels not
+        planned at their limit."""
         rows = self._rows(z, duties, xi)
         loop = self.wheels
         free = np.abs(duties[0]) < self.settings.duty_limit - SATURATION_BAND
@@ -221,12 +238,13 @@ class LoopTick:
             return rows
         first = rows[0].copy()
         loop.z[:], loop.w[:] = z, self.w
+        loop.before[:], loop.late[0] = playing, late
         for _ in range(NEWTON_STEPS):
             loop.setpoint[:] = first
             loop.loop()
             slope = np.diag(loop.duty_slope)
             ok = free & (np.abs(slope) > 1e-9)
-            step = np.where(ok, (duties[0] - loop.mean_duty) / np.where(ok, slope, 1.0), 0.0)
+            step = np.where(ok, (target - loop.mean_duty) / np.where(ok, slope, 1.0), 0.0)
             first += np.clip(step, -_NEWTON_STEP_MAX, _NEWTON_STEP_MAX)
         rows[0] = first
         return rows

@@ -207,7 +207,7 @@ def run_closed_loop(robot: Robot, request, *, seed: int = 0, preset: str = "real
         if sample_period else None
 
     def setpoint_of(t, st):
-        tick = mpc.tick(t, st.pose, st.velocity)
+        tick = mpc.tick(t, st.pose, st.velocity, delay)  # the MPC knows the link's delay
         ticks.append(tick)
         return mpc.setpoint(tick, st.t, len(ticks))
 

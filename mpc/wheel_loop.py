@@ -23,7 +23,9 @@ the plan, and the heading paid (1.18 deg, docs/mpc.md). Here:
   to the measured motion. The first setpoint is solved from it (Newton's method on the
   period's mean duty); the later rows of the sequence come from the PID law at the
   predicted wheel speeds. A wheel planned at its duty limit gets :data:`SATURATION_LEAD` more,
-  so that its PID saturates.
+  so that its PID saturates. A setpoint arrives after the state it answers: until it does,
+  the previous sequence's row plays, and the loop model knows it (the ``delay`` a tick is
+  given).
 
 Offset-free action: a body-velocity disturbance per period, estimated from the loop model's
 one-period prediction error (``observer_gain``, bounded by ``max_disturbance``), enters both
@@ -90,10 +92,11 @@ class WheelLoop:
         self._rollout_buffers = bind_buffers(
             self._compiled_rollout, (self.x0, self.duties, self.w), (self.xs, self.A, self.B))
         self.z, self.setpoint = np.zeros(self.nz), np.zeros(n)
+        self.before, self.late = np.zeros(n), np.zeros(1)
         self.z_next, self.mean_duty = np.zeros(self.nz), np.zeros(n)
         self.duty_slope = np.zeros((n, n))  # transposed: duty_slope.T[i, k] = d duty_i / d r_k
         self._loop_buffers = bind_buffers(
-            self._compiled_loop, (self.z, self.setpoint, self.w),
+            self._compiled_loop, (self.z, self.setpoint, self.w, self.before, self.late),
             (self.z_next, self.mean_duty, self.duty_slope))
 
     def _functions(self) -> tuple[ca.Function, ca.Function]:
@@ -117,16 +120,20 @@ class WheelLoop:
         x_next = y[:self.nx]
         step = ca.Function("duty_step", [x, duty, w], [
             x_next, ca.densify(ca.jacobian(x_next, x)), ca.densify(ca.jacobian(x_next, duty))])
-        # the PID loop around it, a setpoint held over the period
+        # the PID loop around it: the setpoint playing until the new one arrives, ``late``
+        # PID ticks into the period, then the new one
         z = ca.SX.sym("z", self.nz)
         r = ca.SX.sym("r", n)
+        before = ca.SX.sym("before", n)
+        late = ca.SX.sym("late")
         x_now = z[:self.nx]
         integral, error = z[self.nx:self.nx + n], z[self.nx + n:self.nx + 2 * n]
         pending, measured = z[self.nx + 2 * n:self.nx + 3 * n], z[self.nx + 3 * n:]
         mean = 0
-        for _ in range(ticks):
+        for k in range(ticks):
+            setpoint = ca.if_else(k < late, before, r)
             out = pid_update(pid.kp, pid.ki, pid.kd, float(pid.pwm_max), integral, error,
-                             r * RPM_PER_RAD_S, measured * RPM_PER_RAD_S, CASADI)
+                             setpoint * RPM_PER_RAD_S, measured * RPM_PER_RAD_S, CASADI)
             applied = pending if pid.delay_ticks else out.duty
             mean = mean + applied / ticks
             y = rk4(rate, ca.vertcat(x_now, angles), period, applied)  # angles from 0
@@ -135,7 +142,7 @@ class WheelLoop:
             measured = y[self.nx:self.nx + n] / period  # this tick's mean speed
             integral, error, pending = out.integral, out.error, out.duty
         z_next = ca.vertcat(x_now, integral, error, pending, measured)
-        loop = ca.Function("mpc_wheel_loop", [z, r, w], [
+        loop = ca.Function("mpc_wheel_loop", [z, r, w, before, late], [
             z_next, mean, ca.densify(ca.jacobian(mean, r))])
         return step, loop
 
@@ -161,10 +168,18 @@ class WheelLoop:
         self._rollout_buffers[1]()
 
     def loop(self) -> None:
-        """One period of the PID loop from :attr:`z` under :attr:`setpoint` and :attr:`w`:
-        :attr:`z_next`, the period's :attr:`mean_duty` and its Jacobian in the setpoint
-        (``duty_slope.T``), in place."""
+        """One period of the PID loop from :attr:`z` under :attr:`w`, the setpoint
+        :attr:`before` for the period's first :attr:`late` PID ticks (the one playing until
+        the new one arrives) and :attr:`setpoint` after: :attr:`z_next`, the period's
+        :attr:`mean_duty` and its Jacobian in :attr:`setpoint` (``duty_slope.T``), in
+        place."""
         self._loop_buffers[1]()
+
+    def late_ticks(self, delay: float) -> int:
+        """PID ticks of a period a setpoint misses when it arrives ``delay`` s after the
+        state it answers: the robot takes it at its next PID tick (at most the period)."""
+        period = self.robot.pid.period
+        return int(min(self.ticks, max(0, np.ceil(delay / period - 1e-9))))
 
     def duty_for(self, torque: np.ndarray, wheel_speed: np.ndarray) -> np.ndarray:
         """The steady duty (..., n) at which each wheel gives ``torque`` [N m] net of its

@@ -26,6 +26,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import math
@@ -65,6 +66,7 @@ NO_PROGRESS = 0.3  # m behind the reference: abort
 START_TOLERANCE = (0.1, 0.2)  # m, rad between a given trajectory's start and the robot
 MAX_DURATION = 120.0  # s of trajectory one run may last
 PREPARE_TIMEOUT = 5.0  # s of wall time a track request's preparation may take
+DELAY_WINDOW = 25  # setpoints whose delay the next tick expects (their median)
 FRESH = 0.015  # s: a state that arrived this close to the fastest delivery is fresh
 FINISHED_KEPT = 32  # final statuses the stats queryable answers with
 OWNER_WAIT = 1.0  # s the MPC waits to see a requesting client's liveliness token
@@ -453,7 +455,8 @@ class MpcNode:
             if self._run is not run:
                 return
             fastest = min(self._offsets) if self._offsets else None
-            tick = self.mpc.tick(state.stamp, state.pose, state.velocity)
+            tick = self.mpc.tick(state.stamp, state.pose, state.velocity,
+                                 self._expected_delay())
             reference = self.mpc.reference
             assert reference is not None  # the run's trajectory is installed
             ref_pose, _ = reference.states([state.stamp])
@@ -492,6 +495,15 @@ class MpcNode:
             return
         if run.status_due(state.stamp):
             self._status(run, RunState.TRACKING, t_run, err, head)
+
+    def _expected_delay(self) -> float:
+        """The robot-clock time from a state's stamp until its setpoint arrives, as this
+        node measured it over its last :data:`DELAY_WINDOW` setpoints (their median; 0
+        before any): the MPC plays the previous sequence until then (``Mpc.tick``)."""
+        if not self.delays:
+            return 0.0
+        recent = list(itertools.islice(reversed(self.delays), DELAY_WINDOW))
+        return float(np.median(recent))
 
     def _delay(self, stamp: float, offset: float | None) -> float:
         """The robot-clock time from ``stamp`` until a setpoint sent now arrives: the wall
