@@ -53,7 +53,8 @@ from omniwheel.mpc.reference import Reference
 from omniwheel.planner.trajectory import Trajectory
 from omniwheel.plant.angles import wrap_angle
 
-__all__ = ["SEQUENCE_ROWS", "SINGLE_TTL", "TAIL_DECELERATION", "Mpc", "MpcSettings", "MpcTick",
+__all__ = ["SEQUENCE_ROWS", "SINGLE_TTL", "START_PREVIEW", "TAIL_DECELERATION", "Mpc",
+           "MpcSettings", "MpcTick",
            "TickMode"]
 
 SINGLE_TTL = 0.1  # s, of a setpoint without a sequence (fallback modes, rest)
@@ -63,6 +64,12 @@ TERMINAL_EVERY = 5  # periods between the precomputed terminal costs (0.1 s at 5
 #: wheel slows, at the steepest, at this share of the stop deceleration (:meth:`Mpc.rest_tail`)
 TAIL_DECELERATION = 0.5
 REST_SPEED = 1e-3  # rad/s: a plan whose wheels end slower than this ends at rest
+#: periods a run's MPC ticks before its plan starts: a setpoint reaches the wheels some ms
+#: after the state it answers, and a time-optimal plan accelerates at its first instant, so
+#: the first setpoints go out before it (measured in-process, the time-optimal pose on seeds
+#: 0-2 with a 10 ms delay: max heading 0.34-0.53 deg, all in the first 0.1 s, without;
+#: 0.17-0.27 deg with one period)
+START_PREVIEW = 1
 _ACCEPTED = {osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE}
 #: what the MPC predicts with (``MpcSettings.model``)
 MODELS = ("wheel_loop", "response")
@@ -244,6 +251,13 @@ class Mpc:
                                       self._null_q_of(s))
 
     @property
+    def _identified(self) -> WheelResponse:
+        """The identified wheel response: the response model's (``model="response"``)."""
+        if self.response is None:
+            raise RuntimeError("the wheel-loop model has no identified wheel response")
+        return self.response
+
+    @property
     def planned_setpoints(self) -> np.ndarray | None:
         """The setpoints (N, n) [rad/s] of the last accepted solution over the horizon, or
         None before the run's first."""
@@ -358,7 +372,7 @@ class Mpc:
         m = len(t)
         xi_prev, xi_now, xi_next = xi[:m], xi[m:2 * m], xi[2 * m:]
         x_ref = np.hstack([pose[m:2 * m], xi_now, xi_prev])
-        u = self.response.feedforward(xi_next, xi_now, xi_prev)
+        u = self._identified.feedforward(xi_next, xi_now, xi_prev)
         return x_ref, u @ self.K.T
 
     def install(self, prepared, t0: float) -> None:
@@ -418,7 +432,7 @@ class Mpc:
             pose, xi = self.reference.states(np.r_[times[0] - dt, times])
         pose, xi_prev, xi = pose[1:], xi[:-1], xi[1:]
         x_ref = np.hstack([pose, xi, xi_prev])
-        u = self.response.feedforward(xi[1:], xi[:-1], xi_prev[:-1]) - self.disturbance
+        u = self._identified.feedforward(xi[1:], xi[:-1], xi_prev[:-1]) - self.disturbance
         return x_ref, u @ self.K.T
 
     def _linearise(self, x_ref: np.ndarray, r_ref: np.ndarray):
@@ -603,7 +617,7 @@ class Mpc:
         """Offset-free action: integrate the one-period prediction error of the body velocity
         into a velocity deficit of the wheels (the model's unit-gain input disturbance)."""
         if self._predicted is not None and self.settings.observer_gain > 0:
-            error = self.response.B_inv @ (velocity - self._predicted)
+            error = self._identified.B_inv @ (velocity - self._predicted)
             bound = self._disturbance_bound
             self.disturbance = np.minimum(np.maximum(
                 self.disturbance + self.settings.observer_gain * error, -bound), bound)

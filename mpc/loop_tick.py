@@ -69,13 +69,15 @@ class LoopTick:
         self._G = np.zeros((N, 6, nu))
         self._S = np.zeros((self.wheels.nx, nu))
         self._bound = np.asarray(s.max_disturbance, float) * s.dt
+        self._offset_bound = np.asarray(s.max_disturbance, float)
         self.last_qp: dict | None = None
         self.reset()
 
     def reset(self) -> None:
-        """Forget everything: the loop's state estimate, the disturbance and the duties."""
+        """Forget everything: the loop's state estimate, the disturbances and the duties."""
         self.z: np.ndarray | None = None
         self.w = np.zeros(3)
+        self.d = np.zeros(3)
         self.restart()
 
     def restart(self) -> None:
@@ -106,12 +108,15 @@ class LoopTick:
             z[nx + 2 * n:nx + 3 * n] = hold
         else:
             loop.z[:], loop.setpoint[:], loop.w[:] = self.z, last_sent, self.w
-            loop.before[:], loop.late[0] = self._before, self._late
+            loop.before[:], loop.late[0], loop.offset[:] = self._before, self._late, self.d
             loop.loop()
             z = loop.z_next.copy()
             gain = self.settings.observer_gain
-            if gain > 0:
-                self.w = np.clip(self.w + gain * (velocity - z[3:6]), -self._bound, self._bound)
+            if gain > 0:  # the one error feeds both disturbances (docs/mpc.md: measured)
+                error = velocity - z[3:6]
+                self.w = np.clip(self.w + gain * error, -self._bound, self._bound)
+                self.d = np.clip(self.d + gain * error, -self._offset_bound,
+                                 self._offset_bound)
         z[0:2] = pose[:2]
         z[2] = pose_ref_phi + wrap_angle(pose[2] - pose_ref_phi)
         z[3:6] = velocity
@@ -237,7 +242,7 @@ class LoopTick:
         if not np.any(free) or NEWTON_STEPS == 0:
             return rows
         first = rows[0].copy()
-        loop.z[:], loop.w[:] = z, self.w
+        loop.z[:], loop.w[:], loop.offset[:] = z, self.w, self.d
         loop.before[:], loop.late[0] = playing, late
         for _ in range(NEWTON_STEPS):
             loop.setpoint[:] = first
@@ -256,4 +261,5 @@ class LoopTick:
         speed = 0.5 * (xi[:-1] + xi[1:]) @ self.K.T
         lead = self.wheels.pid_error_for(duties, z[nx:nx + n], z[nx + n:nx + 2 * n])
         at_limit = np.abs(duties) >= self.settings.duty_limit - SATURATION_BAND
-        return speed + lead + np.where(at_limit, np.sign(duties) * SATURATION_LEAD, 0.0)
+        held = self.K @ self.d  # what the wheels hold beyond a setpoint
+        return speed - held + lead + np.where(at_limit, np.sign(duties) * SATURATION_LEAD, 0.0)

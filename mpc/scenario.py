@@ -24,7 +24,7 @@ from omniwheel.plant.receiver import Receiver, run_ticks
 from omniwheel.plant.robot import Robot
 from omniwheel.plant.simulator import Plant
 from omniwheel.plant.watchdog import Setpoint, watchdog_for
-from omniwheel.mpc.controller import SINGLE_TTL, Mpc, MpcSettings, TickMode
+from omniwheel.mpc.controller import SINGLE_TTL, START_PREVIEW, Mpc, MpcSettings, TickMode
 from omniwheel.planner.planner import Planner
 from omniwheel.planner.nominal import nominal_twist
 from omniwheel.planner.request import PlanRequest, parse_request
@@ -114,14 +114,17 @@ class RunResult:
 
 
 def _record(plant, state, dt, reference_at, setpoint_of, duration, fault, delay: float = 0.0,
-            samples: dict | None = None, sample_period: float | None = None):
+            samples: dict | None = None, sample_period: float | None = None,
+            preview: int = 0):
     """Run the plant one control period at a time, the setpoints reaching its wheels as
     over the network to the plant process: ``setpoint_of(t, state)`` (a
     :class:`plant.watchdog.Setpoint`) at each period's start arrives ``delay`` s later (a
     multiple of the PID period), and the robot's receiver takes it at that PID tick through
     its watchdog (``plant.receiver``: ttl, stamp check, sequence play-out; until then the
     previous setpoint plays on). With ``samples``, the plant's State fields every
-    ``sample_period`` s go into it."""
+    ``sample_period`` s go into it. With ``preview``, the controller ticks that many periods
+    before time 0 (the plan's start), with the plant at rest; what is recorded starts at
+    time 0 either way."""
     tick = plant.period
     per_period = plant.ticks_for(dt)
     parts = max(1, int(round(dt / sample_period))) if samples is not None and sample_period \
@@ -141,7 +144,7 @@ def _record(plant, state, dt, reference_at, setpoint_of, duration, fault, delay:
 
     n = plant.n
     out_t, out_pose, out_vel, out_ref, out_sp = [], [], [], [], []
-    for k in range(int(round(duration / dt))):
+    for k in range(-preview, int(round(duration / dt))):
         t = k * dt
         if fault is not None:
             scale = np.ones(n)
@@ -149,16 +152,18 @@ def _record(plant, state, dt, reference_at, setpoint_of, duration, fault, delay:
                 scale[fault.wheel] = fault.scale
             plant.set_torque_scale(scale)
         sp = setpoint_of(t, state)
-        pending.append((k * per_period + late, sp))
+        pending.append(((k + preview) * per_period + late, sp))
         for _ in range(parts):
             before = state
             state = run_ticks(plant, state, receiver, per_period // parts, deliver)
-            if samples is not None:
-                samples["t"].append(state.t)
+            if samples is not None and k >= 0:  # on the plan's clock
+                samples["t"].append(state.t - preview * dt)
                 samples["velocity"].append(state.velocity.copy())
                 samples["wheel_speed"].append(state.measured_speed.copy())
                 samples["wheel_current"].append(plant.mean_current(before, state))
         t1 = (k + 1) * dt
+        if t1 <= 1e-12:  # a preview tick: before the plan
+            continue
         out_t.append(t1)
         out_pose.append(state.pose.copy())
         out_vel.append(state.velocity.copy())
@@ -219,7 +224,7 @@ def run_closed_loop(robot: Robot, request, *, seed: int = 0, preset: str = "real
 
     t, pose, vel, ref, sp = _record(plant, state, dt, reference_at, setpoint_of,
                                     reference.end + extra_time, fault, delay, samples,
-                                    sample_period)
+                                    sample_period, START_PREVIEW)
     return RunResult(name or request.task.type, RunMode.CLOSED_LOOP, seed, t, pose, vel, ref, sp,
                      ticks, traj, {k: np.array(v) for k, v in samples.items()} if samples
                      else {})

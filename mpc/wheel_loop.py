@@ -27,9 +27,13 @@ the plan, and the heading paid (1.18 deg, docs/mpc.md). Here:
   the previous sequence's row plays, and the loop model knows it (the ``delay`` a tick is
   given).
 
-Offset-free action: a body-velocity disturbance per period, estimated from the loop model's
-one-period prediction error (``observer_gain``, bounded by ``max_disturbance``), enters both
-models.
+Offset-free action: the loop model's one-period prediction error of the body velocity
+(``observer_gain``) feeds two disturbances, each bounded by ``max_disturbance``: ``w``, a
+change of the body velocity per period in both models (a motor weaker or a gearbox stiffer
+than its file: the PIDs' integrators reject it in the steady state, the duties must not),
+and ``offset``, the body velocity the wheels hold beyond what their setpoints say in the
+loop model (a wheel radius or roller angle off its drawing: a gain between setpoints and
+motion, which the PIDs hold), taken off the setpoints.
 """
 
 from __future__ import annotations
@@ -92,11 +96,12 @@ class WheelLoop:
         self._rollout_buffers = bind_buffers(
             self._compiled_rollout, (self.x0, self.duties, self.w), (self.xs, self.A, self.B))
         self.z, self.setpoint = np.zeros(self.nz), np.zeros(n)
-        self.before, self.late = np.zeros(n), np.zeros(1)
+        self.before, self.late, self.offset = np.zeros(n), np.zeros(1), np.zeros(3)
         self.z_next, self.mean_duty = np.zeros(self.nz), np.zeros(n)
         self.duty_slope = np.zeros((n, n))  # transposed: duty_slope.T[i, k] = d duty_i / d r_k
         self._loop_buffers = bind_buffers(
-            self._compiled_loop, (self.z, self.setpoint, self.w, self.before, self.late),
+            self._compiled_loop, (self.z, self.setpoint, self.w, self.before, self.late,
+                                  self.offset),
             (self.z_next, self.mean_duty, self.duty_slope))
 
     def _functions(self) -> tuple[ca.Function, ca.Function]:
@@ -126,12 +131,14 @@ class WheelLoop:
         r = ca.SX.sym("r", n)
         before = ca.SX.sym("before", n)
         late = ca.SX.sym("late")
+        offset = ca.SX.sym("offset", 3)  # the body velocity the wheels hold beyond the model's
+        held = model.wheel_speeds(offset)
         x_now = z[:self.nx]
         integral, error = z[self.nx:self.nx + n], z[self.nx + n:self.nx + 2 * n]
         pending, measured = z[self.nx + 2 * n:self.nx + 3 * n], z[self.nx + 3 * n:]
-        mean = 0
+        mean = ca.SX.zeros(n)
         for k in range(ticks):
-            setpoint = ca.if_else(k < late, before, r)
+            setpoint = ca.if_else(k < late, before, r) + held
             out = pid_update(pid.kp, pid.ki, pid.kd, float(pid.pwm_max), integral, error,
                              setpoint * RPM_PER_RAD_S, measured * RPM_PER_RAD_S, CASADI)
             applied = pending if pid.delay_ticks else out.duty
@@ -142,7 +149,7 @@ class WheelLoop:
             measured = y[self.nx:self.nx + n] / period  # this tick's mean speed
             integral, error, pending = out.integral, out.error, out.duty
         z_next = ca.vertcat(x_now, integral, error, pending, measured)
-        loop = ca.Function("mpc_wheel_loop", [z, r, w, before, late], [
+        loop = ca.Function("mpc_wheel_loop", [z, r, w, before, late, offset], [
             z_next, mean, ca.densify(ca.jacobian(mean, r))])
         return step, loop
 
@@ -170,9 +177,9 @@ class WheelLoop:
     def loop(self) -> None:
         """One period of the PID loop from :attr:`z` under :attr:`w`, the setpoint
         :attr:`before` for the period's first :attr:`late` PID ticks (the one playing until
-        the new one arrives) and :attr:`setpoint` after: :attr:`z_next`, the period's
-        :attr:`mean_duty` and its Jacobian in :attr:`setpoint` (``duty_slope.T``), in
-        place."""
+        the new one arrives) and :attr:`setpoint` after, the wheels holding :attr:`offset`
+        beyond them: :attr:`z_next`, the period's :attr:`mean_duty` and its Jacobian in
+        :attr:`setpoint` (``duty_slope.T``), in place."""
         self._loop_buffers[1]()
 
     def late_ticks(self, delay: float) -> int:

@@ -210,9 +210,12 @@ def test_an_oversized_run_is_refused_at_once_and_cancel_is_answered_during_prepa
     (reply,) = list(session.get(KEYS.track, payload=body, timeout=10.0))
     err = json.loads(reply.err.payload.to_bytes())["error"]
     assert err["code"] == "invalid_request" and err["field"] == "trajectory.t"
-    # 60 s: accepted, prepared beside the control loop (about a second here); a cancel sent
-    # meanwhile is answered before the preparation's own reply, which is the run (or, on a
-    # machine so loaded that preparing takes over 5 s, the documented timeout)
+    # 60 s: accepted, prepared beside the control loop; a cancel sent meanwhile is
+    # answered. With the response model the preparation took about a second (its terminal
+    # costs along the run) and the cancel's reply came first; the wheel-loop model (the
+    # default) prepares only the reference, in milliseconds, so the run may start before the
+    # cancel arrives, which then stops it. Either way both are answered, without an error
+    # (or, on a machine so loaded that preparing takes over 5 s, the documented timeout).
     order, errors, lock = [], [], threading.Lock()
 
     def ask(name, payload):
@@ -228,8 +231,9 @@ def test_an_oversized_run_is_refused_at_once_and_cancel_is_answered_during_prepa
     time.sleep(0.05)
     ask("cancel", {"version": 1, "cancel": True})
     long.join(60)
-    assert [name for name, _ in order] == ["cancel", "long"], (order, errors)
-    assert order[1][1] or json.loads(errors[-1])["error"]["code"] == "timeout", errors
+    assert sorted(name for name, _ in order) == ["cancel", "long"], (order, errors)
+    assert dict(order)["cancel"], errors
+    assert dict(order)["long"] or json.loads(errors[-1])["error"]["code"] == "timeout", errors
     ask("cancel", {"version": 1, "cancel": True})  # and stop the long run it then started
     a_valid_run_succeeds(session, robot)
 

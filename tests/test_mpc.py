@@ -152,7 +152,8 @@ def test_gating_on_max_iter_falls_back_then_stops(robot, response, planner, mode
     bad, loop_states = [], []
     for k in range(25):  # the wheel-loop model's estimate after each tick, kept
         bad += _run_ticks(mpc, traj, 0.4 + 0.02 * k, 1)
-        loop_states.append(None if mpc._loop is None else mpc._loop.z.copy())
+        loop_states.append(None if mpc._loop is None else (mpc._loop.z.copy(),
+                                                           mpc._loop.d.copy()))
     fallback = [t for t in bad if t.mode == "fallback"]
     rest = [t for t in bad if t.mode == "rest"]
     feedforward = [t for t in bad if t.mode == "feedforward"]
@@ -164,10 +165,10 @@ def test_gating_on_max_iter_falls_back_then_stops(robot, response, planner, mode
     if model == "response":
         ff = mpc._reference_inputs(np.array([feedforward[0].t, feedforward[0].t + 0.02]))[1][0]
     else:  # the setpoints of the plan's duties at the plan's wheel speeds, from the loop
-        latest = mpc._loop.z  # estimate of that tick
-        mpc._loop.z = loop_states[bad.index(feedforward[0])]
+        latest = mpc._loop.z, mpc._loop.d  # the estimates of that tick
+        mpc._loop.z, mpc._loop.d = loop_states[bad.index(feedforward[0])]
         ff = mpc._loop.feedforward_setpoints(feedforward[0].t, mpc.reference)
-        mpc._loop.z = latest
+        mpc._loop.z, mpc._loop.d = latest
     np.testing.assert_allclose(feedforward[0].setpoints, ff, atol=1e-12)
     assert np.max(np.abs(ff - robot.kinematic_matrix @ mpc.reference.states(
         [feedforward[0].t + 0.01])[1][0])) < 3.0  # near the plan's wheel speeds

@@ -49,6 +49,7 @@ def test_the_loop_model_is_the_plants_pid_loop(robot, loop):
             setpoint = K @ (rng.uniform(-1, 1, 3) * [0.6, 0.6, 2.5])
         state = plant.step(state, setpoint, 0.02)
         loop.z[:], loop.setpoint[:], loop.w[:] = z, setpoint, 0.0
+        loop.before[:], loop.late[0], loop.offset[:] = 0.0, 0, 0.0
         loop.loop()
         z = loop.z_next.copy()
         errors.append(state.velocity - z[3:6])
@@ -181,6 +182,7 @@ def test_the_first_setpoint_gives_the_planned_duty(robot, circle_mpc):
         tick = mpc.tick(t, pose[0], vel[0])
         duties = loop_tick._duties[0]
         wheels.z[:], wheels.setpoint[:], wheels.w[:] = loop_tick.z, tick.setpoints, loop_tick.w
+        wheels.before[:], wheels.late[0], wheels.offset[:] = loop_tick._before, 0, loop_tick.d
         wheels.loop()
         free = np.abs(duties) < mpc.settings.duty_limit - 0.08
         np.testing.assert_allclose(wheels.mean_duty[free], duties[free], atol=2e-3)
@@ -193,12 +195,12 @@ def test_the_first_setpoint_gives_the_planned_duty(robot, circle_mpc):
 
 @pytest.mark.slow
 def test_the_wheel_loop_never_asks_a_wheel_for_more_than_it_has(robot, planner):
-    """The time-optimal waypoints on the plant seed where the response model missed the
-    heading goal (0.71 deg): its setpoints ran ahead of their wheels by 10 rad/s and more
-    (wheels at their voltage limit, which its linear model does not know); the wheel-loop
-    model's stay within the PID's own saturation lead plus :data:`SATURATION_LEAD` (and a
-    rad/s of the prediction's error) of the wheel's speed over the period, and the heading
-    holds."""
+    """The time-optimal waypoints on the plant seed where the response model once missed
+    the heading goal (0.71 deg): its setpoints run ahead of their wheels by 10 rad/s and
+    more (wheels at their voltage limit, which its linear model does not know); the
+    wheel-loop model's stay within the PID's own saturation lead plus
+    :data:`SATURATION_LEAD` (and a rad/s of the prediction's error) of the wheel's speed over
+    the period, and its heading is the closer (measured: 0.19 against 0.41 deg)."""
     request = {"task": {"type": "waypoints", "points": [
         [0.6, 0.3], [1.2, 0.0, 1.5708], [0.6, -0.3, 3.1416]]},
         "obstacles": [{"type": "circle", "center": [0.9, 0.55], "radius": 0.1}]}
@@ -215,4 +217,52 @@ def test_the_wheel_loop_never_asks_a_wheel_for_more_than_it_has(robot, planner):
     saturating = (pid.pwm_max + pid.ki * 2000) / pid.kp / RPM_PER_RAD_S  # an error sum of 2000
     assert leads["response"] > 10.0
     assert leads["wheel_loop"] < saturating + SATURATION_LEAD + 1.0, leads
-    assert headings["wheel_loop"] <= 0.5 < headings["response"], headings
+    assert headings["wheel_loop"] <= 0.5 and headings["wheel_loop"] < headings["response"], \
+        headings
+
+
+def test_the_loop_model_plays_the_setpoint_before_until_the_new_one_arrives(robot, loop):
+    """A setpoint that arrives ``late`` PID ticks into the period: those ticks play the one
+    before. Arriving at the period's end, it changes nothing this period; the robot takes a
+    setpoint at its next PID tick after arrival."""
+    rng = np.random.default_rng(4)
+    z = np.r_[0.0, 0.0, 0.2, 0.3, -0.1, 0.5, rng.uniform(-1, 1, loop.n),
+              rng.uniform(-300, 300, loop.n), rng.uniform(-5, 5, loop.n),
+              rng.uniform(-0.5, 0.5, loop.n), robot.kinematic_matrix @ [0.3, -0.1, 0.5]]
+    before, new = rng.uniform(-10, 10, loop.n), rng.uniform(-10, 10, loop.n)
+
+    def period(setpoint, previous, late):
+        loop.z[:], loop.setpoint[:], loop.w[:] = z, setpoint, 0.0
+        loop.before[:], loop.late[0], loop.offset[:] = previous, late, 0.0
+        loop.loop()
+        return loop.z_next.copy(), loop.mean_duty.copy(), loop.duty_slope.copy()
+
+    on_time = period(new, before, 0)
+    all_late = period(new, before, loop.ticks)
+    np.testing.assert_array_equal(all_late[0], period(before, new, 0)[0])
+    np.testing.assert_array_equal(all_late[2], 0.0)  # the new setpoint: no effect yet
+    half = period(new, before, 2)
+    assert not np.allclose(half[0], on_time[0]) and not np.allclose(half[0], all_late[0])
+    assert [loop.late_ticks(d) for d in (0.0, 1e-3, 0.005, 0.0051, 0.012, 1.0)] == \
+        [0, 1, 1, 2, 3, 4]
+
+
+def test_the_mpc_knows_what_the_robot_plays_before_its_setpoint_arrives(robot, planner):
+    """After a tick that sent a sequence, the next period starts on its next row; after a
+    tick that sent one setpoint (a fallback), on that setpoint."""
+    mpc = Mpc(robot)
+    traj = planner.plan({"task": {"type": "line", "heading_deg": 30, "speed": 0.5,
+                                  "duration": 2.0}})
+    mpc.set_trajectory(traj, 0.0)
+    pose, vel = mpc.reference.states([0.0])
+    tick = mpc.tick(0.0, pose[0], vel[0], delay=0.004)
+    assert tick.mode == "mpc" and mpc._loop._late == 1
+    rows = mpc.planned_setpoints.copy()
+    np.testing.assert_array_equal(mpc._playing(0.02), rows[1])
+    np.testing.assert_array_equal(mpc._playing(0.06), rows[3])
+    mpc.update_solver_settings(max_iter=1, eps_abs=1e-14, eps_rel=1e-14)
+    pose, vel = mpc.reference.states([0.02])
+    tick = mpc.tick(0.02, pose[0], vel[0], delay=0.004)
+    assert tick.mode == "fallback"
+    np.testing.assert_array_equal(mpc._loop._before, rows[1])  # what played this period
+    np.testing.assert_array_equal(mpc._playing(0.04), tick.setpoints)

@@ -46,7 +46,7 @@ from omniwheel.bridge.client import request_plan
 from omniwheel.bridge.wire.codec import (SETPOINT_STOP, CodecError, DropCounter, Setpoint, State,
                                     decode_state, encode_setpoint)
 from omniwheel.bridge.transport.net import GcPauses, Keys, Trace, payload_bytes, publisher, reply_error, reply_json
-from omniwheel.mpc.controller import SINGLE_TTL, Mpc, MpcSettings
+from omniwheel.mpc.controller import SINGLE_TTL, START_PREVIEW, Mpc, MpcSettings
 from omniwheel.bridge.wire.messages import (CLIENT_TOKEN, TrackReplyMessage, TrackRequestMessage,
                                        TrackStatusMessage, decode_track_request,
                                        tolerances_of, wire_doc)
@@ -401,11 +401,13 @@ class MpcNode:
         with self._lock:
             assert self._latest is not None  # _fresh_state waited for one
             latest = self._latest[0]
-            t0 = latest.stamp + self.dt
+            # the first tick is the next state's, START_PREVIEW periods before the plan
+            t0 = latest.stamp + (1 + START_PREVIEW) * self.dt
             lim = self.mpc.wheel_limit
             self.mpc.install(prepared, t0)
             self.mpc.reset(last_sent=np.clip(latest.wheel_speed, -lim, lim))
             self._run = TrackRun(run_id, prepared[0].end, t0, tolerances)
+            self._run.next_tick = t0 - START_PREVIEW * self.dt
             self._run_plan = (run_id, t0, prepared[0])
             self._owner = owner
             self._last_send = None
