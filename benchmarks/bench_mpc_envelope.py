@@ -1,5 +1,6 @@
-"""The MPC's soft torque-speed envelope (issue 24 part 2) against today's QP, on the same
-plans and plant seeds.
+"""Variants of the MPC (issue 24 part 2) on the same plans and plant seeds: the wheel-loop
+model (the default), the response model (``model=response``), its soft torque-speed
+envelope (``model=response,envelope_weight=1000,envelope_supply=1.1``).
 
 In-process (realistic plant): the goal matrix's four manoeuvres (time-optimal pose past two
 obstacles, time-optimal waypoints, the paper's circle with rotation, the slalom), each plan
@@ -9,7 +10,7 @@ an accepted solution, OSQP iterations and the tick's wall time (median, p99; in-
 one core: a comparison between variants, not the service's figure).
 
     python benchmarks/bench_mpc_envelope.py [--seeds 12] \\
-        [--variants "" "envelope_weight=1000,envelope_supply=1.1"]
+        [--variants "" "model=response" "model=response,envelope_weight=1000"]
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from omniwheel.planner import Planner
 from omniwheel.plant.robot import load_robot
 
 REST = {"task": {"type": "pose", "goal": [0.0, 0.0, 0.0]}}  # a start; the plan is given
-VARIANTS = ["", "envelope_weight=1000,envelope_supply=1.1"]
+VARIANTS = ["", "model=response"]
 
 
 def settings_of(spec: str) -> MpcSettings:
@@ -73,13 +74,13 @@ def main() -> None:
                           "tick_ms": summary([1e3 * w for w in walls]),
                           "tick_p99_ms": 1e3 * float(np.percentile(walls, 99))}
             r = rows[name]
-            print(f"{spec or 'today':42s} {name:9s} {r['misses']}/{args.seeds} outside, worst "
+            print(f"{spec or 'default':42s} {name:9s} {r['misses']}/{args.seeds} outside, worst "
                   f"{r['worst_rms_mm']:.2f} mm {r['worst_heading_deg']:.3f} deg, "
                   f"{r['failures']} ticks without a solution, iterations "
                   f"{r['iterations']['median']:.0f} (p99 {r['iterations_p99']:.0f}), tick "
                   f"{r['tick_ms']['median']:.2f} ms (p99 {r['tick_p99_ms']:.2f})", flush=True)
-        out["variants"][spec or "today"] = rows
-        print(f"{spec or 'today'}: {sum(r['misses'] for r in rows.values())} of "
+        out["variants"][spec or "default"] = rows
+        print(f"{spec or 'default'}: {sum(r['misses'] for r in rows.values())} of "
               f"{args.seeds * len(rows)} runs outside", flush=True)
     print(f"wrote {write('mpc_envelope', out)}")
 

@@ -39,6 +39,7 @@ from typing import Any
 
 import msgspec
 import numpy as np
+from threadpoolctl import threadpool_limits
 from msgspec import UNSET
 import zenoh
 
@@ -115,6 +116,10 @@ class MpcNode:
         self.session = session
         self.robot = robot
         self.keys = Keys(robot_id, prefix)
+        # a tick's linear algebra is small matrices: BLAS threads beside the control loop
+        # only contend with it for the cores (measured in-process with two busy processes:
+        # tick median 5.5 ms and p99 21 ms with OpenBLAS's threads, 1.7 and 6.6 ms without)
+        self._blas = threadpool_limits(limits=1, user_api="blas")
         self.mpc = Mpc(robot, settings)
         self.dt = self.mpc.settings.dt
         self.plan_timeout = plan_timeout
