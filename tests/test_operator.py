@@ -393,6 +393,23 @@ def test_the_run_line_reads_in_millimetres_and_degrees():
                                 "max heading error 0.300 deg")
 
 
+def test_sigterm_stops_a_service_whose_main_thread_holds_the_events_lock():
+    """SIGTERM while the main thread holds the shutdown event's own lock (``Event.wait``
+    takes it back when its timeout ends): the handler must not wait for it. The handler
+    that set the event itself deadlocked there (a plant killed at teardown under load, its
+    stacks in its log); the signal is delivered with the lock held, deterministically."""
+    code = ("import signal\n"
+            "from omniwheel.bridge.transport.net import install_shutdown\n"
+            "stop = install_shutdown()\n"
+            "with stop._cond:  # CPython's Event: the lock Event.wait re-takes\n"
+            "    signal.raise_signal(signal.SIGTERM)  # its handler runs here, now\n"
+            "print(stop.wait(10), stop.exit_code, flush=True)\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["True", "0"]
+
+
 def test_a_service_that_does_not_stop_is_killed_with_its_stacks_in_its_log(tmp_path, capfd):
     """Supervisor.stop: a child that ignores SIGTERM is killed after the timeout (status -9),
     and its log holds every thread's Python stack (SIGUSR1 via install_shutdown), so that

@@ -134,22 +134,30 @@ def test_bridge_to_firmware_over_a_corrupting_pty_link(robot):
             time.sleep(0.005)
         assert link.flipped > 50
         corrupted_phase = len(emu.executed)
+        parsed_before = emu.parser.counts["frames"]
         link.corrupt.clear()  # the line is clean again: the link must recover
         for seq in range(400, 500):
             speeds = rng.uniform(-5, 5, 4).astype(np.float32).astype(float)
             sent[seq] = speeds
             host.write(encode_frame(seq, TYPE_SETPOINT, setpoint_payload(speeds, 0.1)))
             time.sleep(0.005)
-        deadline = time.monotonic() + 2.0
-        while time.monotonic() < deadline and not any(s >= 499 for s, _ in emu.executed):
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and \
+                emu.parser.counts["frames"] - parsed_before < 100:
             time.sleep(0.01)
         # no command from a corrupted frame: every executed setpoint is one that was sent
         for seq, speeds in emu.executed:
             np.testing.assert_array_equal(speeds, sent[seq])
         assert emu.parser.counts["bad_crc"] + emu.parser.counts["bad_length"] > 0
         assert 0 < corrupted_phase < 400
+        # recovered: the parser found every clean frame (the first may go to the resync on
+        # the corrupted phase's tail) and the device acted on them. How many it executed
+        # depends on the host's load, not the link: a frame its watchdog finds stale by the
+        # device's own clock is refused by name, not lost (seen: 73 of the last 80 with
+        # three test workers on two cores)
+        assert emu.parser.counts["frames"] - parsed_before >= 99
         executed = {s for s, _ in emu.executed}
-        assert sum(1 for s in range(420, 500) if s in executed) >= 75  # recovered
+        assert any(s in executed for s in range(420, 500))
         # telemetry flows back, parseable
         host.reset_input_buffer()
         time.sleep(0.1)

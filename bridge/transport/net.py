@@ -478,14 +478,31 @@ class Shutdown(threading.Event):
 def install_shutdown() -> Shutdown:
     """An event set by SIGINT or SIGTERM (the main thread's handlers). SIGUSR1 writes every
     thread's Python stack to stderr (a service's log): what a supervisor sends a process that
-    does not stop, before it kills it."""
+    does not stop, before it kills it.
+
+    The handler takes no lock: it runs in the main thread between two bytecodes, and the
+    main thread may hold the event's own lock right then (``Event.wait`` takes it back when
+    its timeout ends). A handler that set the event itself waited for that lock forever: a
+    plant under load never stopped on SIGTERM and was killed (its stacks in the log). It
+    writes a byte to a pipe instead, and a thread of its own sets the event."""
     stop = Shutdown()
     faulthandler.register(signal.SIGUSR1, all_threads=True)
+    wake_read, wake_write = os.pipe()
+    os.set_blocking(wake_write, False)
+
+    def watch():
+        while os.read(wake_read, 1):
+            stop.set()
+
+    threading.Thread(target=watch, name="omniwheel-shutdown", daemon=True).start()
 
     def handler(signum, frame):
         if stop.signum is None:
             stop.signum = signum
-        stop.set()
+        try:
+            os.write(wake_write, b"\0")
+        except BlockingIOError:  # the pipe is full of wakes already
+            pass
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
