@@ -554,7 +554,7 @@ class Mpc:
         self.last_qp = self._loop.last_qp
         timings = solution.timings
         if solution.setpoints is None:
-            return self._failure(t, f"OSQP: {solution.status}", solution.status, t_start,
+            return self._failure(t, solution.reason, solution.status, t_start,
                                  solution.iterations, timings)
         lim, rate = self.wheel_limit, self.rate_limit
         rows = np.clip(solution.setpoints, -lim, lim)

@@ -31,12 +31,14 @@ _NEWTON_STEP_MAX = 5.0  # rad/s per Newton step on the first setpoint
 
 
 class LoopSolution:
-    """A tick's result: ``setpoints`` (N, n) [rad/s] (None when OSQP gave none), OSQP's
-    ``status`` and ``iterations``, ``timings`` [s]."""
+    """A tick's result: ``setpoints`` (N, n) [rad/s] (None when there are none: ``reason``
+    says why), OSQP's ``status`` and ``iterations``, ``timings`` [s]."""
 
-    def __init__(self, setpoints, status: str, iterations: int, timings: dict):
+    def __init__(self, setpoints, status: str, iterations: int, timings: dict,
+                 reason: str = ""):
         self.setpoints, self.status = setpoints, status
         self.iterations, self.timings = iterations, timings
+        self.reason = reason or f"OSQP: {status}"
 
 
 class LoopTick:
@@ -154,6 +156,10 @@ class LoopTick:
         P = 2.0 * H[self._upper]
         q = 2.0 * g
         self.last_qp = {"P": P, "q": q, "l": lower, "u": upper, "H": H, "g": g}
+        if not np.isfinite(P.sum() + q.sum()):  # the bounds are finite: the duties'
+            return LoopSolution(None, "invalid_data", 0, {"linearise": t_update - t0},
+                                "non-finite QP data (the rollout or the reference); OSQP "
+                                "not called")
         self.solver.update(Px=P, q=q, l=lower, u=upper)
         t_solve = time.perf_counter()
         result = self.solver.solve(raise_error=False)

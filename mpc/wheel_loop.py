@@ -38,6 +38,8 @@ motion, which the PIDs hold), taken off the setpoints.
 
 from __future__ import annotations
 
+import math
+
 import casadi as ca
 import numpy as np
 
@@ -184,7 +186,10 @@ class WheelLoop:
 
     def late_ticks(self, delay: float) -> int:
         """PID ticks of a period a setpoint misses when it arrives ``delay`` s after the
-        state it answers: the robot takes it at its next PID tick (at most the period)."""
+        state it answers: the robot takes it at its next PID tick (at most the period; a
+        delay that is not a positive finite number: none)."""
+        if not (math.isfinite(delay) and delay > 0):
+            return 0
         period = self.robot.pid.period
         return int(min(self.ticks, max(0, np.ceil(delay / period - 1e-9))))
 

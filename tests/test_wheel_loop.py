@@ -266,3 +266,24 @@ def test_the_mpc_knows_what_the_robot_plays_before_its_setpoint_arrives(robot, p
     assert tick.mode == "fallback"
     np.testing.assert_array_equal(mpc._loop._before, rows[1])  # what played this period
     np.testing.assert_array_equal(mpc._playing(0.04), tick.setpoints)
+
+
+def test_bad_numbers_give_a_named_failure_not_a_crash(robot, planner):
+    """A delay that is not a positive finite number counts as none; a reference the rollout cannot
+    follow (a NaN in the plan's torques) is a failure that says so, OSQP not called, and
+    the wheels come to rest (no solution yet in the run)."""
+    mpc = Mpc(robot)
+    traj = planner.plan({"task": {"type": "line", "heading_deg": 30, "speed": 0.5,
+                                  "duration": 2.0}})
+    mpc.set_trajectory(traj, 0.0)
+    pose, vel = mpc.reference.states([0.0])
+    for delay in (float("nan"), -1.0, float("inf")):
+        assert mpc.tick(0.0, pose[0], vel[0], delay=delay).mode == "mpc"
+        assert mpc._loop._late == 0
+    bad = dataclasses.replace(traj, wheel_torque=np.full_like(traj.wheel_torque, np.nan),
+                              control=None)
+    mpc.set_trajectory(bad, 0.0)
+    mpc.reset()
+    tick = mpc.tick(0.0, pose[0], vel[0])
+    assert tick.mode == "rest" and "non-finite QP data" in tick.reason, tick
+    assert np.all(np.isfinite(tick.setpoints))
