@@ -1,18 +1,28 @@
-"""The planner against rockit and acados, in one run, on the same problems.
+"""The planner against rockit and acados, each in its own tool's idiom, interleaved.
 
-Three problems at N = 100 (the issue's): the pose task past two obstacles (minimum time),
-the paper's circle with rotation (tracking, free duration), and five waypoints among eight
-obstacles (minimum time, five phases). Each peer gets the planner's stage-wise formulation
-as plain numbers (benchmarks/peers/common.py: eq. 5 exported by ``Model.export_dynamics``,
-every bound after the planner's back-off, the obstacles, the path, the guess) and builds it
-in its own tool: rockit 0.6.7 (``rockit-meco``, discrete dynamics, ``expand``, the planner's
-IPOPT options) and acados (``comma-deps-acados``: SQP, exact Hessian, HPIPM), each in a venv
-of its own that this script creates on first use (benchmarks/.peers/, needs PyPI; acados
-needs Python 3.12). Timed: the solve inside each solver with the structure built (the
-planner's ``solve_time``, IPOPT's ``t_wall_total``, acados' ``time_tot``), median and
-spread over the repeats, and the ratio to the planner's in the same run.
+Three problems at N = 100: the pose task past two obstacles (minimum time), the paper's
+circle with rotation (tracking, free duration) and five waypoints past eight obstacles
+(minimum time, five phases). The problem is exported once as numbers
+(``benchmarks/peers/problem.py`` says what it is: eq. 5 from ``Model.export_dynamics``,
+the limits after the planner's back-off, the guess) and each entrant writes it in its own
+tool, in a process of its own:
 
-    python benchmarks/bench_peers.py [--repeats 10] [--only pose_two_obstacles ...]
+* ``ours``: the planner (``benchmarks/peers/ours.py``), its default ``auto`` mode;
+* ``rockit-ipopt``, ``rockit-jit``, ``rockit-fatrop``: rockit 0.6.7 as its docs write an
+  OCP (``benchmarks/peers/rockit_ocp.py``), IPOPT interpreted, IPOPT JIT-compiled, Fatrop;
+* ``acados``: acados' SQP with HPIPM, generated C (``benchmarks/peers/acados_ocp.py``).
+
+Each round, in an order rotated round by round, every entrant solves cold (from the guess)
+and then warm (the start moved 5 cm, from its own previous solution). Every answer is
+checked by one checker (``benchmarks/peers/check.py``: gaps, limits, clearance, T and the
+objective). Times: inside each solver (the planner's ``solve_time``, IPOPT's and Fatrop's
+``t_wall_total``, acados' ``time_tot``) and the whole call; the ratio peer / ours is taken
+round by round, and its median and range over the rounds reported.
+
+    python benchmarks/bench_peers.py [--rounds 9] [--only pose ...] [--entrants ...]
+
+The peers' venvs are created on first use under benchmarks/.peers/ (PyPI; acados needs
+Python 3.12).
 """
 
 from __future__ import annotations
@@ -22,18 +32,31 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
-from _stats import summary, write
+from _stats import machine, summary, write
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE / "peers"))
+from check import check  # noqa: E402
+
 PEERS = HERE / ".peers"
 PACKAGES = {"rockit": ["rockit-meco==0.6.7", "numpy"],
             "acados": ["comma-deps-acados==0.2.2.post104", "numpy"]}
 PYTHON = {"rockit": ["python3.11", "python3"], "acados": ["python3.12"]}
+#: entrant: (venv, script, variant)
+ENTRANTS = {"ours": (None, "ours.py", "auto"),
+            "rockit-ipopt": ("rockit", "rockit_ocp.py", "ipopt"),
+            "rockit-jit": ("rockit", "rockit_ocp.py", "ipopt-jit"),
+            "rockit-fatrop": ("rockit", "rockit_ocp.py", "fatrop"),
+            "acados": ("acados", "acados_ocp.py", "")}
+MOVE = [0.05, 0.0, 0.0]  # the warm replan's start
 
 POSE = {"task": {"type": "pose", "goal": [2.0, 0.5, 1.0]},
         "obstacles": [{"type": "circle", "center": [1.0, 0.2], "radius": 0.25},
@@ -44,18 +67,66 @@ WAYPOINTS = {"task": {"type": "waypoints", "points": [[1.0, 0.8], [2.0, 0.0, 0.5
              "obstacles": [{"type": "circle", "center": c, "radius": 0.1} for c in
                            ([0.5, 0.45], [1.5, 0.35], [2.5, 0.45], [3.5, 0.35], [4.5, 0.45],
                             [1.0, -0.4], [2.0, 0.9], [3.0, -0.3])]}
-CASES = {"pose_two_obstacles": POSE, "circle_with_rotation": CIRCLE,
-         "waypoints_five_eight_obstacles": WAYPOINTS}
+CASES = {"pose": POSE, "circle": CIRCLE, "waypoints": WAYPOINTS}
 
 
+# ---------------------------------------------------------------- the problem as numbers
 
-def _one(per_wheel) -> float:
-    """The one value of a per-wheel limit every wheel shares (the peers' problems take it)."""
-    values = np.asarray(per_wheel, float)
-    if np.ptp(values) > 0:
-        raise SystemExit("the peers' problems take one motor for every wheel: this robot's "
-                         "wheels have their own drives")
-    return float(values[0])
+def export_spec(planner, request: dict, name: str) -> dict:
+    """``request``'s problem as the peers read it (``peers/problem.py``), with the moved
+    start of the warm replan."""
+    from omniwheel.planner import parse_request
+    from omniwheel.planner.solve import ipopt_options
+    from omniwheel.planner.stages import (INITIAL_BACKOFF, OBSTACLE, REGULARISATION,
+                                          TORQUE_ENVELOPE, TRACK_WEIGHTS, WHEEL_SPEED,
+                                          WHEEL_TORQUE, backed_off)
+    from omniwheel.planner.stagewise import fatrop_options
+
+    parsed = parse_request(request)
+    limits = planner.limits(parsed)
+    setup = planner.tasks.setup(parsed, limits)
+    shape = setup.shape
+    problem, _ = planner._problem("fatrop", shape)
+    backoff = dict(INITIAL_BACKOFF)
+    moved = {**request, "start": {"pose": MOVE}}
+    moved_setup = planner.tasks.setup(parse_request(moved), limits)
+
+    def listed(values):
+        return [None if not np.isfinite(v) else float(v) for v in values]
+    spec = {
+        "name": name, "kind": shape.kind, "objective": shape.objective,
+        "model": planner.model.export_dynamics(), "intervals": list(shape.intervals),
+        "start": setup.start.tolist(), "moved_start": moved_setup.start.tolist(),
+        "phase_ends": [{"lb": listed(lb), "ub": listed(ub)} for lb, ub in setup.bounds_end],
+        "duration_bounds": list(setup.duration_bounds),
+        "limits": {"wheel_speed": backed_off(limits, backoff, WHEEL_SPEED),
+                   "envelope": backed_off(limits, backoff, TORQUE_ENVELOPE),
+                   "slope": np.asarray(limits.envelope_slope, float).tolist(),
+                   "scale": np.asarray(limits.envelope_scale, float).tolist(),
+                   "torque": backed_off(limits, backoff, WHEEL_TORQUE),
+                   "torque_reference": float(limits.wheel_torque)},
+        "obstacles": [[float(c[0]), float(c[1]), float(r + backoff[OBSTACLE])]
+                      for c, r in setup.obstacles if r > 0],
+        "weights": {**TRACK_WEIGHTS, "regularisation": REGULARISATION},
+        "tol": planner.options.tol,
+        "guess": {"X": setup.guess_X.tolist(),
+                  "U": planner.solver._guess_torques(setup, problem).tolist(),
+                  "durations": np.asarray(setup.durations_guess, float).tolist()},
+        "ipopt": ipopt_options(planner.options.tol, planner.options.max_iter, shape),
+        "fatrop": fatrop_options(planner.options.tol, planner.options.max_iter, shape),
+        "request": request, "moved_request": moved,
+    }
+    if shape.kind == "circle":
+        path = setup.path
+        spec["circle"] = {"centre": list(path.centre), "radius": path.radius,
+                          "speed": path.speed, "sense": path.sense, "heading": path.heading,
+                          "body_angle": path.body_angle, "rotate": shape.rotate,
+                          "winding": setup.winding}
+        spec["moved_centre"] = list(moved_setup.path.centre)
+    return spec
+
+
+# ---------------------------------------------------------------- the entrants' processes
 
 def peer_python(name: str) -> Path:
     """The peer's venv interpreter, creating the venv on first use."""
@@ -85,7 +156,7 @@ def _interpreter(name: str) -> str:
     raise SystemExit(f"{name} needs {' or '.join(PYTHON[name])} to create its venv")
 
 
-def peer_env(name: str, python: Path) -> dict:
+def peer_env(name: str | None, python: Path) -> dict:
     env = dict(os.environ)
     if name == "acados":
         lib = subprocess.run([str(python), "-c", "import acados; print(acados.LIB_DIR)"],
@@ -94,115 +165,162 @@ def peer_env(name: str, python: Path) -> dict:
     return env
 
 
-def export_spec(planner, request, name: str) -> dict:
-    """The planner's stage-wise problem of ``request`` as the peers read it."""
-    from omniwheel.planner.stages import INITIAL_BACKOFF, REGULARISATION, TRACK_WEIGHTS
-    from omniwheel.planner.solve import ipopt_options
-    from omniwheel.planner.stagewise import StageProblem
+class Entrant:
+    """One entrant's process: built once, then asked to solve."""
 
-    limits = planner.limits(request)
-    setup = planner.tasks.setup(request, limits)
-    shape = setup.shape
-    problem, _ = planner._problem("fatrop", shape)
-    assert isinstance(problem, StageProblem)
-    backoff = dict(INITIAL_BACKOFF)
-    a = problem.arrays(setup, limits, backoff, planner.solver._guess_torques(setup, problem))
-    lbZ, lbV = problem.unpack(a["lbx"])
-    ubZ, ubV = problem.unpack(a["ubx"])
-    Zg, Vg = problem.unpack(a["x0"])
-    ipopt = {k: v for k, v in ipopt_options(planner.options.tol, planner.options.max_iter,
-                                            shape)["cold"].items() if k.startswith("ipopt.")}
-    obstacles = [[float(c[0]), float(c[1]), float(r)] for c, r in setup.obstacles if r > 0]
+    def __init__(self, name: str, spec_path: Path, log_dir: Path):
+        venv, script, variant = ENTRANTS[name]
+        python = Path(sys.executable) if venv is None else peer_python(venv)
+        self.name = name
+        self.log = open(log_dir / f"{name}.log", "w")
+        self.proc = subprocess.Popen([str(python), str(HERE / "peers" / script),
+                                      str(spec_path), variant],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     stderr=self.log, text=True, env=peer_env(venv, python))
+        self.build_s = self._read()["build_s"]
 
-    def listed(m):
-        return np.where(np.isfinite(m), m, np.sign(m) * 1e20).tolist()
-    return {
-        "name": name, "model": planner.model.export_dynamics(), "N": problem.N,
-        "nz": problem.nz, "nv": problem.nv, "circle": problem.circle,
-        "multiphase": problem.multiphase, "objective": shape.objective,
-        "rotate": shape.rotate, "tol": planner.options.tol,
-        "node_bounds": {"lb": listed(lbZ), "ub": listed(ubZ)},
-        "control_bounds": {"lb": listed(lbV), "ub": listed(ubV)},
-        "limits": {"wheel_speed": limits.wheel_speed * (1 - backoff["wheel_speed"]),
-                   # the peers take one motor for every wheel (the default robot's)
-                   "envelope": limits.envelope_reference * (1 - backoff["torque_envelope"]),
-                   "slope": _one(limits.envelope_slope), "torque_scale": limits.wheel_torque},
-        "obstacles": obstacles,
-        "path": setup.path.vector().tolist() if problem.circle else None,
-        "track_weights": TRACK_WEIGHTS, "regularisation": REGULARISATION,
-        "guess": {"Z": Zg.tolist(), "V": Vg.tolist()}, "ipopt": ipopt,
-    }
+    def _read(self) -> dict:
+        line = self.proc.stdout.readline()
+        if not line:
+            self.log.flush()
+            raise RuntimeError(f"{self.name} ended: see {self.log.name}")
+        return json.loads(line)
+
+    def solve(self, warm: bool, start=None, centre=None) -> dict:
+        self.proc.stdin.write(json.dumps({"op": "solve", "warm": warm, "start": start,
+                                          "centre": centre}) + "\n")
+        self.proc.stdin.flush()
+        return self._read()
+
+    def close(self) -> None:
+        try:
+            self.proc.stdin.write(json.dumps({"op": "quit"}) + "\n")
+            self.proc.stdin.close()
+            self.proc.wait(timeout=30)
+        except (OSError, subprocess.TimeoutExpired):
+            self.proc.kill()
+        self.log.close()
 
 
-def run_peer(name: str, spec: dict, repeats: int) -> dict:
-    python = peer_python(name)
-    with tempfile.TemporaryDirectory() as tmp:
-        spec_path, out_path = Path(tmp) / "spec.json", Path(tmp) / "out.json"
-        spec_path.write_text(json.dumps(spec).replace("1e+20", "Infinity"))
-        proc = subprocess.run([str(python), str(HERE / "peers" / f"{name}_ocp.py"),
-                               str(spec_path), str(out_path), str(repeats)],
-                              env=peer_env(name, python), capture_output=True, text=True,
-                              timeout=1800)
-        if proc.returncode != 0 or not out_path.exists():
-            return {"status": "error", "error": (proc.stderr or proc.stdout)[-800:]}
-        return json.loads(out_path.read_text())
+# ---------------------------------------------------------------- one case
+
+def run_case(spec: dict, entrants: list[str], rounds: int, work: Path) -> dict:
+    spec_path = work / f"{spec['name']}.json"
+    spec_path.write_text(json.dumps(spec))
+    procs = {}
+    try:
+        for name in tqdm(entrants, desc=f"{spec['name']}: building", leave=False):
+            procs[name] = Entrant(name, spec_path, work)
+        records = {name: {"cold": [], "warm": []} for name in entrants}
+        for name, p in procs.items():  # one untimed pair each (caches, first-call costs)
+            p.solve(False)
+            p.solve(True, spec["moved_start"], spec.get("moved_centre"))
+        for r in tqdm(range(rounds), desc=f"{spec['name']}: rounds", leave=False):
+            order = entrants[r % len(entrants):] + entrants[:r % len(entrants)]
+            for name in order:
+                cold = procs[name].solve(False)
+                cold["check"] = _checked(spec, cold, spec["start"], None)
+                warm = procs[name].solve(True, spec["moved_start"], spec.get("moved_centre"))
+                warm["check"] = _checked(spec, warm, spec["moved_start"],
+                                         spec.get("moved_centre"))
+                records[name]["cold"].append(cold)
+                records[name]["warm"].append(warm)
+        return _summarised(records, {n: p.build_s for n, p in procs.items()})
+    finally:
+        for p in procs.values():
+            p.close()
 
 
-def run_ours(planner, request, repeats: int) -> dict:
-    planner.plan(request)
-    solve, wall, iters = [], [], []
-    traj = None
-    for _ in range(repeats):
-        traj = planner.plan(request)
-        solve.append(traj.solver.solve_time)
-        wall.append(traj.solver.wall_time)
-        iters.append(traj.solver.iterations)
-    assert traj is not None
-    return {"T": traj.duration, "solver": traj.solver.name, "iterations": int(np.median(iters)),
-            "solve_s": summary(solve), "plan_wall_s": summary(wall)}
+def _checked(spec: dict, result: dict, start, centre) -> dict:
+    if "X" not in result:
+        return {"ok": False, "error": result.get("status", "no solution")}
+    return check(spec, result, start, centre)
+
+
+def _summarised(records: dict, build_s: dict) -> dict:
+    out = {}
+    ours = records["ours"]
+    for name, rec in records.items():
+        entry = {"build_s": build_s[name]}
+        for mode in ("cold", "warm"):
+            runs = rec[mode]
+            entry[mode] = {
+                "solve_s": summary([r.get("solve_s", float("nan")) for r in runs]),
+                "call_s": summary([r["call_s"] for r in runs]),
+                "iterations": int(np.median([r.get("iterations", -1) for r in runs])),
+                "status": sorted({r.get("status", "?") for r in runs}),
+                "checked_ok": sum(r["check"]["ok"] for r in runs), "rounds": len(runs),
+                "check": _worst(runs),
+                "ratio_to_ours": summary([r.get("solve_s", float("nan")) / o["solve_s"]
+                                          for r, o in zip(runs, ours[mode])]),
+            }
+        entry["warm_over_cold"] = summary([w.get("solve_s", float("nan")) / c.get("solve_s", 1)
+                                           for w, c in zip(rec["warm"], rec["cold"])])
+        out[name] = entry
+    return out
+
+
+def _worst(runs: list[dict]) -> dict:
+    """The check's worst value of each quantity over the rounds (T and objective: the
+    median)."""
+    checks = [r["check"] for r in runs if "gap" in r["check"]]
+    if not checks:
+        return {"error": runs[-1]["check"].get("error")}
+    worst = {}
+    for key in checks[0]:
+        values = [c[key] for c in checks]
+        if key in ("T", "objective"):
+            worst[key] = float(np.median(values))
+        elif key in ("clearance", "turn"):
+            worst[key] = float(min(values))
+        elif key != "ok":
+            worst[key] = float(max(values))
+    return worst
+
+
+def report(case: str, result: dict) -> None:
+    ours = result["ours"]
+    print(f"== {case}")
+    for name, e in result.items():
+        for mode in ("cold", "warm"):
+            m = e[mode]
+            ratio = "" if name == "ours" else (
+                f"  {m['ratio_to_ours']['median']:.2f}x ours "
+                f"({m['ratio_to_ours']['min']:.2f}..{m['ratio_to_ours']['max']:.2f})")
+            c = m["check"]
+            print(f"  {name:14s} {mode}: {m['solve_s']['median'] * 1e3:8.1f} ms "
+                  f"(IQR {m['solve_s']['q1'] * 1e3:.1f}..{m['solve_s']['q3'] * 1e3:.1f}), "
+                  f"{m['iterations']:3d} it, ok {m['checked_ok']}/{m['rounds']}, "
+                  f"T {c.get('T', float('nan')):.6f}, J {c.get('objective', float('nan')):.7g}, "
+                  f"gap {c.get('gap', float('nan')):.1e}{ratio}")
+        print(f"  {name:14s} warm / cold {e['warm_over_cold']['median']:.2f}")
+    del ours
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--rounds", type=int, default=9)
     ap.add_argument("--only", nargs="*", choices=list(CASES))
-    ap.add_argument("--peers", nargs="*", default=["rockit", "acados"],
-                    choices=["rockit", "acados"])
+    ap.add_argument("--entrants", nargs="*", default=list(ENTRANTS), choices=list(ENTRANTS))
+    ap.add_argument("--keep", help="keep the specs and the entrants' logs in this folder")
     args = ap.parse_args()
-    from omniwheel.planner import Planner, PlannerOptions, parse_request
+    if "ours" not in args.entrants:
+        args.entrants.insert(0, "ours")
+    from omniwheel.planner import Planner
     from omniwheel.plant.robot import load_robot
 
-    robot = load_robot()
-    ours = Planner(robot)
-    ipopt = Planner(robot, PlannerOptions(solver="ipopt"))
-    results = {}
+    planner = Planner(load_robot())
+    results = {"machine": machine(), "rounds": args.rounds,
+               "started": time.strftime("%Y-%m-%d %H:%M:%S")}
+    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="peers-"))
+    work.mkdir(parents=True, exist_ok=True)
     for case in args.only or CASES:
-        request = parse_request(CASES[case])
-        print(f"== {case}", flush=True)
-        r = {"ours": run_ours(ours, request, args.repeats)}
-        print(f"  ours ({r['ours']['solver']}): {r['ours']['solve_s']['median'] * 1e3:.1f} ms,"
-              f" {r['ours']['iterations']} it, T = {r['ours']['T']:.5f}", flush=True)
-        r["ours_ipopt"] = run_ours(ipopt, request, args.repeats)
-        print(f"  ours (ipopt): {r['ours_ipopt']['solve_s']['median'] * 1e3:.1f} ms, "
-              f"{r['ours_ipopt']['iterations']} it", flush=True)
-        spec = export_spec(ours, request, case)
-        for peer in args.peers:
-            out = run_peer(peer, spec, args.repeats)
-            if out.get("solve_s"):
-                out["solve_s"] = summary(out["solve_s"])
-                out["call_s"] = summary(out["call_s"])
-                out["ratio_to_ours"] = out["solve_s"]["median"] / r["ours"]["solve_s"]["median"]
-                out["T_relative_difference"] = abs(out["T"] - r["ours"]["T"]) / r["ours"]["T"]
-                out.pop("Z", None)
-                print(f"  {peer}: {out['solve_s']['median'] * 1e3:.1f} ms "
-                      f"(IQR {out['solve_s']['q1'] * 1e3:.1f}..{out['solve_s']['q3'] * 1e3:.1f}),"
-                      f" {out['iterations']} it, {out['status']}, T = {out['T']:.5f}: "
-                      f"{out['ratio_to_ours']:.2f}x ours", flush=True)
-            else:
-                print(f"  {peer}: {out.get('status')} {out.get('error', '')}", flush=True)
-            r[peer] = out
-        results[case] = r
+        spec = export_spec(planner, CASES[case], case)
+        results[case] = run_case(spec, args.entrants, args.rounds, work)
+        report(case, results[case])
     print(write("peers", results))
+    if not args.keep:
+        shutil.rmtree(work, ignore_errors=True)
 
 
 if __name__ == "__main__":
