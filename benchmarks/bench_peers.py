@@ -165,14 +165,39 @@ def peer_env(name: str | None, python: Path) -> dict:
     return env
 
 
+def entrant_of(name: str) -> tuple[str | None, str, str]:
+    """(venv, script, variant) of an entrant's name: one of :data:`ENTRANTS`, or
+    ``acados[key=value,...]``: acados with those settings (the sweep's)."""
+    if name.startswith("acados[") and name.endswith("]"):
+        return "acados", "acados_ocp.py", name[len("acados["):-1]
+    return ENTRANTS[name]
+
+
+#: the acados settings the sweep tries on every task (``--sweep``): its Hessians, their
+#: regularisations, a Levenberg-Marquardt term, HPIPM's modes and partial condensing
+SWEEP = [f"hessian_approx={h},regularize_method={r}"
+         for h in ("EXACT", "GAUSS_NEWTON")
+         for r in ("MIRROR", "PROJECT", "CONVEXIFY", "PROJECT_REDUC_HESS")] + [
+    "hessian_approx=EXACT,regularize_method=MIRROR,levenberg_marquardt=1e-3",
+    "hessian_approx=EXACT,regularize_method=PROJECT,levenberg_marquardt=1e-2",
+    "hessian_approx=GAUSS_NEWTON,regularize_method=PROJECT,levenberg_marquardt=1e-6",
+    "hessian_approx=EXACT,regularize_method=MIRROR,hpipm_mode=ROBUST",
+    "hessian_approx=GAUSS_NEWTON,regularize_method=PROJECT,hpipm_mode=SPEED",
+    "hessian_approx=EXACT,regularize_method=MIRROR,qp_solver_cond_N=5",
+    "hessian_approx=EXACT,regularize_method=MIRROR,qp_solver_cond_N=25",
+    "hessian_approx=GAUSS_NEWTON,regularize_method=PROJECT,qp_solver_cond_N=25",
+    "hessian_approx=GAUSS_NEWTON,regularize_method=PROJECT,qp_solver_cond_N=100",
+]
+
+
 class Entrant:
     """One entrant's process: built once, then asked to solve."""
 
     def __init__(self, name: str, spec_path: Path, log_dir: Path):
-        venv, script, variant = ENTRANTS[name]
+        venv, script, variant = entrant_of(name)
         python = Path(sys.executable) if venv is None else peer_python(venv)
         self.name = name
-        self.log = open(log_dir / f"{name}.log", "w")
+        self.log = open(log_dir / f"{len(list(log_dir.glob('*.log')))}-{script}.log", "w")
         self.proc = subprocess.Popen([str(python), str(HERE / "peers" / script),
                                       str(spec_path), variant],
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE,
@@ -207,10 +232,16 @@ class Entrant:
 def run_case(spec: dict, entrants: list[str], rounds: int, work: Path) -> dict:
     spec_path = work / f"{spec['name']}.json"
     spec_path.write_text(json.dumps(spec))
-    procs = {}
+    procs, failed = {}, {}
     try:
         for name in tqdm(entrants, desc=f"{spec['name']}: building", leave=False):
-            procs[name] = Entrant(name, spec_path, work)
+            try:
+                procs[name] = Entrant(name, spec_path, work)
+            except RuntimeError as e:  # a peer that cannot build this task: said, not fatal
+                failed[name] = str(e)
+        if "ours" not in procs:
+            raise RuntimeError(f"the planner's entrant did not start: {failed.get('ours')}")
+        entrants = [name for name in entrants if name in procs]
         records = {name: {"cold": [], "warm": []} for name in entrants}
         for name, p in procs.items():  # one untimed pair each (caches, first-call costs)
             p.solve(False)
@@ -225,7 +256,9 @@ def run_case(spec: dict, entrants: list[str], rounds: int, work: Path) -> dict:
                                          spec.get("moved_centre"))
                 records[name]["cold"].append(cold)
                 records[name]["warm"].append(warm)
-        return _summarised(records, {n: p.build_s for n, p in procs.items()})
+        out = _summarised(records, {n: p.build_s for n, p in procs.items()})
+        out.update({name: {"failed": error} for name, error in failed.items()})
+        return out
     finally:
         for p in procs.values():
             p.close()
@@ -282,6 +315,9 @@ def report(case: str, result: dict) -> None:
     ours = result["ours"]
     print(f"== {case}")
     for name, e in result.items():
+        if "failed" in e:
+            print(f"  {name:14s} did not build: {e['failed'][:200]}")
+            continue
         for mode in ("cold", "warm"):
             m = e[mode]
             ratio = "" if name == "ours" else (
@@ -301,9 +337,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rounds", type=int, default=9)
     ap.add_argument("--only", nargs="*", choices=list(CASES))
-    ap.add_argument("--entrants", nargs="*", default=list(ENTRANTS), choices=list(ENTRANTS))
+    ap.add_argument("--entrants", nargs="*", default=list(ENTRANTS),
+                    help=f"of {', '.join(ENTRANTS)}, or acados[key=value,...]")
     ap.add_argument("--keep", help="keep the specs and the entrants' logs in this folder")
+    ap.add_argument("--sweep", action="store_true",
+                    help="acados only, every setting of SWEEP on each task (3 rounds each, "
+                         "with ours for the ratio): what its settings per task are chosen by")
     args = ap.parse_args()
+    if args.sweep:
+        args.entrants = ["ours"] + [f"acados[{v}]" for v in SWEEP]
+        args.rounds = min(args.rounds, 3)
     if "ours" not in args.entrants:
         args.entrants.insert(0, "ours")
     from omniwheel.planner import Planner
@@ -318,7 +361,7 @@ def main() -> None:
         spec = export_spec(planner, CASES[case], case)
         results[case] = run_case(spec, args.entrants, args.rounds, work)
         report(case, results[case])
-    print(write("peers", results))
+    print(write("peers_sweep" if args.sweep else "peers", results))
     if not args.keep:
         shutil.rmtree(work, ignore_errors=True)
 

@@ -51,12 +51,20 @@ from omniwheel.planner.stages import (
 )
 from omniwheel.plant.model import Model
 
-__all__ = ["AUTO_MAX_ITER", "StageProblem", "fatrop_options", "takes"]
+__all__ = ["AUTO_MAX_ITER", "H_SCALE", "StageProblem", "fatrop_options", "takes"]
 
 
 #: Fatrop's iterations in the planner's ``auto`` mode before IPOPT takes the request over
 #: (the test tasks take 9 to 94; a struggling Fatrop is seldom going to converge after this)
 AUTO_MAX_ITER = 300
+
+#: s: the unit of the interval-length state. Fatrop does not scale the problem (IPOPT does,
+#: by its gradients); in seconds the interval length (10 to 80 ms at N = 100) was two
+#: orders of magnitude below the other variables. In units of 50 ms every variable is of
+#: order one: 41 -> 35 Fatrop iterations on the pose benchmark, 94 -> 81 on five waypoints,
+#: 66 -> 53 on the pose at N = 400, 3178 -> 2580 in all over 48 random requests
+#: (BENCHMARKS.md, "Fair peers").
+H_SCALE = 0.05
 
 
 def takes(shape: Shape) -> bool:
@@ -72,14 +80,19 @@ def takes(shape: Shape) -> bool:
 
 def fatrop_options(tol: float, max_iter: int, shape: Shape) -> dict:
     """Fatrop settings, measured on the benchmark problems (BENCHMARKS.md): the barrier from
-    mu = 0.1 (41 iterations on the pose task against 72 from 1e-2; 1e-3 for tracking),
-    constraints to 1e-9 as with IPOPT. The warm variant starts from a previous solution
-    with a small barrier (29 iterations on the pose task replanned 5 cm away, against 41
-    cold): Fatrop takes the primal point only, no multipliers."""
+    mu = 0.1 for minimum time and energy (41 iterations on the pose task against 72 from
+    1e-2), from 1e-4 for tracking (15 on the paper's circle against 19 from 1e-3, 174
+    against 190 over 16 random lines and circles), constraints to 1e-9 as with IPOPT. The
+    warm variant starts from a previous solution with a small barrier, 1e-4 (29 iterations
+    on the pose task replanned 5 cm away, against 41 cold), 1e-6 for tracking (8 on the
+    circle moved 5 cm, against 14 from 1e-4): Fatrop takes the primal point only, no
+    multipliers."""
+    track = shape.objective == "track"
     fatrop = {"print_level": 0, "tol": tol, "max_iter": max_iter, "constr_viol_tol": 1e-9,
-              "mu_init": 1e-3 if shape.objective == "track" else 1e-1}
+              "mu_init": 1e-4 if track else 1e-1}
     return {"cold": {"print_time": False, "fatrop": fatrop},
-            "warm": {"print_time": False, "fatrop": {**fatrop, "mu_init": 1e-4}}}
+            "warm": {"print_time": False,
+                     "fatrop": {**fatrop, "mu_init": 1e-6 if track else 1e-4}}}
 
 
 class StageProblem:
@@ -169,9 +182,9 @@ class StageProblem:
         z, v = ca.SX.sym("z", self.nz), ca.SX.sym("v", self.nv)
         p_vector = ca.SX.sym("p", self.np)
         p = self._params(p_vector)
-        x, h, u = z[:6], z[6], v[:n]
+        x, h, u = z[:6], H_SCALE * z[6], v[:n]
         x_next = fn.step(x, u, h)
-        z_next = [x_next, h + v[n] if self.multiphase else h]
+        z_next = [x_next, z[6] + v[n] if self.multiphase else z[6]]
         rows = self._node_rows(x, p)
         rows.append((TORQUE_ENVELOPE, fn.torque_envelope(x, u, x_next, p["envelope_slope"],
                                                          p["envelope_scale"])))
@@ -243,17 +256,19 @@ class StageProblem:
         P_all = ca.repmat(P, 1, N)
         lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", self.ng)
         lam_stage = ca.reshape(lam_g[:N * rows], rows, N)
-        H = hess_stage.map(N)(blocks, Z_next, P_all, shares, lam_stage, lam_f)
-        H = ca.diagcat(*ca.horzsplit(H, nb), hess_end(W[N * nb:], P, lam_g[N * rows:], lam_f))
+        H = _gathered(lambda Hs, He: ca.diagcat(*ca.horzsplit(Hs, nb), He),
+                      hess_stage.map(N)(blocks, Z_next, P_all, shares, lam_stage, lam_f),
+                      hess_end(W[N * nb:], P, lam_g[N * rows:], lam_f))
         grad = ca.gradient(lam_f * nlp["f"] + ca.dot(lam_g, nlp["g"]), W)
         g_stage, J_stage = jac_stage.map(N)(blocks, Z_next, P_all, shares)
         g_end, J_end = jac_end(W[N * nb:], P)
         width = N * nb + nz
-        parts = []
-        for k, Jk in enumerate(ca.horzsplit(J_stage, nb + nz)):
-            parts.append(ca.horzcat(ca.MX(rows, k * nb), Jk, ca.MX(rows, width - k * nb - nb - nz)))
-        parts.append(ca.horzcat(ca.MX(rows_final, N * nb), J_end))
-        J = ca.vertcat(*parts)
+
+        def banded(Js, Je):
+            parts = [ca.horzcat(ca.MX(rows, k * nb), Jk, ca.MX(rows, width - k * nb - nb - nz))
+                     for k, Jk in enumerate(ca.horzsplit(Js, nb + nz))]
+            return ca.vertcat(*parts, ca.horzcat(ca.MX(rows_final, N * nb), Je))
+        J = _gathered(banded, J_stage, J_end)
         out = {}
         if H.sparsity() == hess_ref.sparsity_out(1):
             out["nlp_hess_l"] = ca.Function("nlp_hess_l", [W, P, lam_f, lam_g], [grad, H],
@@ -362,6 +377,10 @@ class StageProblem:
     def pack(self, Z: np.ndarray, V: np.ndarray) -> np.ndarray:
         """The variable vector of stage states ``Z`` (nz, N+1) and controls ``V`` (nv, N)."""
         N = self.N
+        Z, V = np.array(Z, float), np.array(V, float)
+        Z[6] /= H_SCALE
+        if self.multiphase:
+            V[self.n] /= H_SCALE
         return np.r_[np.vstack([Z[:, :N], V]).ravel(order="F"), Z[:, N]]
 
     def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -370,7 +389,11 @@ class StageProblem:
         N, nz, nv = self.N, self.nz, self.nv
         blocks = np.asarray(w[:N * (nz + nv)]).reshape(N, nz + nv).T
         Z = np.column_stack([blocks[:nz], w[N * (nz + nv):]])
-        return Z, blocks[nz:]
+        V = np.array(blocks[nz:])
+        Z[6] *= H_SCALE
+        if self.multiphase:
+            V[self.n] *= H_SCALE
+        return Z, V
 
     def solution(self, w: np.ndarray) -> dict:
         """The plan in the general problem's terms: node states X (6, N+1), torques U (n, N),
@@ -383,3 +406,19 @@ class StageProblem:
     def knot_times(self, durations: np.ndarray) -> np.ndarray:
         """Times of the N+1 nodes for phase durations ``durations`` [s]."""
         return knot_times(self.shape, durations)
+
+
+def _gathered(assemble, *parts: ca.MX) -> ca.MX:
+    """``assemble(*parts)`` (a sparse matrix put together from blocks: MX concatenations,
+    which evaluate as copies and, stacked vertically, as transposes of the whole matrix) as
+    one gather of the parts' nonzeros into the result's sparsity. The gather's indices are
+    read off ``assemble`` applied to the parts' own nonzero numbers."""
+    symbols = [ca.MX.sym(f"part{i}", part.sparsity()) for i, part in enumerate(parts)]
+    numbering = ca.Function("numbering", symbols, [assemble(*symbols)])
+    offsets = np.cumsum([0] + [part.nnz() for part in parts])
+    numbered = numbering(*[ca.DM(part.sparsity(), np.arange(1, part.nnz() + 1) + offset)
+                           for part, offset in zip(parts, offsets)])
+    order = np.asarray(numbered.nonzeros(), dtype=int) - 1
+    assert len(order) == offsets[-1] and sorted(order) == list(range(offsets[-1]))
+    source = ca.vertcat(*[part.nz[:] for part in parts])
+    return ca.MX(numbered.sparsity(), source[order.tolist()])

@@ -266,12 +266,17 @@ class TaskSetup:
             durations = np.array([nominal_T if fixed is None else fixed[0]])
         if request.objective == "time":
             durations = durations * 1.3
-        X = self._path_guess(task, shape, start, path, durations[0], path_constrained)
+        X = self._path_guess(task, shape, start, path, durations[0], path_constrained,
+                             self._cautious_accel(limits))
         return Setup(shape, start, [(lb, ub)], durations, fixed, X, path, notes, status,
                      obstacles, winding=winding)
 
-    def _path_guess(self, task, shape, start, path, T, rest_to_rest):
-        """States along the path (6, N+1): at the path's speed, or rest to rest."""
+    def _path_guess(self, task, shape, start, path, T, rest_to_rest, accel):
+        """States along the path (6, N+1): rest to rest, or from the start's speed up to
+        the path's (``accel``: the cautious acceleration) and on at it. A guess that jumped
+        to the path's speed at once left the solver's first steps to close that jump, each
+        cut short where the first intervals' forward turn has little room (a circle from
+        rest: 16 of Fatrop's 35 iterations)."""
         speed = path.speed
         N = shape.total_intervals
         t = np.linspace(0, T, N + 1)
@@ -280,8 +285,13 @@ class TaskSetup:
             s = guesslib.trapezoid(L, 1.5 * L / T, 4 * L / T**2, t)
             s_dot = np.gradient(s, t)
         else:
-            s = speed * t
-            s_dot = np.full_like(t, speed)
+            # approaching the path's speed as a drive does, its acceleration falling with
+            # the speed (a constant one breaks the torque-speed envelope near top speed):
+            # the time constant loses the lag the duration allows for, speed / (2 a)
+            v0 = min(speed, float(np.hypot(*start[3:5])))
+            tc = speed / (2 * accel)
+            s = speed * t - (speed - v0) * tc * (1 - np.exp(-t / tc))
+            s_dot = speed - (speed - v0) * np.exp(-t / tc)
         X = np.zeros((6, N + 1))
         phi0 = start[2]
         if isinstance(task, LineTask):

@@ -18,7 +18,7 @@ from omniwheel.planner import (
     check_trajectory,
     parse_request,
 )
-from omniwheel.planner.stagewise import StageProblem, fatrop_options
+from omniwheel.planner.stagewise import H_SCALE, StageProblem, fatrop_options
 
 OBSTACLES = [{"type": "circle", "center": [1.0, 0.2], "radius": 0.25},
              {"type": "circle", "center": [1.6, 0.9], "radius": 0.2}]
@@ -116,8 +116,10 @@ def test_warm_replan_on_fatrop_starts_from_the_last_solution(planner):
 
 
 def test_stage_layout_round_trips(planner):
-    """The interleaved variable vector (z_0, v_0, ..., z_N) packs and unpacks exactly, and
-    the gap rows are the first of every stage (what Fatrop's structure detection needs)."""
+    """The interleaved variable vector (z_0, v_0, ..., z_N) packs and unpacks (to the last
+    bit but one: the interval lengths and their steps are held in units of ``H_SCALE``),
+    and the gap rows are the first of every stage (what Fatrop's structure detection
+    needs)."""
     req = parse_request(CASES["waypoints"])
     shape = planner.tasks.setup(req, planner.limits(req)).shape
     problem = StageProblem(shape, planner.model, fatrop_options(1e-6, 100, shape))
@@ -126,8 +128,12 @@ def test_stage_layout_round_trips(planner):
     w = problem.pack(Z, V)
     assert w.size == problem.nw
     Z2, V2 = problem.unpack(w)
-    np.testing.assert_array_equal(Z2, Z)
-    np.testing.assert_array_equal(V2, V)
+    np.testing.assert_allclose(Z2, Z, rtol=3e-16, atol=0)
+    np.testing.assert_allclose(V2, V, rtol=3e-16, atol=0)
+    width = problem.nz + problem.nv
+    np.testing.assert_allclose(w[6:problem.N * width:width], Z[6, :-1] / H_SCALE, rtol=1e-15)
+    np.testing.assert_allclose(w[problem.nz + problem.n:problem.N * width:width],
+                               V[problem.n] / H_SCALE, rtol=1e-15)
     equality = np.array(problem.nlp.options["cold"]["equality"])
     stage = equality[:problem.N * problem.stage_rows].reshape(problem.N, problem.stage_rows)
     assert stage[:, :problem.nz].all()

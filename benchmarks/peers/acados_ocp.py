@@ -43,15 +43,18 @@ from serve import serve  # noqa: E402
 
 BIG = 1e4  # an absent bound (HPIPM takes no infinity)
 
-#: the defaults, by objective (those its docs recommend; the sweep kept them: BENCHMARKS.md)
-DEFAULTS = {
-    "time": {"hessian_approx": "EXACT", "regularize_method": "MIRROR",
-             "levenberg_marquardt": "0", "globalization": "MERIT_BACKTRACKING",
-             "qp_solver_cond_N": "10", "hpipm_mode": "BALANCE"},
-    "track": {"hessian_approx": "GAUSS_NEWTON", "regularize_method": "PROJECT",
-              "levenberg_marquardt": "0", "globalization": "MERIT_BACKTRACKING",
-              "qp_solver_cond_N": "10", "hpipm_mode": "BALANCE"},
+#: the settings per task: swept (``python benchmarks/bench_peers.py --sweep``, BENCHMARKS.md)
+#: over the Hessian (exact, Gauss-Newton), its regularisation (PROJECT, MIRROR, CONVEXIFY,
+#: PROJECT_REDUC_HESS, a Levenberg-Marquardt term), HPIPM's mode and partial condensing; the
+#: fastest that solves each task kept. No one setting solves all three: the exact Hessian
+#: fails its QPs on the waypoints, Gauss-Newton on the pose.
+SETTINGS = {
+    "pose": {"hessian_approx": "EXACT", "regularize_method": "MIRROR"},
+    "waypoints": {"hessian_approx": "GAUSS_NEWTON", "regularize_method": "PROJECT"},
+    "circle": {"hessian_approx": "GAUSS_NEWTON", "regularize_method": "PROJECT"},
 }
+COMMON = {"levenberg_marquardt": "0", "globalization": "MERIT_BACKTRACKING",
+          "qp_solver_cond_N": "10", "hpipm_mode": "BALANCE"}
 
 
 class Layout:
@@ -137,8 +140,8 @@ def linear_rows(spec: Spec, lay: Layout, terminal: bool):
     return (np.vstack(rows_C), np.vstack(rows_D), np.concatenate(lo), np.concatenate(hi))
 
 
-def options_of(variant: str, objective: str) -> dict:
-    options = dict(DEFAULTS[objective])
+def options_of(variant: str, kind: str) -> dict:
+    options = {**COMMON, **SETTINGS[kind]}
     for pair in filter(None, variant.split(",")):
         key, value = pair.split("=")
         options[key] = value
@@ -151,7 +154,7 @@ def build(spec_path: str, variant: str):
         raise ValueError("the acados entrant takes phases of equal interval counts")
     lay = Layout(spec)
     N, n = spec.N, spec.n
-    settings = options_of(variant, spec.objective)
+    settings = options_of(variant, spec.kind)
     ocp = AcadosOcp()
     ocp.model = model_of(spec, lay)
     ocp.parameter_values = np.asarray(spec.circle["centre"] if spec.circle else [0.0, 0.0])
