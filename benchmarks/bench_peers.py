@@ -7,7 +7,8 @@ circle with rotation (tracking, free duration) and five waypoints past eight obs
 the limits after the planner's back-off, the guess) and each entrant writes it in its own
 tool, in a process of its own:
 
-* ``ours``: the planner (``benchmarks/peers/ours.py``), its default ``auto`` mode;
+* ``ours``: the planner (``benchmarks/peers/ours.py``), its default ``auto`` mode, and
+  ``ours-ipopt``: the planner on IPOPT alone (what ``auto`` chose against, measured);
 * ``rockit-ipopt``, ``rockit-jit``, ``rockit-fatrop``: rockit 0.6.7 as its docs write an
   OCP (``benchmarks/peers/rockit_ocp.py``), IPOPT interpreted, IPOPT JIT-compiled, Fatrop;
 * ``acados``: acados' SQP with HPIPM, generated C (``benchmarks/peers/acados_ocp.py``).
@@ -52,6 +53,7 @@ PACKAGES = {"rockit": ["rockit-meco==0.6.7", "numpy"],
 PYTHON = {"rockit": ["python3.11", "python3"], "acados": ["python3.12"]}
 #: entrant: (venv, script, variant)
 ENTRANTS = {"ours": (None, "ours.py", "auto"),
+            "ours-ipopt": (None, "ours.py", "ipopt"),
             "rockit-ipopt": ("rockit", "rockit_ocp.py", "ipopt"),
             "rockit-jit": ("rockit", "rockit_ocp.py", "ipopt-jit"),
             "rockit-fatrop": ("rockit", "rockit_ocp.py", "fatrop"),

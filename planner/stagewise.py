@@ -69,13 +69,17 @@ H_SCALE = 0.05
 
 def takes(shape: Shape) -> bool:
     """Whether the planner gives a shape to Fatrop: multiple shooting without the optional
-    body speed and acceleration limits. Measured (docs/planner.md): on a pose task with
-    those limits Fatrop needs 91 iterations for the speed limit and 592 for the
-    acceleration limit, where IPOPT needs 24 and 29 (its regularisation grows and its steps
-    shrink late in the solve; the squared norms, whose gradients vanish at rest, are the
-    likely cause, not pinned down)."""
+    body speed and acceleration limits, and not a line at minimum time. Measured
+    (docs/planner.md): on a pose task with those limits Fatrop needs 91 iterations for the
+    speed limit and 592 for the acceleration limit, where IPOPT needs 24 and 29 (its
+    regularisation grows and its steps shrink late in the solve; the squared norms, whose
+    gradients vanish at rest, are the likely cause, not pinned down). On 14 random lines at
+    minimum time Fatrop needed 21 to 417 iterations (4.24 s in all) where IPOPT needed 15 to
+    18 (0.92 s): the line's path rows (cross-track and heading held at every node) leave it
+    little room, and it crawls."""
     return shape.transcription == "multiple_shooting" and not (
-        shape.body_speed or shape.body_acceleration)
+        shape.body_speed or shape.body_acceleration) and not (
+        shape.kind == "line" and shape.objective == "time")
 
 
 def fatrop_options(tol: float, max_iter: int, shape: Shape) -> dict:

@@ -39,25 +39,31 @@ CASES = {
 }
 
 
+@pytest.fixture(scope="module")
+def fatrop_planner(robot):
+    """Fatrop on every shape it can take, those ``auto`` gives IPOPT included."""
+    return Planner(robot, PlannerOptions(solver="fatrop"))
+
+
 @pytest.mark.parametrize("case", CASES)
-def test_fatrop_finds_the_ipopt_optimum(planner, ipopt_planner, plan_limits, case):
+def test_fatrop_finds_the_ipopt_optimum(fatrop_planner, ipopt_planner, plan_limits, case):
     req = parse_request(CASES[case])
-    fast = planner.plan(req)
+    fast = fatrop_planner.plan(req)
     reference = ipopt_planner.plan(req)
     assert fast.solver.name == "fatrop" and reference.solver.name == "ipopt"
     assert fast.duration == pytest.approx(reference.duration, rel=1e-4)
-    assert not check_trajectory(planner.robot, fast, req, limits=plan_limits(req))
+    assert not check_trajectory(fatrop_planner.robot, fast, req, limits=plan_limits(req))
     # the same motion, not only the same duration: positions within a few millimetres
     t = np.linspace(0, min(fast.duration, reference.duration), 50)
     gap = np.max(np.abs(fast.sample(t)["pose"][:, :2] - reference.sample(t)["pose"][:, :2]))
     assert gap < 5e-3
 
 
-def test_fatrop_holds_the_heading_on_a_path_to_its_end(planner):
+def test_fatrop_holds_the_heading_on_a_path_to_its_end(fatrop_planner):
     """The last node of a path has no heading bound of its own (stagewise.py): the rows
     before it and the rest at the end must still leave the heading where the path wants."""
     for case in ("line_time", "circle_time"):
-        traj = planner.plan(CASES[case])
+        traj = fatrop_planner.plan(CASES[case])
         assert traj.solver.name == "fatrop"
         assert abs(traj.pose[-1, 2] - traj.pose[0, 2]) < 1e-6
         assert np.max(np.abs(traj.pose[:, 2] - traj.pose[0, 2])) < 1e-6
@@ -93,6 +99,16 @@ def test_body_limits_go_to_ipopt_and_fatrop_still_solves_them(planner, robot):
     only = Planner(robot, PlannerOptions(solver="fatrop")).plan(request)
     assert only.solver.name == "fatrop"
     assert only.duration == pytest.approx(auto.duration, rel=1e-4)
+
+
+def test_auto_gives_a_line_at_minimum_time_to_ipopt_and_the_rest_of_the_line_to_fatrop(
+        planner):
+    """``auto`` goes by what was measured (stagewise.takes): IPOPT for a line at minimum
+    time, Fatrop for the same line tracked and for a circle at minimum time."""
+    line = CASES["line_time"]
+    assert planner.plan(line).solver.name == "ipopt"
+    assert planner.plan({**line, "objective": "track"}).solver.name == "fatrop"
+    assert planner.plan(CASES["circle_time"]).solver.name == "fatrop"
 
 
 def test_solver_choice_is_checked(robot):
