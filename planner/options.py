@@ -22,7 +22,8 @@ class PlannerOptions:
     tol : the NLP solver's convergence tolerance
     max_iter : the NLP solver's iteration limit
     solver : ``"auto"`` (default): Fatrop on the stage-wise form for the shapes it is faster
-        on (multiple shooting without body limits: ``planner.stagewise.takes``), IPOPT on
+        on (multiple shooting without body limits, not a line at minimum time:
+        ``planner.stagewise.takes``), IPOPT on
         the general form otherwise and whenever Fatrop fails (after at most
         ``AUTO_MAX_ITER`` iterations); ``"ipopt"``: IPOPT only; ``"fatrop"``: Fatrop on every
         multiple-shooting shape (an error for collocation)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from omniwheel.planner import check_trajectory, parse_request
+from omniwheel.planner.request import CircleTask
 
 
 def checked(planner, plan_limits, request, **kw):
@@ -214,3 +215,27 @@ def test_the_protocols_example_plans_around_its_obstacle(vm_planner, robot):
     assert gap >= request.margin - 1e-3
     # one lap, one turn (the track objective holds the heading by its cost: to 1e-4 rad here)
     assert abs(traj.pose[-1, 2] - 2 * math.pi) < 1e-3
+
+
+@pytest.mark.parametrize("request_", [
+    {"task": {"type": "circle", "radius": 0.65, "speed": 1.0, "rotate": True}},
+    {"task": {"type": "line", "heading_deg": 30.0, "speed": 0.6, "duration": 2.0}},
+], ids=["circle", "line"])
+def test_a_tracked_paths_guess_starts_from_the_robots_speed(planner, request_):
+    """The guess of a tracked path (issue 25) leaves the start's speed as a drive does: it
+    follows the dynamics closely from the first interval (a guess that jumped to the path's
+    speed left a velocity gap of the whole speed there), its speed rises without overshoot,
+    and it covers the path's length in the duration it allows."""
+    req = parse_request(request_)
+    limits = planner.limits(req)
+    setup = planner.tasks.setup(req, limits)
+    X = setup.guess_X
+    speed = np.hypot(X[3], X[4])
+    nominal = req.task.speed
+    assert speed[0] == 0.0 and np.all(np.diff(speed) >= -1e-12) and speed[-1] <= nominal
+    assert speed[-1] > 0.95 * nominal
+    h = setup.durations_guess[0] / setup.shape.total_intervals
+    first_step = np.hypot(*(X[0:2, 1] - X[0:2, 0]))
+    assert first_step < 0.5 * nominal * h  # not at the path's speed from the start
+    length = 2 * math.pi * 0.65 if isinstance(req.task, CircleTask) else 0.6 * 2.0
+    assert np.sum(np.hypot(np.diff(X[0]), np.diff(X[1]))) == pytest.approx(length, rel=1e-2)
