@@ -10,10 +10,10 @@ acados' own ERK would be the same step). The previous torques are a state too
 (``u_prev``), so that the envelope at an interval's end is a linear row of the next stage:
 the wheel speeds and the envelope at both ends are linear rows (``C x + D u``), the torque
 box and the durations simple bounds, only the obstacles and a circle's turn nonlinear.
-Costs: minimum time as an external cost with the exact Hessian; the circle's tracking as a
-nonlinear least-squares cost with the Gauss-Newton Hessian, the trapezoid's halves as the
-first and last stages' weights. SQP with HPIPM (partial condensing), a merit backtracking
-line search. A warm solve starts from the solver's own last iterate, multipliers included
+Costs: minimum time as an external cost; the circle's tracking as a nonlinear
+least-squares cost, the trapezoid's halves as the first and last stages' weights; the
+Hessian (exact or Gauss-Newton) per task, as the sweep found fastest (``SETTINGS``). SQP
+with HPIPM (partial condensing), a merit backtracking line search. A warm solve starts from the solver's own last iterate, multipliers included
 (acados keeps them): only the start (and a circle's centre) change.
 
 Settings (the variant's ``key=value`` pairs override the defaults below; the benchmark's
@@ -46,12 +46,14 @@ BIG = 1e4  # an absent bound (HPIPM takes no infinity)
 #: the settings per task: swept (``python benchmarks/bench_peers.py --sweep``, BENCHMARKS.md)
 #: over the Hessian (exact, Gauss-Newton), its regularisation (PROJECT, MIRROR, CONVEXIFY,
 #: PROJECT_REDUC_HESS, a Levenberg-Marquardt term), HPIPM's mode and partial condensing; the
-#: fastest that solves each task kept. No one setting solves all three: the exact Hessian
-#: fails its QPs on the waypoints, Gauss-Newton on the pose.
+#: fastest that solves each task kept (the circle's from a run of its five best, 9 rounds).
+#: No one setting is best on all three: the exact Hessian fails its QPs on the waypoints,
+#: Gauss-Newton takes 93 iterations on the pose against the exact Hessian's 19.
 SETTINGS = {
     "pose": {"hessian_approx": "EXACT", "regularize_method": "MIRROR"},
     "waypoints": {"hessian_approx": "GAUSS_NEWTON", "regularize_method": "PROJECT"},
-    "circle": {"hessian_approx": "GAUSS_NEWTON", "regularize_method": "PROJECT"},
+    "circle": {"hessian_approx": "EXACT", "regularize_method": "PROJECT",
+               "qp_solver_cond_N": "25"},
 }
 COMMON = {"levenberg_marquardt": "0", "globalization": "MERIT_BACKTRACKING",
           "qp_solver_cond_N": "10", "hpipm_mode": "BALANCE"}
