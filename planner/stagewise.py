@@ -84,13 +84,14 @@ def takes(shape: Shape) -> bool:
 
 def fatrop_options(tol: float, max_iter: int, shape: Shape) -> dict:
     """Fatrop settings, measured on the benchmark problems (BENCHMARKS.md): the barrier from
-    mu = 0.1 for minimum time and energy (41 iterations on the pose task against 72 from
-    1e-2), from 1e-4 for tracking (15 on the paper's circle against 19 from 1e-3, 174
-    against 190 over 16 random lines and circles), constraints to 1e-9 as with IPOPT. The
-    warm variant starts from a previous solution with a small barrier, 1e-4 (29 iterations
-    on the pose task replanned 5 cm away, against 41 cold), 1e-6 for tracking (8 on the
-    circle moved 5 cm, against 14 from 1e-4): Fatrop takes the primal point only, no
-    multipliers."""
+    mu = 0.1 for minimum time and energy (35 iterations on the pose task; before the
+    interval length was scaled, 41 against 72 from 1e-2, and 0.03 now takes 2701 against
+    2571 over 48 random requests), from 1e-4 for tracking (15 on the paper's circle
+    against 19 from 1e-3, 174 against 190 over 16 random lines and circles), constraints to
+    1e-9 as with IPOPT. The warm variant starts from a previous solution with a small
+    barrier, 1e-4 (28 iterations on the pose task replanned 5 cm away, against 35 cold),
+    1e-6 for tracking (8 on the circle moved 5 cm, against 14 from 1e-4): Fatrop takes the
+    primal point only, no multipliers."""
     track = shape.objective == "track"
     fatrop = {"print_level": 0, "tol": tol, "max_iter": max_iter, "constr_viol_tol": 1e-9,
               "mu_init": 1e-4 if track else 1e-1}
