@@ -140,6 +140,16 @@ class RosPublisher:
         self._pub = session.declare_publisher(data_key(topic, type_name),
                                               congestion_control=zenoh.CongestionControl.BLOCK)
 
+    def wait_matched(self, timeout: float = 10.0) -> None:
+        """Until the router routes this publisher to a subscriber (as ``ros2 topic pub -w``
+        waits): a put before that may reach a router that has not yet taken the
+        subscriber's declaration, and is lost. AssertionError after ``timeout`` s."""
+        end = time.monotonic() + timeout
+        while not self._pub.matching_status.matching:
+            if time.monotonic() > end:
+                raise AssertionError(f"no subscriber matched {self.type} within {timeout} s")
+            time.sleep(0.01)
+
     def put(self, msg=None, raw: bytes | None = None, with_attachment: bool = True) -> None:
         self._seq += 1
         data = raw if raw is not None else bytes(STORE.serialize_cdr(msg, self.type))

@@ -295,6 +295,7 @@ def test_hostile_commands_and_goals_are_dropped_and_counted_and_never_move_a_whe
                                      "geometry_msgs/msg/TwistStamped"))
     try:
         _wait(lambda: node._robot_clock() is not None, 10, "the ros2 node's first State")
+        teleop.wait_matched()  # the node's subscription routed: every hostile message counts
         before = _accepted_setpoints(session)
         hostile = {
             "garbage": dict(raw=b"\x00\x01\x00\x00" + b"\xab" * 13),
@@ -309,6 +310,7 @@ def test_hostile_commands_and_goals_are_dropped_and_counted_and_never_move_a_whe
                 teleop.put(**kw)
         pub.put(good, attachment=b"\x01\x02")  # an attachment that is none
         rviz = RosPublisher(session, "/r1/goal_pose", "geometry_msgs/msg/PoseStamped", "rviz")
+        rviz.wait_matched()
         goal = bytes(STORE.serialize_cdr(_goal(0.3, 0.1, 0.0), "geometry_msgs/msg/PoseStamped"))
         for kw in (dict(raw=b"\x00\x01\x00\x00" + b"\xab" * 13), dict(raw=goal[:30]),
                    dict(msg=_goal(1e30, 0.0, 0.0)), dict(raw=b"\x00\x01\x00\x00" + bytes(10 << 20)),
@@ -358,6 +360,7 @@ def test_a_goal_pose_is_planned_tracked_and_its_path_published(ros2):
     rviz = RosPublisher(session, "/r1/goal_pose", "geometry_msgs/msg/PoseStamped", node="rviz")
     try:
         _wait(lambda: node._robot_clock() is not None, 10, "the ros2 node's first State")
+        rviz.wait_matched()  # the node's subscription routed: nothing sent is lost
         rviz.put(_goal(0.4, 0.2, 0.5, frame="map"))
         rviz.put(_goal(float("nan"), 0.2, 0.5))
         _wait(lambda: node.stats["dropped"].get("goal_pose:frame", 0) == 1
