@@ -314,7 +314,6 @@ def _worst(runs: list[dict]) -> dict:
 
 
 def report(case: str, result: dict) -> None:
-    ours = result["ours"]
     print(f"== {case}")
     for name, e in result.items():
         if "failed" in e:
@@ -332,7 +331,6 @@ def report(case: str, result: dict) -> None:
                   f"T {c.get('T', float('nan')):.6f}, J {c.get('objective', float('nan')):.7g}, "
                   f"gap {c.get('gap', float('nan')):.1e}{ratio}")
         print(f"  {name:14s} warm / cold {e['warm_over_cold']['median']:.2f}")
-    del ours
 
 
 def main() -> None:
