@@ -165,7 +165,7 @@ class Planner:
             raise PlanError("invalid_request", f"Fatrop takes no {shape.transcription} "
                                                "problem (use the IPOPT planner)",
                             "transcription")
-        built = 0.0
+        built, rescue = 0.0, False
         if choice == "fatrop" or (choice == "auto" and fatrop and takes(shape)):
             stage, t = self._problem("fatrop", shape, say)
             built += t
@@ -179,11 +179,12 @@ class Planner:
                 if choice == "fatrop":
                     raise
                 log.info("Fatrop failed (%s); solving with IPOPT", exc.message)
+                rescue = True
         general, t = self._problem("ipopt", shape, say)
         built += t
         assert isinstance(general, Problem)
         say(f"solving with ipopt, attempt {attempt}")
-        solution, stats = self.solver.solve(general, setup, limits, warm, backoff)
+        solution, stats = self.solver.solve(general, setup, limits, warm, backoff, rescue)
         return general, solution, stats, built
 
     def _problem(self, solver: str, shape: Shape,

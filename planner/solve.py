@@ -45,7 +45,11 @@ def ipopt_options(tol: float, max_iter: int, shape: Shape,
     barrier update takes a third fewer iterations than the adaptive default, from mu = 1e-2
     for minimum-time and energy problems and from 1e-4 for tracking (45 -> 23 iterations on
     the paper's circle); primal feasibility is held to 1e-9 so that limits hold to 1e-6
-    relative."""
+    relative. The ``rescue`` variant answers a cold request Fatrop failed on (``auto``):
+    there the monotone barrier, down at its floor after some 20 iterations, crawls (517 to
+    698 iterations, 2.4 to 5 s, on three of 50 random poses), where IPOPT's adaptive one
+    takes 36 to 127; over 396 random requests, p99 96 iterations against 449 (BENCHMARKS.md,
+    "The fallback's barrier")."""
     base = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
             "ipopt.tol": tol, "ipopt.max_iter": max_iter,
             "ipopt.acceptable_tol": 1e-5, "ipopt.acceptable_iter": 5,
@@ -59,7 +63,7 @@ def ipopt_options(tol: float, max_iter: int, shape: Shape,
     warm.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-5,
                  "ipopt.warm_start_bound_push": 1e-7, "ipopt.warm_start_mult_bound_push": 1e-7,
                  "ipopt.warm_start_slack_bound_push": 1e-7})
-    return {"cold": base, "warm": warm}
+    return {"cold": base, "warm": warm, "rescue": {**base, "ipopt.mu_strategy": "adaptive"}}
 
 
 class Solver:
@@ -75,10 +79,12 @@ class Solver:
         self.isolated: IsolatedFatrop | None = None
 
     def solve(self, problem: Problem, setup: Setup, limits: EffectiveLimits, warm: bool,
-              backoff: dict):
+              backoff: dict, rescue: bool = False):
         """One IPOPT solve of the general form: cold from the setup's guess, or warm from the
         previous solution of the shape (primal and dual, its start blended to the new one).
-        Raises PlanError (``infeasible``, ``solver_failed``)."""
+        ``rescue``: a cold solve takes the ``rescue`` options (:func:`ipopt_options`): the
+        request is one Fatrop failed on. Raises PlanError (``infeasible``,
+        ``solver_failed``)."""
         nlp = problem.nlp
         a = self._general_arrays(problem, setup, limits, backoff)
         previous = self._last.get(setup.shape) if warm else None
@@ -95,7 +101,7 @@ class Solver:
             nlp.set_w(a, "x0", "U", self._guess_torques(setup, problem))
             if setup.shape.transcription == "collocation":
                 nlp.set_w(a, "x0", "Xc", self._collocation_guess(setup, problem))
-            variant = "cold"
+            variant = "rescue" if rescue else "cold"
         return self._run_ipopt(problem, setup, variant, a)
 
     def _general_arrays(self, problem: Problem, setup: Setup, limits: EffectiveLimits,

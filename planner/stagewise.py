@@ -51,20 +51,12 @@ from omniwheel.planner.stages import (
 )
 from omniwheel.plant.model import Model
 
-__all__ = ["AUTO_MAX_ITER", "H_SCALE", "StageProblem", "fatrop_options", "takes"]
+__all__ = ["AUTO_MAX_ITER", "StageProblem", "fatrop_options", "takes"]
 
 
 #: Fatrop's iterations in the planner's ``auto`` mode before IPOPT takes the request over
 #: (the test tasks take 9 to 94; a struggling Fatrop is seldom going to converge after this)
 AUTO_MAX_ITER = 300
-
-#: s: the unit of the interval-length state. Fatrop does not scale the problem (IPOPT does,
-#: by its gradients); in seconds the interval length (10 to 80 ms at N = 100) was two
-#: orders of magnitude below the other variables. In units of 50 ms every variable is of
-#: order one: 41 -> 35 Fatrop iterations on the pose benchmark, 94 -> 81 on five waypoints,
-#: 66 -> 53 on the pose at N = 400, 3178 -> 2580 in all over 48 random requests
-#: (BENCHMARKS.md, "Fair peers").
-H_SCALE = 0.05
 
 
 def takes(shape: Shape) -> bool:
@@ -84,14 +76,16 @@ def takes(shape: Shape) -> bool:
 
 def fatrop_options(tol: float, max_iter: int, shape: Shape) -> dict:
     """Fatrop settings, measured on the benchmark problems (BENCHMARKS.md): the barrier from
-    mu = 0.1 for minimum time and energy (35 iterations on the pose task; before the
-    interval length was scaled, 41 against 72 from 1e-2, and 0.03 now takes 2701 against
-    2571 over 48 random requests), from 1e-4 for tracking (15 on the paper's circle
-    against 19 from 1e-3, 174 against 190 over 16 random lines and circles), constraints to
-    1e-9 as with IPOPT. The warm variant starts from a previous solution with a small
-    barrier, 1e-4 (28 iterations on the pose task replanned 5 cm away, against 35 cold),
-    1e-6 for tracking (8 on the circle moved 5 cm, against 14 from 1e-4): Fatrop takes the
-    primal point only, no multipliers."""
+    mu = 0.1 for minimum time and energy (41 iterations on the pose task against 72 from
+    1e-2; over 50 random poses 2124 in all, against 2445 from 1e-2 and 3060 from 0.3), from
+    1e-4 for tracking (16 on the paper's circle against 19 from 1e-3, 153 against 161 over
+    12 random tracked lines and circles), constraints to 1e-9 as with IPOPT. The warm
+    variant starts from a previous solution with a small barrier, 1e-4 (the pose task
+    replanned 5 cm away), 1e-6 for tracking (the circle moved 5 cm): Fatrop takes the
+    primal point only, no multipliers. The interval length stays in seconds: in units of
+    50 ms (every variable of order one) the pose task took 35 iterations, but Fatrop failed
+    on 12 of 300 random poses against 1 of 300 (BENCHMARKS.md, "The interval length,
+    undone")."""
     track = shape.objective == "track"
     fatrop = {"print_level": 0, "tol": tol, "max_iter": max_iter, "constr_viol_tol": 1e-9,
               "mu_init": 1e-4 if track else 1e-1}
@@ -187,9 +181,9 @@ class StageProblem:
         z, v = ca.SX.sym("z", self.nz), ca.SX.sym("v", self.nv)
         p_vector = ca.SX.sym("p", self.np)
         p = self._params(p_vector)
-        x, h, u = z[:6], H_SCALE * z[6], v[:n]
+        x, h, u = z[:6], z[6], v[:n]
         x_next = fn.step(x, u, h)
-        z_next = [x_next, z[6] + v[n] if self.multiphase else z[6]]
+        z_next = [x_next, h + v[n] if self.multiphase else h]
         rows = self._node_rows(x, p)
         rows.append((TORQUE_ENVELOPE, fn.torque_envelope(x, u, x_next, p["envelope_slope"],
                                                          p["envelope_scale"])))
@@ -382,10 +376,6 @@ class StageProblem:
     def pack(self, Z: np.ndarray, V: np.ndarray) -> np.ndarray:
         """The variable vector of stage states ``Z`` (nz, N+1) and controls ``V`` (nv, N)."""
         N = self.N
-        Z, V = np.array(Z, float), np.array(V, float)
-        Z[6] /= H_SCALE
-        if self.multiphase:
-            V[self.n] /= H_SCALE
         return np.r_[np.vstack([Z[:, :N], V]).ravel(order="F"), Z[:, N]]
 
     def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -394,11 +384,7 @@ class StageProblem:
         N, nz, nv = self.N, self.nz, self.nv
         blocks = np.asarray(w[:N * (nz + nv)]).reshape(N, nz + nv).T
         Z = np.column_stack([blocks[:nz], w[N * (nz + nv):]])
-        V = np.array(blocks[nz:])
-        Z[6] *= H_SCALE
-        if self.multiphase:
-            V[self.n] *= H_SCALE
-        return Z, V
+        return Z, np.array(blocks[nz:])
 
     def solution(self, w: np.ndarray) -> dict:
         """The plan in the general problem's terms: node states X (6, N+1), torques U (n, N),

@@ -18,7 +18,7 @@ from omniwheel.planner import (
     check_trajectory,
     parse_request,
 )
-from omniwheel.planner.stagewise import H_SCALE, StageProblem, fatrop_options
+from omniwheel.planner.stagewise import StageProblem, fatrop_options
 
 OBSTACLES = [{"type": "circle", "center": [1.0, 0.2], "radius": 0.25},
              {"type": "circle", "center": [1.6, 0.9], "radius": 0.2}]
@@ -89,6 +89,42 @@ def test_a_fatrop_failure_falls_back_to_ipopt(robot, monkeypatch, tmp_path):
     assert err.value.code == "solver_failed" and "Fatrop" in err.value.message
 
 
+def test_the_fallback_does_not_crawl_where_the_monotone_barrier_does(robot, monkeypatch,
+                                                                      plan_limits):
+    """A pose behind the robot with half a turn: IPOPT's monotone barrier, at its floor
+    after some 20 iterations, crawls (642 iterations, seconds); the fallback after a Fatrop
+    failure takes IPOPT's adaptive barrier (``ipopt_options``' ``rescue``: 60) and the plan
+    holds every limit."""
+    def starved(tol, max_iter, shape):
+        options = fatrop_options(tol, max_iter, shape)
+        for variant in options.values():
+            variant["fatrop"]["max_iter"] = 2
+        return options
+    monkeypatch.setattr("omniwheel.planner.planner.fatrop_options", starved)
+    req = parse_request({"task": {"type": "pose", "goal": [-1.3, 1.0, -2.6]}})
+    traj = Planner(robot).plan(req)
+    assert traj.solver.name == "ipopt" and not traj.solver.warm_start
+    assert traj.solver.iterations < 150
+    assert not check_trajectory(robot, traj, req, limits=plan_limits(req))
+
+
+def test_fatrop_answers_poses_anywhere_around_the_robot(planner, plan_limits):
+    """Fifty random poses in a 3 m square around the start, headings to +-3 rad (the
+    service's concurrency test asks these): Fatrop answers all but at most one, and every
+    plan holds its limits. With the interval length in units of 50 ms, Fatrop failed on 12
+    of 300 such poses (on 1 of 300 in seconds): BENCHMARKS.md, "The interval length,
+    undone"."""
+    rng = np.random.default_rng(0)
+    goals = rng.uniform([-1.5, -1.5, -3], [1.5, 1.5, 3], (50, 3))
+    solvers = []
+    for goal in goals:
+        req = parse_request({"task": {"type": "pose", "goal": [float(g) for g in goal]}})
+        traj = planner.plan(req)
+        assert not check_trajectory(planner.robot, traj, req, limits=plan_limits(req)), goal
+        solvers.append(traj.solver.name)
+    assert solvers.count("ipopt") <= 1, solvers
+
+
 def test_body_limits_go_to_ipopt_and_fatrop_still_solves_them(planner, robot):
     """Fatrop is slow on the body limits (stagewise.takes): the default planner gives such
     a task to IPOPT, and Fatrop asked for it explicitly still finds the same optimum."""
@@ -132,10 +168,8 @@ def test_warm_replan_on_fatrop_starts_from_the_last_solution(planner):
 
 
 def test_stage_layout_round_trips(planner):
-    """The interleaved variable vector (z_0, v_0, ..., z_N) packs and unpacks (to the last
-    bit but one: the interval lengths and their steps are held in units of ``H_SCALE``),
-    and the gap rows are the first of every stage (what Fatrop's structure detection
-    needs)."""
+    """The interleaved variable vector (z_0, v_0, ..., z_N) packs and unpacks exactly, and
+    the gap rows are the first of every stage (what Fatrop's structure detection needs)."""
     req = parse_request(CASES["waypoints"])
     shape = planner.tasks.setup(req, planner.limits(req)).shape
     problem = StageProblem(shape, planner.model, fatrop_options(1e-6, 100, shape))
@@ -144,12 +178,8 @@ def test_stage_layout_round_trips(planner):
     w = problem.pack(Z, V)
     assert w.size == problem.nw
     Z2, V2 = problem.unpack(w)
-    np.testing.assert_allclose(Z2, Z, rtol=3e-16, atol=0)
-    np.testing.assert_allclose(V2, V, rtol=3e-16, atol=0)
-    width = problem.nz + problem.nv
-    np.testing.assert_allclose(w[6:problem.N * width:width], Z[6, :-1] / H_SCALE, rtol=1e-15)
-    np.testing.assert_allclose(w[problem.nz + problem.n:problem.N * width:width],
-                               V[problem.n] / H_SCALE, rtol=1e-15)
+    np.testing.assert_array_equal(Z2, Z)
+    np.testing.assert_array_equal(V2, V)
     equality = np.array(problem.nlp.options["cold"]["equality"])
     stage = equality[:problem.N * problem.stage_rows].reshape(problem.N, problem.stage_rows)
     assert stage[:, :problem.nz].all()
