@@ -69,15 +69,18 @@ def test_fatrop_holds_the_heading_on_a_path_to_its_end(fatrop_planner):
         assert np.max(np.abs(traj.pose[:, 2] - traj.pose[0, 2])) < 1e-6
 
 
+def _starved(tol, max_iter, shape):
+    """Fatrop's options with 2 iterations: every Fatrop solve fails."""
+    options = fatrop_options(tol, max_iter, shape)
+    for variant in options.values():
+        variant["fatrop"]["max_iter"] = 2
+    return options
+
+
 def test_a_fatrop_failure_falls_back_to_ipopt(robot, monkeypatch, tmp_path):
     """... at once: on CasADi's VM when the fallback's library is not compiled yet (no
     compile of up to 20 s while a client waits)."""
-    def starved(tol, max_iter, shape):
-        options = fatrop_options(tol, max_iter, shape)
-        for variant in options.values():
-            variant["fatrop"]["max_iter"] = 2
-        return options
-    monkeypatch.setattr("omniwheel.planner.planner.fatrop_options", starved)
+    monkeypatch.setattr("omniwheel.planner.planner.fatrop_options", _starved)
     monkeypatch.setenv("OMNIWHEEL_CACHE", str(tmp_path))  # an empty compile cache
     auto = Planner(robot)
     traj = auto.plan(CASES["pose_obstacles"])
@@ -95,12 +98,7 @@ def test_the_fallback_does_not_crawl_where_the_monotone_barrier_does(robot, monk
     after some 20 iterations, crawls (642 iterations, seconds); the fallback after a Fatrop
     failure takes IPOPT's adaptive barrier (``ipopt_options``' ``rescue``: 60) and the plan
     holds every limit."""
-    def starved(tol, max_iter, shape):
-        options = fatrop_options(tol, max_iter, shape)
-        for variant in options.values():
-            variant["fatrop"]["max_iter"] = 2
-        return options
-    monkeypatch.setattr("omniwheel.planner.planner.fatrop_options", starved)
+    monkeypatch.setattr("omniwheel.planner.planner.fatrop_options", _starved)
     req = parse_request({"task": {"type": "pose", "goal": [-1.3, 1.0, -2.6]}})
     traj = Planner(robot).plan(req)
     assert traj.solver.name == "ipopt" and not traj.solver.warm_start
