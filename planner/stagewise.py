@@ -77,7 +77,9 @@ def takes(shape: Shape) -> bool:
 def fatrop_options(tol: float, max_iter: int, shape: Shape) -> dict:
     """Fatrop settings, measured on the benchmark problems (BENCHMARKS.md): the barrier from
     mu = 0.1 for minimum time and energy (41 iterations on the pose task against 72 from
-    1e-2; over 50 random poses 2124 in all, against 2445 from 1e-2 and 3060 from 0.3), from
+    1e-2; over 50 random poses 2124 in all, against 2445 from 1e-2 and 3060 from 0.3; from
+    2e-3, 23 % fewer over 792 random requests, but a worse local optimum on 60 of 191 of
+    them, up to 2.2 % longer: BENCHMARKS.md, "Fatrop's first barrier"), from
     1e-4 for tracking (16 on the paper's circle against 19 from 1e-3, 153 against 161 over
     12 random tracked lines and circles), constraints to 1e-9 as with IPOPT. The warm
     variant starts from a previous solution with a small barrier, 1e-4 (the pose task
